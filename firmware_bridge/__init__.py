@@ -1,0 +1,1 @@
+"""The wire protocol to the end-effector controller (issue 5): DBC, transports, simulator."""

@@ -1,0 +1,3 @@
+from ys3am_edge.cli import main
+
+raise SystemExit(main())

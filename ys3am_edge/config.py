@@ -1,0 +1,223 @@
+"""One typed, strictly validated configuration, read from a TOML file; defaults live here in code.
+
+Every field carries its description and what is allowed. Loading rejects unknown keys, wrong types
+and out-of-range values with one line naming the key path, the bad value and what is allowed
+(`UserError`, exit status 2). `render_toml` writes the effective config back as commented TOML,
+which is also how `systemd/ys3am-edge.toml` is produced, so the example can never drift.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, get_args, get_origin, get_type_hints
+
+from ys3am_edge.errors import UserError
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - exercised on 3.10 only
+    import tomli as tomllib
+
+WEATHERS = ("sunny", "cloudy", "low-light")
+RESOLUTIONS = ("640x480", "848x480", "1280x720")
+AUGMENTATIONS = ("gamma", "blur", "noise", "fog", "rain")
+
+
+def _f(default: Any, help: str, *, range: tuple[float, float] | None = None,
+       choices: tuple | None = None, factory: Any = None) -> Any:
+    meta = {"help": help, "range": range, "choices": choices}
+    if factory is not None:
+        return field(default_factory=factory, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass
+class DepthSensorConfig:
+    """The D435i stereo depth model used by the simulator."""
+
+    baseline_m: float = _f(0.050, "stereo baseline of the D435i", range=(0.01, 0.2))
+    subpixel: float = _f(0.08, "RMS disparity error in pixels (Intel's figure for a textured scene)",
+                         range=(0.0, 1.0))
+    depth_fx_px: float = _f(446.8, "focal length of the depth imager in pixels (848x480, HFOV 87 deg)",
+                            range=(100.0, 2000.0))
+    min_z_m: float = _f(0.195, "closer than this the D435i returns no depth (min-Z at 848x480)",
+                        range=(0.05, 1.0))
+    max_z_m: float = _f(6.0, "farther than this depth is dropped", range=(1.0, 65.0))
+    thin_px: float = _f(3.5, "objects narrower than this many depth pixels tend to lose depth",
+                        range=(0.0, 20.0))
+    flying_pixel_prob: float = _f(0.35, "probability that a pixel on a depth edge becomes a flying pixel",
+                                  range=(0.0, 1.0))
+
+
+@dataclass
+class SimConfig:
+    """Synthetic D435i frames of an asparagus ridge with exact ground truth."""
+
+    weather: str = _f("mixed", "lighting: one of the weathers, or 'mixed' to cycle through them",
+                      choices=WEATHERS + ("mixed",))
+    resolution: str = _f("640x480", "color (and aligned depth) resolution", choices=RESOLUTIONS)
+    seed: int = _f(0, "base seed; frame i of seed s is the same bytes on every machine",
+                   range=(0, 2**31 - 1))
+    augment: list = _f(None, "paper augmentations applied at random to color",
+                       choices=AUGMENTATIONS, factory=list)
+    augment_prob: float = _f(0.5, "probability of each listed augmentation per frame", range=(0.0, 1.0))
+    min_visible_fraction: float = _f(
+        1 / 3, "spears less visible than this are left out of the YOLO/COCO labels (paper: > 2/3 "
+        "occluded not labelled); they stay in the per-frame truth", range=(0.0, 1.0))
+    min_visible_pixels: int = _f(40, "spears with fewer visible pixels are left out of YOLO/COCO labels",
+                                 range=(0, 100000))
+    depth: DepthSensorConfig = _f(None, "depth sensor model", factory=DepthSensorConfig)
+
+
+@dataclass
+class HarvestConfig:
+    """Where and what to cut."""
+
+    cut_height_m: float = _f(0.02, "cut point height above the soil along the stem (negative: below)",
+                             range=(-0.05, 0.15))
+
+
+@dataclass
+class RunConfig:
+    """The main job (`ys3am-edge run`)."""
+
+    output_dir: str = _f("ys3am-output", "where the main job writes its outputs")
+    demo_frames: int = _f(24, "frames the embedded-default demo renders", range=(1, 10000))
+    workers: int = _f(0, "worker processes for rendering (0: one per core)", range=(0, 64))
+
+
+@dataclass
+class Config:
+    sim: SimConfig = _f(None, "simulator", factory=SimConfig)
+    harvest: HarvestConfig = _f(None, "harvest", factory=HarvestConfig)
+    run: RunConfig = _f(None, "main job", factory=RunConfig)
+
+
+# ---------------------------------------------------------------------------------------------
+def _describe_allowed(tp: Any, meta: dict) -> str:
+    if meta.get("choices"):
+        what = "one of " + ", ".join(repr(c) for c in meta["choices"])
+        return ("a list of " + what) if get_origin(tp) is list or tp is list else what
+    kind = {int: "an integer", float: "a number", str: "a string", bool: "true or false",
+            list: "a list"}.get(tp, str(tp))
+    if meta.get("range"):
+        lo, hi = meta["range"]
+        kind += f" in [{lo:g}, {hi:g}]"
+    return kind
+
+
+def _check_value(path: str, value: Any, tp: Any, meta: dict) -> Any:
+    allowed = _describe_allowed(tp, meta)
+    bad = UserError(f"config: {path} = {value!r} is not allowed; expected {allowed}")
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise bad
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise bad
+    elif tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise bad
+        value = float(value)
+    elif tp is str:
+        if not isinstance(value, str):
+            raise bad
+    elif tp is list:
+        if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+            raise bad
+        if meta.get("choices") and any(v not in meta["choices"] for v in value):
+            raise bad
+        return list(value)
+    if meta.get("choices") and value not in meta["choices"]:
+        raise bad
+    if meta.get("range"):
+        lo, hi = meta["range"]
+        if not (lo <= value <= hi):
+            raise bad
+    return value
+
+
+def _build(cls: type, data: dict, prefix: str) -> Any:
+    if not isinstance(data, dict):
+        raise UserError(f"config: {prefix or 'top level'} must be a table, got {data!r}")
+    hints = get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for key, value in data.items():
+        path = f"{prefix}{key}"
+        if key not in fields:
+            raise UserError(f"config: unknown key {path!r}; allowed here: {', '.join(fields)}")
+        tp = hints[key]
+        if dataclasses.is_dataclass(tp):
+            kwargs[key] = _build(tp, value, path + ".")
+        else:
+            kwargs[key] = _check_value(path, value, tp, dict(fields[key].metadata))
+    return cls(**kwargs)
+
+
+def parse_config(data: dict) -> Config:
+    """Validate a TOML-like dict into a Config (defaults for what is absent)."""
+    return _build(Config, data, "")
+
+
+def load_config(path: str | Path | None) -> Config:
+    """Load and validate `path`; None gives the embedded defaults."""
+    if path is None:
+        return Config()
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise UserError(f"config: {path}: no such file") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise UserError(f"config: {path}: cannot read ({err})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise UserError(f"config: {path}: not valid TOML ({err})") from None
+    return parse_config(data)
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return repr(round(v, 6))
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(v)
+
+
+def render_toml(cfg: Any, comments: bool = True, _prefix: str = "") -> str:
+    """The config as TOML; with `comments`, each key is preceded by its help and allowed values."""
+    hints = get_type_hints(type(cfg))
+    scalars, tables = [], []
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        tp = hints[f.name]
+        if dataclasses.is_dataclass(tp):
+            tables.append((f, value))
+            continue
+        if comments:
+            scalars.append(f"# {f.metadata['help']} ({_describe_allowed(tp, dict(f.metadata))})")
+        scalars.append(f"{f.name} = {_toml_value(value)}")
+    out = []
+    if scalars:
+        if _prefix:
+            out.append(f"[{_prefix.rstrip('.')}]")
+        out.extend(scalars)
+        out.append("")
+    for f, value in tables:
+        if comments:
+            out.append(f"# --- {_prefix}{f.name}: {f.metadata['help']}")
+        out.append(render_toml(value, comments, f"{_prefix}{f.name}."))
+    return "\n".join(out).rstrip("\n") + "\n"
