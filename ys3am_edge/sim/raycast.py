@@ -76,7 +76,7 @@ def intersect(o: np.ndarray, d: np.ndarray, a: np.ndarray, b: np.ndarray, r: np.
     qb = bb * od - bo * bd
     qc = bb * oo - bo * bo - r2 * bb
     disc = qb * qb - qa * qc
-    t = np.full(len(bb), np.inf)
+    t = np.full(len(bb), np.inf, dtype=bb.dtype)
     hit = disc >= 0.0
     with np.errstate(divide="ignore", invalid="ignore"):
         t_body = (-qb - np.sqrt(np.where(hit, disc, 0.0))) / qa
@@ -122,14 +122,15 @@ def pairs_in_boxes(u0: np.ndarray, u1: np.ndarray, v0: np.ndarray, v1: np.ndarra
 
 
 def zbuffer(t: np.ndarray, pix: np.ndarray, npix: int) -> tuple[np.ndarray, np.ndarray]:
-    """Nearest t per pixel (inf where nothing) and the index of the pair that won (-1 where none)."""
-    zbuf = np.full(npix, np.inf)
+    """Nearest t per pixel (inf where nothing, float64) and the index of the pair that won (-1
+    where none)."""
+    zbuf = np.full(npix, np.inf, dtype=t.dtype)
     finite = np.isfinite(t)
     np.minimum.at(zbuf, pix[finite], t[finite])
     win = np.full(npix, -1, np.int64)
     sel = np.nonzero(finite & (t <= zbuf[pix]))[0]
     win[pix[sel]] = sel
-    return zbuf, win
+    return zbuf.astype(np.float64), win
 
 
 @dataclass
@@ -170,9 +171,21 @@ def cast_perspective(caps: Capsules, fx: float, fy: float, ppx: float, ppy: floa
     lseg, u, v = pairs_in_boxes(u0, u1, v0, v1, width)
     near_seg = _near_segment(u, v, lseg, ua, va, ub, vb, m)
     lseg, u, v = lseg[near_seg], u[near_seg], v[near_seg]
-    d = np.stack([(u - ppx) / fx, (v - ppy) / fy, np.ones(len(u))], axis=1)
-    t, w = intersect(np.zeros((1, 3)), d, a[lseg], b[lseg], r[lseg])
-    return _reduce(t, w, idx[lseg], v * width + u, npix)
+    f32 = np.float32
+
+    def rays(sel, dtype):
+        return np.stack([(u[sel] - ppx) / fx, (v[sel] - ppy) / fy, np.ones(len(sel))], axis=1).astype(dtype)
+
+    # Which capsule is nearest is decided in float32; the winners' depth is then recomputed in
+    # float64, so the rendered depth is exact to well under a micrometre.
+    allp = np.arange(len(u))
+    t, w = intersect(np.zeros((1, 3), f32), rays(allp, f32), a[lseg].astype(f32), b[lseg].astype(f32),
+                     r[lseg].astype(f32))
+
+    def refine(sel):
+        return intersect(np.zeros((1, 3)), rays(sel, np.float64), a[lseg[sel]], b[lseg[sel]], r[lseg[sel]])
+
+    return _reduce(t, w, idx[lseg], v * width + u, npix, refine)
 
 
 def cast_orthographic(caps: Capsules, origin: np.ndarray, e1: np.ndarray, e2: np.ndarray,
@@ -193,8 +206,10 @@ def cast_orthographic(caps: Capsules, origin: np.ndarray, e1: np.ndarray, e2: np
     seg, u, v = pairs_in_boxes(u0, u1, v0, v1, width)
     near_seg = _near_segment(u, v, seg, ia, ja, ib, jb, m)
     seg, u, v = seg[near_seg], u[near_seg], v[near_seg]
-    o = origin + (u[:, None] * texel) * e1 + (v[:, None] * texel) * e2
-    t, w = intersect(o, direction[None, :], caps.a[seg], caps.b[seg], caps.r[seg])
+    f32 = np.float32
+    o = (origin + (u[:, None] * texel) * e1 + (v[:, None] * texel) * e2).astype(f32)
+    t, w = intersect(o, direction[None, :].astype(f32), caps.a[seg].astype(f32), caps.b[seg].astype(f32),
+                     caps.r[seg].astype(f32))
     return _reduce(t, w, seg, v * width + u, npix)
 
 
@@ -212,13 +227,18 @@ def _near_segment(u, v, seg, ua, va, ub, vb, margin) -> np.ndarray:
     return eu * eu + ev * ev <= mm * mm
 
 
-def _reduce(t, w, seg, pix, npix) -> CastResult:
+def _reduce(t, w, seg, pix, npix, refine=None) -> CastResult:
     zb, win = zbuffer(t, pix, npix)
-    has = win >= 0
+    has = np.flatnonzero(win >= 0)
     out_seg = np.full(npix, -1, np.int64)
     out_w = np.zeros(npix)
     out_seg[has] = seg[win[has]]
     out_w[has] = w[win[has]]
+    if refine is not None and len(has):
+        t64, w64 = refine(win[has])
+        ok = np.isfinite(t64)  # a float32 grazing hit the float64 test misses keeps its value
+        zb[has[ok]] = t64[ok]
+        out_w[has[ok]] = w64[ok]
     hit = np.isfinite(t)
     return CastResult(zb, out_seg, out_w, seg[hit], pix[hit], w[hit])
 

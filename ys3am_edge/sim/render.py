@@ -106,13 +106,12 @@ def render_frame(seed: int, index: int, settings: RenderSettings = RenderSetting
     light = make_lighting(weather, rng_light)
     R = pose.rotation
     R32 = R.astype(np.float32)
-    sun_c = (R.T @ light.sun_dir_w).astype(np.float32)
-    up_c = (R.T @ np.array([0.0, 0.0, 1.0])).astype(np.float32)
     sky = ~np.isfinite(z_true.reshape(-1))
     z_img = np.where(np.isfinite(z_true), z_true, 0.0).astype(np.float32)
-    P_w = ((rays_w * z_img[..., None]) + pose.position.astype(np.float32)).reshape(-1, 3)
+    P_w_img = (rays_w * z_img[..., None]) + pose.position.astype(np.float32)
+    P_w = P_w_img.reshape(-1, 3)
     P_c = (rays_c * z_img[..., None]).reshape(-1, 3)
-    albedo = scene.terrain.albedo_at(P_w[:, 0], P_w[:, 1])
+    albedo = scene.terrain.albedo_at(P_w_img[..., 0], P_w_img[..., 1])
     normal_w = soil_normal_w.reshape(-1, 3)
     gloss = np.zeros(H * W, np.float32)
     radius = np.zeros(H * W, np.float32)
@@ -149,8 +148,7 @@ def render_frame(seed: int, index: int, settings: RenderSettings = RenderSetting
     # Overcast: what little direct light there is still leaves faint shadows.
     shadow = lit if light.hard_shadows else np.float32(0.5) + np.float32(0.5) * lit
     lap("shadows")
-    view = -P_c / (np.sqrt(np.einsum("ij,ij->i", P_c, P_c))[:, None] + np.float32(1e-12))
-    rad = shade(albedo, normal_w @ R32, view, gloss, shadow, light, sun_c, up_c)
+    rad = shade(albedo, normal_w, gloss, shadow, light, P_w, pose.position)
     rad[sky] = np.array([0.75, 0.82, 1.0], np.float32) * light.sky_rgb.astype(np.float32) * 1.5
     color, saturated = sensor(rad.reshape(H, W, 3), light, rng_sensor)
     lap("shading")
@@ -200,12 +198,14 @@ def _sun_shadow(scene: scn.Scene, sun_w: np.ndarray, P_w: np.ndarray, n_w: np.nd
     origin = centre + lo_a * e1 + lo_b * e2 + far * L
     pieces, _, _, _ = split_long(caps, MAX_PIECE_M)
     occ = cast_orthographic(pieces, origin, e1, e2, -L, texel, w, h).t.reshape(h, w).astype(np.float32)
-    iu = np.round((rel[:, 0] - lo_a) / texel).astype(np.int64)
-    iv = np.round((rel[:, 1] - lo_b) / texel).astype(np.int64)
+    # Truncation of a shifted value is a cheaper round-to-nearest for the non-negative indices
+    # that matter; anything outside the map stays lit.
+    iu = ((rel[:, 0] - np.float32(lo_a - 0.5 * texel)) * np.float32(1.0 / texel)).astype(np.int32)
+    iv = ((rel[:, 1] - np.float32(lo_b - 0.5 * texel)) * np.float32(1.0 / texel)).astype(np.int32)
     inside = np.flatnonzero((iu >= 0) & (iu < w) & (iv >= 0) & (iv < h))
-    dist = far - rel[inside, 2]  # from the shadow-map plane down to the point
-    bias = 0.004 + 0.004 * (1.0 - np.clip(np.abs(n_w[inside] @ L.astype(np.float32)), 0, 1))
-    lit[inside] = (occ[iv[inside], iu[inside]] >= dist - bias).astype(np.float32)
+    # Bias against self-shadowing: a constant plus more where the sun grazes the surface.
+    graze = np.float32(1.0) - np.abs(n_w[inside] @ L.astype(np.float32))
+    lit[inside] = occ[iv[inside], iu[inside]] >= (far - rel[inside, 2]) - np.float32(0.004) * (1 + graze)
     return lit
 
 

@@ -43,7 +43,8 @@ def make_lighting(weather: str, rng: np.random.Generator) -> Lighting:
         el = np.deg2rad(rng.uniform(3, 14))
         sun = np.array([1.0, 0.72, 0.45]) * rng.uniform(0.35, 0.7)
         sky = np.array([0.35, 0.4, 0.55]) * rng.uniform(0.25, 0.4)
-        exposure, read, shot, hard = rng.uniform(0.9, 1.3), 0.018, 0.02, True
+        # The camera's auto-exposure lifts the scene part way, at the price of visible noise.
+        exposure, read, shot, hard = rng.uniform(1.8, 2.6), 0.02, 0.025, True
     else:
         raise ValueError(f"unknown weather {weather!r}")
     sun_dir = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
@@ -91,19 +92,22 @@ def spear_albedo(base: np.ndarray, s: np.ndarray, theta: np.ndarray, head_start:
     return col
 
 
-def shade(albedo: np.ndarray, normal: np.ndarray, view: np.ndarray, gloss: np.ndarray,
-          shadow: np.ndarray, light: Lighting, sun_c: np.ndarray, up_c: np.ndarray) -> np.ndarray:
-    """Linear radiance (N,3) of points with camera-frame normals, view vectors towards the camera."""
+def shade(albedo: np.ndarray, normal: np.ndarray, gloss: np.ndarray, shadow: np.ndarray, light: Lighting,
+          points: np.ndarray, camera: np.ndarray) -> np.ndarray:
+    """Linear radiance (N,3) of world points with world unit normals, seen from `camera`."""
     f32 = np.float32
-    ndl = np.maximum(normal @ sun_c, f32(0.0))
-    sky_term = f32(0.55) + f32(0.45) * np.clip(normal @ up_c, f32(-1.0), f32(1.0))
+    sun = light.sun_dir_w.astype(f32)
+    ndl = np.maximum(normal @ sun, f32(0.0))
+    sky_term = f32(0.55) + f32(0.45) * normal[:, 2]
     rad = albedo * (sky_term[:, None] * light.sky_rgb.astype(f32)
                     + (shadow * ndl)[:, None] * light.sun_rgb.astype(f32))
     g = np.flatnonzero(gloss > 0)
     if len(g):
-        ng, vg = normal[g], view[g]
-        half = vg + sun_c[None, :]
-        half /= np.linalg.norm(half, axis=1, keepdims=True) + f32(1e-9)
+        ng = normal[g]
+        vg = camera.astype(f32) - points[g]
+        vg /= np.sqrt(np.einsum("ij,ij->i", vg, vg))[:, None] + f32(1e-9)
+        half = vg + sun[None, :]
+        half /= np.sqrt(np.einsum("ij,ij->i", half, half))[:, None] + f32(1e-9)
         spec = np.clip(np.einsum("ij,ij->i", ng, half), f32(0.0), f32(1.0))
         spec *= spec
         spec *= spec

@@ -60,11 +60,9 @@ class Terrain:
         x, y = _as_map(np.asarray(x, np.float32)), _as_map(np.asarray(y, np.float32))
         mx, my = self._maps(x, y, 2 * self.cell)
         base = _remap(self.albedo, mx, my)
-        fine = _grain_tile()
-        tile = fine.shape[0]
-        fx = (x * np.float32(1000.0) + np.float32(self.grain_offset[0])) % tile
-        fy = (y * np.float32(1000.0) + np.float32(self.grain_offset[1])) % tile
-        grain = cv2.remap(fine, fx, fy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+        fx = x * np.float32(1000.0) + np.float32(self.grain_offset[0])
+        fy = y * np.float32(1000.0) + np.float32(self.grain_offset[1])
+        grain = cv2.remap(_grain_tile(), fx, fy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
         return (base * grain[..., None]).reshape(-1, 3)[:n]
 
     def intersect(self, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -74,23 +72,30 @@ class Terrain:
         Safe steps first: from where the ray crosses z_max, advance by f / (|dz| + slope_max |dxy|)
         with f the height of the ray above the soil. The soil cannot rise faster than slope_max, so
         the ray never passes through it and converges on the first surface it meets. This runs on
-        a quarter-resolution grid of rays; Newton steps then polish at quarter, half and full
-        resolution, and any pixel whose last Newton step was over 3 mm (silhouettes of clods, where
-        the upsampled start was on the wrong surface) is marched again at full resolution.
+        a quarter-resolution grid of rays; Newton steps then polish at quarter and half resolution,
+        the result is upsampled, and any pixel whose last Newton step was over 3 mm (silhouettes of
+        clods, where the upsampled start was on the wrong surface) is marched again at full
+        resolution.
         """
         dz = dirs[..., 2]
         down = dz < -1e-3
         safe_dz = np.where(down, dz, -1e-3).astype(np.float32)
         t_top = np.maximum((self.z_max - origin[2]) / safe_dz, 0.0).astype(np.float32)
         h, w = dz.shape
-        t = self._march(origin, dirs[::4, ::4], t_top[::4, ::4].copy(), 40)
+        t = self._march(origin, dirs[::4, ::4], t_top[::4, ::4].copy(), 30)
         t, _, _ = self._newton(origin, dirs[::4, ::4], t, 2)
         # Nearest surface in each 3x3 neighbourhood: a start in front of the surface for re-marching.
         t_near = cv2.resize(cv2.erode(t, np.ones((3, 3), np.uint8)), (w, h), interpolation=cv2.INTER_NEAREST)
-        for step in (2, 1):
-            size = (len(range(0, w, step)), len(range(0, h, step)))
-            t = np.maximum(cv2.resize(t, size, interpolation=cv2.INTER_LINEAR), t_top[::step, ::step])
-            t, (hx, hy), last = self._newton(origin, dirs[::step, ::step], t, 1)
+        size = (len(range(0, w, 2)), len(range(0, h, 2)))
+        t = np.maximum(cv2.resize(t, size, interpolation=cv2.INTER_LINEAR), t_top[::2, ::2])
+        t, (hx, hy), last = self._newton(origin, dirs[::2, ::2], t, 2)
+        # Full resolution by bilinear upsampling: on smooth soil that is within a few micrometres;
+        # where the last Newton step was large the pixel is near a clod's silhouette and is
+        # marched again at full resolution.
+        t = np.maximum(cv2.resize(t, (w, h), interpolation=cv2.INTER_LINEAR), t_top)
+        hx = cv2.resize(hx, (w, h), interpolation=cv2.INTER_LINEAR)
+        hy = cv2.resize(hy, (w, h), interpolation=cv2.INTER_LINEAR)
+        last = cv2.resize(np.abs(last), (w, h), interpolation=cv2.INTER_NEAREST)
         bad = np.flatnonzero((np.abs(last) > 3e-3).reshape(-1) & down.reshape(-1))
         if len(bad):
             d_bad = dirs.reshape(-1, 3)[bad][None]

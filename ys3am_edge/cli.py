@@ -1,0 +1,214 @@
+"""`ys3am-edge` command line. Every bad argument or input is one line on stderr and exit status 2."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+from ys3am_edge import __version__
+from ys3am_edge.config import AUGMENTATIONS, RESOLUTIONS, WEATHERS, Config, load_config, render_toml
+from ys3am_edge.errors import UserError
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but an error is one line (no usage dump) and exit status 2."""
+
+    def error(self, message: str):  # noqa: D401 - argparse API
+        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        raise SystemExit(2)
+
+
+def _int_in(lo: int, hi: int):
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"{v} is out of range {lo}..{hi}")
+        return v
+    return parse
+
+
+def _float_in(lo: float, hi: float):
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"{v} is out of range {lo:g}..{hi:g}")
+        return v
+    return parse
+
+
+def _augment_list(text: str) -> tuple[str, ...]:
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    if names == ("all",):
+        return AUGMENTATIONS
+    bad = [n for n in names if n not in AUGMENTATIONS]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected 'all' or a comma list of {', '.join(AUGMENTATIONS)}")
+    return names
+
+
+def _png_path(text: str) -> Path:
+    p = Path(text)
+    if p.suffix.lower() != ".png":
+        raise argparse.ArgumentTypeError(f"{text!r} must end in .png")
+    return p
+
+
+def _add_sim_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--seed", type=_int_in(0, 2**31 - 1), help="base seed (default: config sim.seed)")
+    p.add_argument("--weather", choices=WEATHERS + ("mixed",), help="lighting (default: config sim.weather)")
+    p.add_argument("--resolution", choices=RESOLUTIONS, help="color/depth resolution (default: config)")
+    p.add_argument("--augment", type=_augment_list, help="paper augmentations: 'all' or e.g. gamma,fog")
+    p.add_argument("--augment-prob", type=_float_in(0.0, 1.0), help="probability of each augmentation")
+    p.add_argument("--cut-height", type=_float_in(-0.05, 0.15), metavar="M",
+                   help="true cut point height above the soil, metres (default: config harvest.cut_height_m)")
+    p.add_argument("--config", type=Path, help="TOML config file (defaults fill the rest)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="ys3am-edge", description="Perception-and-targeting runtime of a selective "
+                     "green-asparagus harvester (YS3AM on a CPU).")
+    parser.add_argument("--version", action="version", version=f"ys3am-edge {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+
+    run = sub.add_parser("run", help="the main job; with no config, the embedded default (simulated camera)")
+    run.add_argument("--config", type=Path, help="TOML config file")
+    run.add_argument("--out", type=Path, help="output folder (default: config run.output_dir)")
+
+    cfg = sub.add_parser("config", help="check or show the configuration")
+    csub = cfg.add_subparsers(dest="config_command", metavar="ACTION")
+    csub.required = True
+    check = csub.add_parser("check", help="validate a config file")
+    check.add_argument("file", type=Path)
+    show = csub.add_parser("show", help="print the effective config (defaults filled in)")
+    show.add_argument("file", type=Path, nargs="?")
+    show.add_argument("--no-comments", action="store_true", help="values only")
+
+    sim = sub.add_parser("sim", help="simulated D435i frames with exact ground truth")
+    ssub = sim.add_subparsers(dest="sim_command", metavar="ACTION")
+    ssub.required = True
+    render = ssub.add_parser("render", help="render a dataset folder (frames, YOLO-seg, COCO)")
+    render.add_argument("--count", type=_int_in(1, 1_000_000), required=True, help="number of frames")
+    render.add_argument("--out", type=Path, required=True, help="output folder")
+    render.add_argument("--workers", type=_int_in(0, 64), help="processes (0: one per core; default config)")
+    render.add_argument("--overwrite", action="store_true", help="replace a previous simulator output in --out")
+    _add_sim_options(render)
+    preview = ssub.add_parser("preview", help="contact sheet of 12 frames (color, depth, truth overlay)")
+    preview.add_argument("--out", type=_png_path, required=True, help="PNG file to write")
+    _add_sim_options(preview)
+
+    bench = sub.add_parser("bench", help="benchmarks (timings; never asserted in tests)")
+    bsub = bench.add_subparsers(dest="bench_command", metavar="WHAT")
+    bsub.required = True
+    bsim = bsub.add_parser("sim", help="simulator render time per frame on one core")
+    bsim.add_argument("--frames", type=_int_in(1, 10000), default=30)
+    bsim.add_argument("--resolution", choices=RESOLUTIONS, default="640x480")
+    bsim.add_argument("--seed", type=_int_in(0, 2**31 - 1), default=1000)
+    bsim.add_argument("--json", action="store_true", help="print the result as JSON")
+    return parser
+
+
+def _sim_settings(args, cfg: Config):
+    from ys3am_edge.sim.render import RenderSettings
+
+    sim = cfg.sim
+    return RenderSettings(
+        weather=args.weather or sim.weather, resolution=args.resolution or sim.resolution,
+        cut_height_m=cfg.harvest.cut_height_m if args.cut_height is None else args.cut_height,
+        augment=tuple(args.augment if args.augment is not None else sim.augment),
+        augment_prob=sim.augment_prob if args.augment_prob is None else args.augment_prob, depth=sim.depth)
+
+
+def _cmd_config(args) -> int:
+    if args.config_command == "check":
+        load_config(args.file)
+        print(f"{args.file}: ok")
+        return 0
+    cfg = load_config(args.file)
+    sys.stdout.write(render_toml(cfg, comments=not args.no_comments))
+    return 0
+
+
+def _cmd_sim(args) -> int:
+    from ys3am_edge.sim.batch import render_dataset
+    from ys3am_edge.sim.dataset import LabelPolicy
+    from ys3am_edge.sim.preview import render_preview
+
+    cfg = load_config(args.config)
+    settings = _sim_settings(args, cfg)
+    seed = cfg.sim.seed if args.seed is None else args.seed
+    if args.sim_command == "render":
+        policy = LabelPolicy(cfg.sim.min_visible_fraction, cfg.sim.min_visible_pixels)
+        workers = cfg.run.workers if args.workers is None else args.workers
+        summary = render_dataset(args.out, seed, args.count, settings, policy, workers, args.overwrite)
+        print(json.dumps(summary))
+        return 0
+    path = render_preview(args.out, seed, settings)
+    print(f"contact sheet: {path}")
+    return 0
+
+
+def _cmd_run(args) -> int:
+    """Main job. For now (issue 2) the embedded default renders a small simulated set and a contact
+    sheet; the full perception loop replaces this in the runtime issue."""
+    from ys3am_edge.sim.batch import render_dataset
+    from ys3am_edge.sim.dataset import LabelPolicy
+    from ys3am_edge.sim.preview import render_preview
+    from ys3am_edge.sim.render import RenderSettings
+
+    cfg = load_config(args.config)
+    out = Path(args.out or cfg.run.output_dir)
+    settings = RenderSettings(weather=cfg.sim.weather, resolution=cfg.sim.resolution,
+                              cut_height_m=cfg.harvest.cut_height_m, augment=tuple(cfg.sim.augment),
+                              augment_prob=cfg.sim.augment_prob, depth=cfg.sim.depth)
+    policy = LabelPolicy(cfg.sim.min_visible_fraction, cfg.sim.min_visible_pixels)
+    summary = render_dataset(out / "sim", cfg.sim.seed, cfg.run.demo_frames, settings, policy, cfg.run.workers,
+                             overwrite=True, label="simulated frames")
+    sheet = render_preview(out / "contact-sheet.png", cfg.sim.seed, replace(settings, weather="mixed"))
+    print(f"simulated frames: {summary['frames']} frames, {summary['spears']} spears "
+          f"({summary['labelled']} labelled) in {summary['seconds']} s -> {Path(summary['out']).resolve()}")
+    print(f"  per-frame truth: {Path(summary['out']).resolve() / 'frames'}/NNNNNN.json")
+    print(f"  YOLO-seg: {Path(summary['out']).resolve() / 'yolo'}   COCO: {Path(summary['out']).resolve() / 'coco.json'}")
+    print(f"contact sheet: {sheet.resolve()}")
+    return 0
+
+
+def _cmd_bench(args) -> int:
+    from ys3am_edge.bench import bench_sim
+
+    result = bench_sim(args.frames, args.resolution, args.seed)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(f"sim render {args.resolution}, one core, {args.frames} frames (seed {args.seed}):")
+        print(f"  per frame: median {result['median_ms']:.1f} ms, p95 {result['p95_ms']:.1f} ms, "
+              f"max {result['max_ms']:.1f} ms  (goal <= 150 ms median)")
+        print("  stages (median ms): " + ", ".join(f"{k} {v:.1f}" for k, v in result["stage_median_ms"].items()))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    handlers = {"config": _cmd_config, "sim": _cmd_sim, "run": _cmd_run, "bench": _cmd_bench}
+    try:
+        return handlers[args.command](args)
+    except UserError as err:
+        sys.stderr.write(f"ys3am-edge: error: {err}\n")
+        return err.exit_code
+    except KeyboardInterrupt:
+        sys.stderr.write("ys3am-edge: interrupted\n")
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

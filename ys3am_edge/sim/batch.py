@@ -1,0 +1,67 @@
+"""Render many frames to a folder, on several processes, with a progress bar."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from ys3am_edge.progress import Progress
+from ys3am_edge.sim.camera import d435i_color_intrinsics
+from ys3am_edge.sim.dataset import LabelPolicy, prepare_output, write_frame, write_index
+from ys3am_edge.sim.render import RenderSettings, render_frame
+
+
+@dataclass(frozen=True)
+class _Job:
+    out: Path
+    seed: int
+    settings: RenderSettings
+    policy: LabelPolicy
+
+
+_JOB: _Job | None = None
+
+
+def _init(job: _Job) -> None:
+    global _JOB
+    import cv2
+
+    cv2.setNumThreads(1)  # one process per core; OpenCV's own threads would fight them
+    _JOB = job
+
+
+def _one(index: int) -> dict:
+    assert _JOB is not None
+    frame = render_frame(_JOB.seed, index, _JOB.settings)
+    record = write_frame(_JOB.out, frame, _JOB.policy)
+    record["render_ms"] = sum(frame.timing_ms.values())
+    return record
+
+
+def render_dataset(out: Path, seed: int, count: int, settings: RenderSettings, policy: LabelPolicy,
+                   workers: int = 0, overwrite: bool = False, label: str = "rendering") -> dict:
+    """Render frames 0..count-1 of `seed` into `out`. Returns a summary for the CLI."""
+    out = Path(out)
+    prepare_output(out, overwrite)
+    workers = workers or os.cpu_count() or 1
+    workers = max(1, min(workers, count))
+    job = _Job(out, seed, settings, policy)
+    progress = Progress(count, label, "frames")
+    records = []
+    if workers == 1:
+        _init(job)
+        for i in range(count):
+            records.append(_one(i))
+            progress.update()
+    else:
+        ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+        with ctx.Pool(workers, initializer=_init, initargs=(job,)) as pool:
+            for rec in pool.imap_unordered(_one, range(count), chunksize=1):
+                records.append(rec)
+                progress.update()
+    write_index(out, seed, count, settings, policy, records, d435i_color_intrinsics(settings.resolution).to_dict())
+    return {"out": str(out), "frames": count, "spears": sum(r["spears"] for r in records),
+            "labelled": sum(r["labelled"] for r in records), "seconds": round(progress.elapsed(), 2),
+            "workers": workers}
