@@ -236,9 +236,20 @@ def _reduce(t, w, seg, pix, npix, refine=None) -> CastResult:
     out_w[has] = w[win[has]]
     if refine is not None and len(has):
         t64, w64 = refine(win[has])
-        ok = np.isfinite(t64)  # a float32 grazing hit the float64 test misses keeps its value
-        zb[has[ok]] = t64[ok]
-        out_w[has[ok]] = w64[ok]
+        zb[has] = t64
+        out_w[has] = w64
+        # A float32 winner that float64 calls a miss grazed a silhouette: that pixel's pairs are
+        # all redone in float64 (a handful of pixels per frame).
+        lost = has[~np.isfinite(t64)]
+        if len(lost):
+            cand = np.flatnonzero(np.isin(pix, lost))
+            tc, wc = refine(cand)
+            zl, wl = zbuffer(tc, pix[cand], npix)
+            zb[lost] = zl[lost]
+            found = lost[wl[lost] >= 0]
+            out_seg[lost] = -1
+            out_seg[found] = seg[cand[wl[found]]]
+            out_w[found] = wc[wl[found]]
     hit = np.isfinite(t)
     return CastResult(zb, out_seg, out_w, seg[hit], pix[hit], w[hit])
 

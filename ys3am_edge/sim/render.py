@@ -230,7 +230,12 @@ def _truth(scene, pose, intr, labels, cast, parent, w0, ws, weather, seed, index
     spear_of = np.array([o.spear for o in scene.objects])
     psp = spear_of[caps.obj[pseg]]
     keep = (psp >= 0) & (s >= 0.0)
-    key = np.unique(psp[keep].astype(np.int64) * (H * W) + cast.pair_pix[keep])
+    # Visible pixels always count as amodal too (where the soil dips below a base, a sliver of the
+    # buried stub can show).
+    lab = labels.reshape(-1).astype(np.int64)
+    vis_pix = np.flatnonzero(lab)
+    key = np.unique(np.concatenate([psp[keep].astype(np.int64) * (H * W) + cast.pair_pix[keep],
+                                    (lab[vis_pix] - 1) * (H * W) + vis_pix]))
     key_sp, key_pix = key // (H * W), key % (H * W)
     vis_counts = np.bincount(labels.reshape(-1), minlength=len(scene.spears) + 1)
     spears = []
