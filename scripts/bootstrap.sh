@@ -1,0 +1,47 @@
+#!/usr/bin/env bash
+# Set up ys3am-edge in ./.venv on a fresh Debian/Ubuntu machine that has only Python 3.10+, then
+#   bootstrap.sh run  [ARGS]   run the main job (`ys3am-edge run ARGS`; embedded default: simulated)
+#   bootstrap.sh test [ARGS]   run the test suite (`pytest ARGS`)
+# System packages (python3-venv, libusb-1.0-0 for pyrealsense2) are installed with apt when run as
+# root; otherwise the exact command is printed.
+set -euo pipefail
+mode=${1:-run}
+[ $# -gt 0 ] && shift
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python3}
+
+if ! command -v "$PY" >/dev/null; then
+  echo "ys3am-edge setup: $PY not found; install Python 3.10 or newer" >&2; exit 1
+fi
+"$PY" -c 'import sys; sys.exit(sys.version_info < (3, 10))' || {
+  echo "ys3am-edge setup: $("$PY" --version) is too old; Python 3.10 or newer is needed" >&2; exit 1; }
+
+pyver=$("$PY" -c 'import sys; print(f"{sys.version_info[0]}.{sys.version_info[1]}")')
+need=()
+"$PY" -c 'import ensurepip' 2>/dev/null || need+=("python${pyver}-venv")
+if ! { ldconfig -p 2>/dev/null || true; } | grep -q 'libusb-1.0.so.0'; then need+=(libusb-1.0-0); fi
+if [ ${#need[@]} -gt 0 ]; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    echo "ys3am-edge setup: installing ${need[*]} with apt-get" >&2
+    apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need[@]}" >/dev/null
+  else
+    echo "ys3am-edge setup: missing system packages; run:  sudo apt-get install -y ${need[*]}" >&2
+    # Without venv support nothing can be set up; libusb is needed only by the RealSense camera.
+    "$PY" -c 'import ensurepip' 2>/dev/null || exit 1
+  fi
+fi
+
+if [ ! -x .venv/bin/python ]; then
+  "$PY" -m venv .venv
+fi
+extra=""
+[ "$mode" = test ] && extra="[dev]"
+.venv/bin/python -m pip install -q --disable-pip-version-check --upgrade pip >/dev/null
+.venv/bin/python -m pip install -q --disable-pip-version-check -e ".${extra}"
+
+case "$mode" in
+  run)  exec .venv/bin/ys3am-edge run "$@" ;;
+  test) exec .venv/bin/python -m pytest -q "$@" ;;
+  *)    echo "usage: bash scripts/bootstrap.sh run|test [ARGS]" >&2; exit 2 ;;
+esac
