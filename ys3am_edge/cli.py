@@ -174,10 +174,11 @@ def _cmd_run(args) -> int:
     summary = render_dataset(out / "sim", cfg.sim.seed, cfg.run.demo_frames, settings, policy, cfg.run.workers,
                              overwrite=True, label="simulated frames")
     sheet = render_preview(out / "contact-sheet.png", cfg.sim.seed, replace(settings, weather="mixed"))
+    sim_dir = Path(summary["out"]).resolve()
     print(f"simulated frames: {summary['frames']} frames, {summary['spears']} spears "
-          f"({summary['labelled']} labelled) in {summary['seconds']} s -> {Path(summary['out']).resolve()}")
-    print(f"  per-frame truth: {Path(summary['out']).resolve() / 'frames'}/NNNNNN.json")
-    print(f"  YOLO-seg: {Path(summary['out']).resolve() / 'yolo'}   COCO: {Path(summary['out']).resolve() / 'coco.json'}")
+          f"({summary['labelled']} labelled) in {summary['seconds']} s -> {sim_dir}")
+    print(f"  per-frame truth: {sim_dir / 'frames'}/NNNNNN.json")
+    print(f"  YOLO-seg: {sim_dir / 'yolo'}   COCO: {sim_dir / 'coco.json'}")
     print(f"contact sheet: {sheet.resolve()}")
     return 0
 

@@ -7,7 +7,7 @@ with a random crop, flip and sign per use gives statistically the same noise for
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 
 import cv2
 import numpy as np
@@ -15,7 +15,7 @@ import numpy as np
 _SIZE = 1400  # covers 1280x720 with room for offsets
 
 
-@lru_cache(maxsize=None)
+@cache
 def _bank(kind: str, sigma_px: float) -> np.ndarray:
     rng = np.random.default_rng(np.random.SeedSequence([0x5EED, int(sigma_px * 100), len(kind)]))
     shape = (_SIZE, _SIZE, 3) if kind == "rgb" else (_SIZE, _SIZE)
