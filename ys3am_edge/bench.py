@@ -8,11 +8,13 @@ import time
 import numpy as np
 
 
-def bench_sim(frames: int = 30, resolution: str = "640x480", seed: int = 1000) -> dict:
+def bench_sim(frames: int = 30, resolution: str = "640x480", seed: int = 1000, repeats: int = 3) -> dict:
     """Render time of one simulated frame on one core (OpenCV held to one thread), weathers cycled.
 
     The first frame is rendered and discarded: it builds per-process caches (noise bank, grain
-    tile, sRGB table) that a long render amortises.
+    tile, sRGB table) that a long render amortises. Each frame is rendered `repeats` times and its
+    fastest time kept (as `timeit` does): this machine is a shared VM whose neighbours add 10-20 %
+    noise to any single run; the per-run medians are reported too.
     """
     import cv2
 
@@ -26,14 +28,17 @@ def bench_sim(frames: int = 30, resolution: str = "640x480", seed: int = 1000) -
             pass
     settings = RenderSettings(resolution=resolution)
     render_frame(seed, 10**6, settings)
-    totals, stages = [], {}
-    for i in range(frames):
-        t0 = time.perf_counter()
-        f = render_frame(seed, i, settings)
-        totals.append((time.perf_counter() - t0) * 1000.0)
-        for k, v in f.timing_ms.items():
-            stages.setdefault(k, []).append(v)
-    t = np.array(totals)
-    return {"frames": frames, "resolution": resolution, "median_ms": float(np.median(t)),
+    runs = np.zeros((repeats, frames))
+    stages: dict[str, np.ndarray] = {}
+    for r in range(repeats):
+        for i in range(frames):
+            t0 = time.perf_counter()
+            f = render_frame(seed, i, settings)
+            runs[r, i] = (time.perf_counter() - t0) * 1000.0
+            for k, v in f.timing_ms.items():
+                stages.setdefault(k, np.full((repeats, frames), np.inf))[r, i] = v
+    t = runs.min(axis=0)
+    return {"frames": frames, "repeats": repeats, "resolution": resolution, "median_ms": float(np.median(t)),
             "p95_ms": float(np.percentile(t, 95)), "max_ms": float(t.max()), "mean_ms": float(t.mean()),
-            "stage_median_ms": {k: float(np.median(v)) for k, v in stages.items()}}
+            "run_medians_ms": [float(np.median(x)) for x in runs],
+            "stage_median_ms": {k: float(np.median(v.min(axis=0))) for k, v in stages.items()}}

@@ -159,8 +159,8 @@ def cast_perspective(caps: Capsules, fx: float, fy: float, ppx: float, ppy: floa
     ua, va = a[:, 0] / za * fx + ppx, a[:, 1] / za * fy + ppy
     ub, vb = b[:, 0] / zb * fx + ppx, b[:, 1] / zb * fy + ppy
     # A sphere of radius r at depth z projects to an ellipse a little wider than r f / z when
-    # off-axis; 1.15x plus 1.5 px covers it over this field of view (a test checks it).
-    m = 1.15 * r * max(fx, fy) / np.minimum(za, zb) + 1.5
+    # off-axis; 1.15x plus 0.75 px covers it over this field of view (a test checks it).
+    m = 1.15 * r * max(fx, fy) / np.minimum(za, zb) + 0.75
     u0 = np.clip(np.floor(np.minimum(ua, ub) - m), 0, width - 1).astype(np.int64)
     u1 = np.clip(np.ceil(np.maximum(ua, ub) + m), -1, width - 1).astype(np.int64)
     v0 = np.clip(np.floor(np.minimum(va, vb) - m), 0, height - 1).astype(np.int64)

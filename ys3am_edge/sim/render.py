@@ -10,6 +10,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from ys3am_edge.config import WEATHERS, DepthSensorConfig
@@ -18,7 +19,7 @@ from ys3am_edge.sim.augment import augment
 from ys3am_edge.sim.camera import CameraPose, d435i_color_intrinsics, look_at_pose, pixel_rays, project
 from ys3am_edge.sim.depth_model import apply_d435i
 from ys3am_edge.sim.raycast import cast_orthographic, cast_perspective, split_long
-from ys3am_edge.sim.shading import make_lighting, sensor, shade, spear_albedo
+from ys3am_edge.sim.shading import irradiance, make_lighting, sensor, shade, spear_albedo
 from ys3am_edge.types import Intrinsics
 
 DEPTH_TRUE_SCALE = 1e-4  # metres per unit of the noise-free depth PNG (0.1 mm, up to 6.5 m)
@@ -82,7 +83,7 @@ def render_frame(seed: int, index: int, settings: RenderSettings = RenderSetting
     # -- geometry: soil by Newton on the heightfield, capsules exactly -----------------------
     rays_c = pixel_rays(intr)
     rays_w = (rays_c.reshape(-1, 3) @ pose.rotation.T.astype(np.float32)).reshape(H, W, 3)
-    t_soil, soil_normal_w = scene.terrain.intersect(pose.position, rays_w)
+    t_soil, soil_normal_half = scene.terrain.intersect(pose.position, rays_w)
     lap("soil")
     caps_c = _camera_frame_caps(scene, pose)
     pieces, parent, w0, ws = split_long(caps_c, MAX_PIECE_M)
@@ -91,42 +92,47 @@ def render_frame(seed: int, index: int, settings: RenderSettings = RenderSetting
 
     t_caps = cast.t.reshape(H, W)
     front = t_caps < t_soil
-    z_true = np.where(front, t_caps, t_soil).astype(np.float64)
+    z_true = np.where(front, t_caps, t_soil).astype(np.float32)
     flat_front = front.reshape(-1)
-    seg_piece = cast.seg
-    seg = np.where(seg_piece >= 0, parent[np.maximum(seg_piece, 0)], -1)
-    w_seg = np.where(seg_piece >= 0, w0[np.maximum(seg_piece, 0)] + ws[np.maximum(seg_piece, 0)] * cast.w, 0)
+    ci = np.flatnonzero(flat_front)  # pixels where a capsule is the nearest surface
+    piece = cast.seg[ci]
+    seg_ci = parent[piece]  # capsule segment (not piece) and position along it, per such pixel
+    w_ci = w0[piece] + ws[piece] * cast.w[ci]
     caps_obj = scene.capsules.obj
-    obj = np.where(flat_front, caps_obj[np.maximum(seg, 0)], -1)
-    kinds = np.array([o.kind for o in scene.objects] + ["soil"])
+    obj = np.full(H * W, -1, np.int64)
+    obj[ci] = caps_obj[seg_ci]
+    kinds = np.array([o.kind for o in scene.objects])
     spear_of = np.array([o.spear for o in scene.objects] + [-1])
-    labels = np.where(obj >= 0, spear_of[obj] + 1, 0).astype(np.uint16).reshape(H, W)
+    labels = (spear_of[obj] + 1).astype(np.uint16).reshape(H, W)
 
-    # -- shading (float32, whole image; the few sky pixels are overwritten at the end) -------
+    # -- shading: soil light at half resolution (it varies slowly; the albedo carries the detail),
+    # capsules at full resolution ------------------------------------------------------------
     light = make_lighting(weather, rng_light)
-    R = pose.rotation
-    R32 = R.astype(np.float32)
+    R32 = pose.rotation.astype(np.float32)
+    cam = pose.position.astype(np.float32)
     sky = ~np.isfinite(z_true.reshape(-1))
     z_img = np.where(np.isfinite(z_true), z_true, 0.0).astype(np.float32)
-    P_w_img = (rays_w * z_img[..., None]) + pose.position.astype(np.float32)
-    P_w = P_w_img.reshape(-1, 3)
-    P_c = (rays_c * z_img[..., None]).reshape(-1, 3)
+    P_w_img = rays_w * z_img[..., None] + cam
     albedo = scene.terrain.albedo_at(P_w_img[..., 0], P_w_img[..., 1])
-    normal_w = soil_normal_w.reshape(-1, 3)
-    gloss = np.zeros(H * W, np.float32)
+    shadows = ShadowMap(scene, light.sun_dir_w)
+    t_half = t_soil[::2, ::2]
+    P_half = (rays_w[::2, ::2] * np.where(np.isfinite(t_half), t_half, 0)[..., None] + cam).reshape(-1, 3)
+    n_half = soil_normal_half.reshape(-1, 3)
+    irr_half = irradiance(n_half, _soften(shadows.lit(P_half, n_half), light), light)
+    irr = cv2.resize(irr_half.reshape(t_half.shape + (3,)), (W, H), interpolation=cv2.INTER_LINEAR)
+    rad = albedo * irr.reshape(-1, 3)
     radius = np.zeros(H * W, np.float32)
-    ci = np.flatnonzero(flat_front)
     if len(ci):
-        cs, cw = seg[ci], w_seg[ci].astype(np.float32)
+        P_c = rays_c.reshape(-1, 3)[ci] * z_img.reshape(-1)[ci][:, None]
+        cs, cw = seg_ci, w_ci.astype(np.float32)
         A = caps_c.a[cs].astype(np.float32)
         D = (caps_c.b[cs] - caps_c.a[cs]).astype(np.float32)
-        n = P_c[ci] - (A + cw[:, None] * D)
+        n = P_c - (A + cw[:, None] * D)
         n /= np.sqrt(np.einsum("ij,ij->i", n, n))[:, None] + np.float32(1e-12)
-        normal_w[ci] = n @ R32.T
         radius[ci] = caps_c.r[cs]
         objs = caps_obj[cs]
-        albedo[ci] = np.array([o.color for o in scene.objects], np.float32)[objs]
-        gloss[ci] = np.array([o.gloss for o in scene.objects], np.float32)[objs]
+        alb = np.array([o.color for o in scene.objects], np.float32)[objs]
+        gloss = np.array([o.gloss for o in scene.objects], np.float32)[objs]
         is_spear = kinds[objs] == scn.SPEAR
         if is_spear.any():
             sseg = cs[is_spear]
@@ -139,21 +145,19 @@ def render_frame(seed: int, index: int, settings: RenderSettings = RenderSetting
             theta = np.arctan2(np.einsum("ij,ij->i", nk, ref2), np.einsum("ij,ij->i", nk, ref))
             params = np.array([[o.params.get(key, 0.0) for key in ("head_start", "length", "bract_phase", "purple")]
                                for o in scene.objects], np.float32)[objs[is_spear]]
-            k = ci[is_spear]
-            albedo[k] = spear_albedo(albedo[k], s_arc, theta, *params.T)
-        other = ci[~is_spear]
-        if len(other):  # a little variation so distractors are not flat paint
-            albedo[other] *= (1.0 + 0.08 * np.sin(P_c[other, 1] * np.float32(900.0)))[:, None]
-    lit = _sun_shadow(scene, light.sun_dir_w, P_w, normal_w)
-    # Overcast: what little direct light there is still leaves faint shadows.
-    shadow = lit if light.hard_shadows else np.float32(0.5) + np.float32(0.5) * lit
+            alb[is_spear] = spear_albedo(alb[is_spear], s_arc, theta, *params.T)
+        other = ~is_spear
+        if other.any():  # a little variation so distractors are not flat paint
+            alb[other] *= (1.0 + 0.08 * np.sin(P_c[other, 1] * np.float32(900.0)))[:, None]
+        n_w = n @ R32.T
+        P_w = P_w_img.reshape(-1, 3)[ci]
+        rad[ci] = shade(alb, n_w, gloss, _soften(shadows.lit(P_w, n_w), light), light, P_w, cam)
     lap("shadows")
-    rad = shade(albedo, normal_w, gloss, shadow, light, P_w, pose.position)
     rad[sky] = np.array([0.75, 0.82, 1.0], np.float32) * light.sky_rgb.astype(np.float32) * 1.5
     color, saturated = sensor(rad.reshape(H, W, 3), light, rng_sensor)
     lap("shading")
 
-    z_inf = np.where(np.isfinite(z_true), z_true, np.inf).astype(np.float32)
+    z_inf = z_true
     depth = apply_d435i(z_inf, radius.reshape(H, W), obj.reshape(H, W).astype(np.int32), saturated, weather == "sunny",
                         intr.fx, settings.depth, rng_sensor, intr.depth_scale)
     lap("depth")
@@ -168,52 +172,74 @@ def render_frame(seed: int, index: int, settings: RenderSettings = RenderSetting
                     depth_true=z_inf, labels=labels, truth=truth, timing_ms=timing)
 
 
-def _sun_shadow(scene: scn.Scene, sun_w: np.ndarray, P_w: np.ndarray, n_w: np.ndarray) -> np.ndarray:
-    """1 where the sun sees the point, 0 where a capsule is in the way (orthographic shadow map
-    over the region where casters and seen points overlap; soil does not cast shadows)."""
-    L = sun_w / np.linalg.norm(sun_w)
-    e1 = np.cross(L, [0.0, 0.0, 1.0])
-    e1 = e1 / np.linalg.norm(e1) if np.linalg.norm(e1) > 1e-6 else np.array([1.0, 0.0, 0.0])
-    e2 = np.cross(L, e1)
-    lit = np.ones(len(P_w), np.float32)
-    caps = scene.capsules
-    if len(caps) == 0 or len(P_w) == 0:
-        return lit
-    centre = np.array([*scene.cluster_centres[:, :2].mean(axis=0), 0.0])
-    basis = np.stack([e1, e2, L], axis=1).astype(np.float32)  # columns
-    rel = (P_w - centre.astype(np.float32)) @ basis  # (a, b, height along L)
-    ends = np.vstack([caps.a, caps.b]) - centre
-    ca, cb = ends @ e1, ends @ e2
-    rmax = float(caps.r.max())
-    texel = 0.002
-    lo_a = max(float(rel[:, 0].min()), float(ca.min()) - rmax, -0.7)
-    hi_a = min(float(rel[:, 0].max()), float(ca.max()) + rmax, 0.7)
-    lo_b = max(float(rel[:, 1].min()), float(cb.min()) - rmax, -0.7)
-    hi_b = min(float(rel[:, 1].max()), float(cb.max()) + rmax, 0.7)
-    if hi_a <= lo_a or hi_b <= lo_b:
-        return lit
-    w = int(np.ceil((hi_a - lo_a) / texel)) + 1
-    h = int(np.ceil((hi_b - lo_b) / texel)) + 1
-    far = 2.5
-    origin = centre + lo_a * e1 + lo_b * e2 + far * L
-    pieces, _, _, _ = split_long(caps, MAX_PIECE_M)
-    occ = cast_orthographic(pieces, origin, e1, e2, -L, texel, w, h).t.reshape(h, w).astype(np.float32)
-    # Truncation of a shifted value is a cheaper round-to-nearest for the non-negative indices
-    # that matter; anything outside the map stays lit.
-    iu = ((rel[:, 0] - np.float32(lo_a - 0.5 * texel)) * np.float32(1.0 / texel)).astype(np.int32)
-    iv = ((rel[:, 1] - np.float32(lo_b - 0.5 * texel)) * np.float32(1.0 / texel)).astype(np.int32)
-    inside = np.flatnonzero((iu >= 0) & (iu < w) & (iv >= 0) & (iv < h))
-    # Bias against self-shadowing: a constant plus more where the sun grazes the surface.
-    graze = np.float32(1.0) - np.abs(n_w[inside] @ L.astype(np.float32))
-    lit[inside] = occ[iv[inside], iu[inside]] >= (far - rel[inside, 2]) - np.float32(0.004) * (1 + graze)
-    return lit
+def _soften(lit: np.ndarray, light) -> np.ndarray:
+    # Overcast: what little direct light there is still leaves faint shadows.
+    return lit if light.hard_shadows else np.float32(0.5) + np.float32(0.5) * lit
 
 
-def _box(mask: np.ndarray) -> list[float] | None:
-    ys, xs = np.nonzero(mask)
-    if len(xs) == 0:
-        return None
-    return [float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)]
+class ShadowMap:
+    """Orthographic depth map of the capsules seen from the sun (soil casts no shadows). A point is
+    lit when nothing in the map is nearer the sun than the point itself, less a small bias."""
+
+    TEXEL = 0.003  # 3 mm: sharp enough for sun shadows at 0.3-0.8 m, and cheap
+    FAR = 2.5  # the map plane sits this far towards the sun from the scene centre
+
+    def __init__(self, scene: scn.Scene, sun_w: np.ndarray, half_extent: float = 0.7):
+        L = sun_w / np.linalg.norm(sun_w)
+        e1 = np.cross(L, [0.0, 0.0, 1.0])
+        e1 = e1 / np.linalg.norm(e1) if np.linalg.norm(e1) > 1e-6 else np.array([1.0, 0.0, 0.0])
+        e2 = np.cross(L, e1)
+        self.L = L
+        self.centre = np.array([*scene.cluster_centres[:, :2].mean(axis=0), 0.0])
+        self.basis = np.stack([e1, e2, L], axis=1).astype(np.float32)  # columns
+        caps = scene.capsules
+        self.occ = None
+        if len(caps) == 0:
+            return
+        ends = np.vstack([caps.a, caps.b]) - self.centre
+        rmax = float(caps.r.max())
+        ca, cb = ends @ e1, ends @ e2
+        self.lo_a = max(float(ca.min()) - rmax, -half_extent)
+        self.lo_b = max(float(cb.min()) - rmax, -half_extent)
+        hi_a = min(float(ca.max()) + rmax, half_extent)
+        hi_b = min(float(cb.max()) + rmax, half_extent)
+        if hi_a <= self.lo_a or hi_b <= self.lo_b:
+            return
+        self.w = int(np.ceil((hi_a - self.lo_a) / self.TEXEL)) + 1
+        self.h = int(np.ceil((hi_b - self.lo_b) / self.TEXEL)) + 1
+        origin = self.centre + self.lo_a * e1 + self.lo_b * e2 + self.FAR * L
+        pieces, _, _, _ = split_long(caps, MAX_PIECE_M)
+        res = cast_orthographic(pieces, origin, e1, e2, -L, self.TEXEL, self.w, self.h)
+        self.occ = res.t.reshape(self.h, self.w).astype(np.float32)
+
+    def lit(self, P_w: np.ndarray, n_w: np.ndarray) -> np.ndarray:
+        """1 where the sun sees the world point, 0 where a capsule is in the way."""
+        lit = np.ones(len(P_w), np.float32)
+        if self.occ is None or len(P_w) == 0:
+            return lit
+        rel = (P_w - self.centre.astype(np.float32)) @ self.basis  # (a, b, height along L)
+        inv = np.float32(1.0 / self.TEXEL)
+        # Truncating a shifted value rounds to nearest for the non-negative indices that matter;
+        # anything outside the map stays lit.
+        iu = ((rel[:, 0] - np.float32(self.lo_a - 0.5 * self.TEXEL)) * inv).astype(np.int32)
+        iv = ((rel[:, 1] - np.float32(self.lo_b - 0.5 * self.TEXEL)) * inv).astype(np.int32)
+        inside = np.flatnonzero((iu >= 0) & (iu < self.w) & (iv >= 0) & (iv < self.h))
+        # Bias against self-shadowing: a constant plus more where the sun grazes the surface.
+        graze = np.float32(1.0) - np.abs(n_w[inside] @ self.L.astype(np.float32))
+        depth = np.float32(self.FAR) - rel[inside, 2]
+        lit[inside] = self.occ[iv[inside], iu[inside]] >= depth - np.float32(0.004) * (1 + graze)
+        return lit
+
+
+def _boxes(masks: np.ndarray) -> tuple[list[list[float] | None], np.ndarray]:
+    """Boxes [x0, y0, x1, y1] (x1, y1 exclusive; None if empty) and pixel counts of K masks (K,H,W)."""
+    rows, cols = masks.any(axis=2), masks.any(axis=1)
+    counts = masks.reshape(len(masks), -1).sum(axis=1)
+    boxes = []
+    for r, c in zip(rows, cols):
+        ys, xs = np.flatnonzero(r), np.flatnonzero(c)
+        boxes.append(None if len(xs) == 0 else [float(xs[0]), float(ys[0]), float(xs[-1] + 1), float(ys[-1] + 1)])
+    return boxes, counts
 
 
 def _r(v, nd=6):
@@ -232,20 +258,19 @@ def _truth(scene, pose, intr, labels, cast, parent, w0, ws, weather, seed, index
     keep = (psp >= 0) & (s >= 0.0)
     # Visible pixels always count as amodal too (where the soil dips below a base, a sliver of the
     # buried stub can show).
+    n = len(scene.spears)
     lab = labels.reshape(-1).astype(np.int64)
     vis_pix = np.flatnonzero(lab)
-    key = np.unique(np.concatenate([psp[keep].astype(np.int64) * (H * W) + cast.pair_pix[keep],
-                                    (lab[vis_pix] - 1) * (H * W) + vis_pix]))
-    key_sp, key_pix = key // (H * W), key % (H * W)
-    vis_counts = np.bincount(labels.reshape(-1), minlength=len(scene.spears) + 1)
+    visible = np.zeros((n, H * W), bool)
+    visible[lab[vis_pix] - 1, vis_pix] = True
+    amodal = visible.copy()
+    amodal[psp[keep], cast.pair_pix[keep]] = True
+    vis_boxes, vis_counts = _boxes(visible.reshape(n, H, W))
+    am_boxes, am_counts = _boxes(amodal.reshape(n, H, W))
     spears = []
     for k, sp in enumerate(scene.spears):
-        am = key_pix[key_sp == k]
-        amodal_box = None
-        if len(am):
-            ys, xs = am // W, am % W
-            amodal_box = [float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)]
-        vis = int(vis_counts[k + 1])
+        vis, am = int(vis_counts[k]), int(am_counts[k])
+        amodal_box = am_boxes[k]
         axis_c = pose.to_camera(sp.axis)
         base_px = project(axis_c[:1], intr)[0]
         bu, bv = int(round(base_px[0])), int(round(base_px[1]))
@@ -256,11 +281,11 @@ def _truth(scene, pose, intr, labels, cast, parent, w0, ws, weather, seed, index
         spears.append({
             "id": k + 1,
             "cluster": sp.cluster,
-            "visible_box": _box(labels == k + 1),
+            "visible_box": vis_boxes[k],
             "amodal_box": amodal_box,
             "visible_pixels": vis,
-            "amodal_pixels": int(len(am)),
-            "visible_fraction": round(min(vis / len(am), 1.0), 6) if len(am) else 0.0,
+            "amodal_pixels": am,
+            "visible_fraction": round(min(vis / am, 1.0), 6) if am else 0.0,
             "axis_m": [_r(p) for p in axis_c],
             "radius_m": _r(sp.radius),
             "base_m": _r(axis_c[0]),

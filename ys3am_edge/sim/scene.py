@@ -57,30 +57,31 @@ class Scene:
     cut_height: float
 
 
-def _rotate(v: np.ndarray, axis: np.ndarray, angle: float) -> np.ndarray:
-    """Rodrigues rotation of v about the unit axis."""
-    c, s = np.cos(angle), np.sin(angle)
-    return v * c + np.cross(axis, v) * s + axis * (axis @ v) * (1 - c)
+def _cross(a, b) -> np.ndarray:
+    """Cross product of two 3-vectors (np.cross costs ~10 us of overhead per call)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.linalg.norm(v)
+    return v / np.sqrt(v @ v)
 
 
 def _perpendicular(v: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    w = np.cross(v, rng.standard_normal(3))
-    return _unit(w)
+    return _unit(_cross(v, rng.standard_normal(3)))
 
 
 def bent_polyline(start: np.ndarray, direction: np.ndarray, length: float, bend_axis: np.ndarray,
                   total_bend: float, stations: np.ndarray) -> np.ndarray:
-    """Points at arc lengths `stations` (0..length) of a curve whose direction turns steadily."""
-    pts = [np.asarray(start, float)]
-    for s0, s1 in zip(stations[:-1], stations[1:]):
-        mid = 0.5 * (s0 + s1)
-        d = _rotate(direction, bend_axis, total_bend * mid / length)
-        pts.append(pts[-1] + d * (s1 - s0))
-    return np.array(pts)
+    """Points at arc lengths `stations` (0..length) of a curve whose direction turns steadily about
+    `bend_axis` (unit), by `total_bend` radians over `length` (Rodrigues, all stations at once)."""
+    stations = np.asarray(stations, float)
+    mid = 0.5 * (stations[:-1] + stations[1:])
+    ang = (total_bend * mid / length)[:, None]
+    v = np.asarray(direction, float)
+    k = np.asarray(bend_axis, float)
+    dirs = v * np.cos(ang) + _cross(k, v) * np.sin(ang) + k * (k @ v) * (1 - np.cos(ang))
+    steps = dirs * np.diff(stations)[:, None]
+    return np.vstack([start, np.asarray(start, float) + np.cumsum(steps, axis=0)])
 
 
 def _arc_point(axis: np.ndarray, height: float, base: np.ndarray) -> np.ndarray:
@@ -209,7 +210,7 @@ def _add_distractors(rng, terrain, centres, bases, objects, parts) -> None:
             az = rng.uniform(0, 2 * np.pi)
             tilt = np.deg2rad(rng.uniform(5, 35))
             d = np.array([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)])
-            bend_axis = _unit(np.cross(d, UP)) if tilt > 0.01 else _perpendicular(d, rng)
+            bend_axis = _unit(_cross(d, UP)) if tilt > 0.01 else _perpendicular(d, rng)
             st = np.linspace(0, ln, 6)
             pts = bent_polyline(p0, d, ln, -bend_axis, np.deg2rad(rng.uniform(30, 100)), st)
             r = rng.uniform(0.0008, 0.0018) * np.linspace(1.0, 0.45, 5)
@@ -266,7 +267,7 @@ def _add_distractors(rng, terrain, centres, bases, objects, parts) -> None:
                 baz = rng.uniform(0, 2 * np.pi)
                 bd = _unit(np.array([np.cos(baz), np.sin(baz), rng.uniform(0.3, 1.2)]))
                 bl = rng.uniform(0.05, 0.15)
-                bpts = bent_polyline(q, bd, bl, _unit(np.cross(bd, UP)), np.deg2rad(30), np.linspace(0, bl, 3))
+                bpts = bent_polyline(q, bd, bl, _unit(_cross(bd, UP)), np.deg2rad(30), np.linspace(0, bl, 3))
                 add(FERN, col * 1.1, bpts, [0.0011, 0.0008])
                 for j in range(int(rng.integers(2, 5))):
                     qq = bpts[1] + (bpts[2] - bpts[1]) * (j / 4)

@@ -92,15 +92,20 @@ def spear_albedo(base: np.ndarray, s: np.ndarray, theta: np.ndarray, head_start:
     return col
 
 
+def irradiance(normal: np.ndarray, shadow: np.ndarray, light: Lighting) -> np.ndarray:
+    """Diffuse light (N,3) falling on surfaces with world unit normals: sky plus unshadowed sun."""
+    f32 = np.float32
+    ndl = np.maximum(normal @ light.sun_dir_w.astype(f32), f32(0.0))
+    sky_term = f32(0.55) + f32(0.45) * normal[:, 2]
+    return sky_term[:, None] * light.sky_rgb.astype(f32) + (shadow * ndl)[:, None] * light.sun_rgb.astype(f32)
+
+
 def shade(albedo: np.ndarray, normal: np.ndarray, gloss: np.ndarray, shadow: np.ndarray, light: Lighting,
           points: np.ndarray, camera: np.ndarray) -> np.ndarray:
     """Linear radiance (N,3) of world points with world unit normals, seen from `camera`."""
     f32 = np.float32
     sun = light.sun_dir_w.astype(f32)
-    ndl = np.maximum(normal @ sun, f32(0.0))
-    sky_term = f32(0.55) + f32(0.45) * normal[:, 2]
-    rad = albedo * (sky_term[:, None] * light.sky_rgb.astype(f32)
-                    + (shadow * ndl)[:, None] * light.sun_rgb.astype(f32))
+    rad = albedo * irradiance(normal, shadow, light)
     g = np.flatnonzero(gloss > 0)
     if len(g):
         ng = normal[g]

@@ -67,7 +67,8 @@ class Terrain:
 
     def intersect(self, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Ray parameter t where origin + t dirs meets the soil (inf for rays that do not go down),
-        and the soil's unit normal there (world frame, HxWx3).
+        and the soil's unit normal at every second pixel (world frame, (H/2)x(W/2)x3): shading of
+        the soil is done at half resolution.
 
         Safe steps first: from where the ray crosses z_max, advance by f / (|dz| + slope_max |dxy|)
         with f the height of the ray above the soil. The soil cannot rise faster than slope_max, so
@@ -92,11 +93,11 @@ class Terrain:
         # Full resolution by bilinear upsampling: on smooth soil that is within a few micrometres;
         # where the last Newton step was large the pixel is near a clod's silhouette and is
         # marched again at full resolution.
+        n_half = np.stack([-hx, -hy, np.ones_like(hx)], axis=-1)
+        n_half /= np.sqrt(hx * hx + hy * hy + np.float32(1.0))[..., None]
         t = np.maximum(cv2.resize(t, (w, h), interpolation=cv2.INTER_LINEAR), t_top)
-        hx = cv2.resize(hx, (w, h), interpolation=cv2.INTER_LINEAR)
-        hy = cv2.resize(hy, (w, h), interpolation=cv2.INTER_LINEAR)
         last = cv2.resize(np.abs(last), (w, h), interpolation=cv2.INTER_NEAREST)
-        bad = np.flatnonzero((np.abs(last) > 3e-3).reshape(-1) & down.reshape(-1))
+        bad = np.flatnonzero((last > 3e-3).reshape(-1) & down.reshape(-1))
         if len(bad):
             d_bad = dirs.reshape(-1, 3)[bad][None]
             start = np.maximum(t_near.reshape(-1)[bad] - np.float32(0.01), t_top.reshape(-1)[bad])[None]
@@ -105,14 +106,9 @@ class Terrain:
             above = origin[2] + start * d_bad[..., 2] >= self.sample_height(x0, y0)
             start = np.where(above, start, t_top.reshape(-1)[bad][None]).astype(np.float32)
             tb = self._march(origin, d_bad, start, 25)
-            tb, (bx, by), _ = self._newton(origin, d_bad, tb, 2)
-            for arr, val in ((t, tb), (hx, bx), (hy, by)):
-                arr.reshape(-1)[bad] = val[0]
-        # The gradient of the last Newton step, taken within a fraction of a millimetre of the
-        # final point, gives the normal for shading.
-        n = np.stack([-hx, -hy, np.ones_like(hx)], axis=-1)
-        n /= np.sqrt(hx * hx + hy * hy + np.float32(1.0))[..., None]
-        return np.where(down, t, np.inf).astype(np.float32), n
+            tb, _, _ = self._newton(origin, d_bad, tb, 2)
+            t.reshape(-1)[bad] = tb[0]
+        return np.where(down, t, np.inf).astype(np.float32), n_half
 
     def _march(self, origin, dirs, t, iterations):
         ox, oy, oz = (np.float32(c) for c in origin)
