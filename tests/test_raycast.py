@@ -1,6 +1,7 @@
 """The capsule ray caster against a brute-force reference."""
 
 import numpy as np
+import pytest
 
 from ys3am_edge.sim.raycast import Capsules, cast_perspective, chain, intersect, split_long
 
@@ -52,10 +53,11 @@ def test_intersect_matches_brute_force():
     assert hits > 100
 
 
-def test_screen_box_culling_loses_no_pixel():
+@pytest.mark.parametrize("seed", [1, 2, 3, 4])
+def test_screen_box_culling_loses_no_pixel(seed):
     """The per-segment screen box (with its margin) and the 2D prefilter keep every hit that an
     exhaustive test over all pixels finds."""
-    rng = np.random.default_rng(1)
+    rng = np.random.default_rng(seed)
     parts = []
     for k in range(12):
         p0 = rng.uniform([-0.2, -0.15, 0.25], [0.2, 0.15, 0.7])

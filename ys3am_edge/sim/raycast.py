@@ -242,7 +242,9 @@ def _reduce(t, w, seg, pix, npix, refine=None) -> CastResult:
         # all redone in float64 (a handful of pixels per frame).
         lost = has[~np.isfinite(t64)]
         if len(lost):
-            cand = np.flatnonzero(np.isin(pix, lost))
+            mark = np.zeros(npix, bool)
+            mark[lost] = True
+            cand = np.flatnonzero(mark[pix])
             tc, wc = refine(cand)
             zl, wl = zbuffer(tc, pix[cand], npix)
             zb[lost] = zl[lost]

@@ -44,7 +44,13 @@ class Terrain:
         shape = x.shape
         mx, my = self._maps(_as_map(x), _as_map(y))
         g = _remap(self.grid, mx, my).reshape(-1, 3)[: x.size]
-        return g[:, 0].reshape(shape), g[:, 1].reshape(shape), g[:, 2].reshape(shape)
+        # In the mirrored copy next to the grid the slope across the mirror changes sign (the view
+        # never reaches the copy after that, three half-widths out).
+        half = np.float32(self.half)
+        gx = g[:, 1].reshape(shape)
+        gy = g[:, 2].reshape(shape)
+        return (g[:, 0].reshape(shape), np.where(np.abs(x) > half, -gx, gx),
+                np.where(np.abs(y) > half, -gy, gy))
 
     def sample_height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Height only (one channel: a third of the work of `sample`), same sampler."""
@@ -74,17 +80,17 @@ class Terrain:
         with f the height of the ray above the soil. The soil cannot rise faster than slope_max, so
         the ray never passes through it and converges on the first surface it meets. This runs on
         a quarter-resolution grid of rays; Newton steps then polish at quarter and half resolution,
-        the result is upsampled, and any pixel whose last Newton step was over 3 mm (silhouettes of
-        clods, where the upsampled start was on the wrong surface) is marched again at full
-        resolution.
+        the result is upsampled, pixels whose last Newton step was over 3 mm get two full-resolution
+        Newton steps, and those still moving (silhouettes of clods, where the upsampled start was
+        on the wrong surface) are marched again from in front of the nearest surface.
         """
         dz = dirs[..., 2]
         down = dz < -1e-3
         safe_dz = np.where(down, dz, -1e-3).astype(np.float32)
         t_top = np.maximum((self.z_max - origin[2]) / safe_dz, 0.0).astype(np.float32)
         h, w = dz.shape
-        t = self._march(origin, dirs[::4, ::4], t_top[::4, ::4].copy(), 30)
-        t, _, _ = self._newton(origin, dirs[::4, ::4], t, 2)
+        t = self._march(origin, dirs[::4, ::4], t_top[::4, ::4].copy(), 24)
+        t, _, _ = self._newton(origin, dirs[::4, ::4], t, 3)
         # Nearest surface in each 3x3 neighbourhood: a start in front of the surface for re-marching.
         t_near = cv2.resize(cv2.erode(t, np.ones((3, 3), np.uint8)), (w, h), interpolation=cv2.INTER_NEAREST)
         size = (len(range(0, w, 2)), len(range(0, h, 2)))
@@ -98,7 +104,11 @@ class Terrain:
         t = np.maximum(cv2.resize(t, (w, h), interpolation=cv2.INTER_LINEAR), t_top)
         last = cv2.resize(np.abs(last), (w, h), interpolation=cv2.INTER_NEAREST)
         bad = np.flatnonzero((last > 3e-3).reshape(-1) & down.reshape(-1))
-        if len(bad):
+        if len(bad):  # Newton at full resolution first: enough where the soil is merely rough
+            tb, _, step = self._newton(origin, dirs.reshape(-1, 3)[bad][None], t.reshape(-1)[bad][None], 2)
+            t.reshape(-1)[bad] = tb[0]
+            bad = bad[np.abs(step[0]) > 1e-3]
+        if len(bad):  # still moving: a clod's silhouette, where the start was on the wrong surface
             d_bad = dirs.reshape(-1, 3)[bad][None]
             start = np.maximum(t_near.reshape(-1)[bad] - np.float32(0.01), t_top.reshape(-1)[bad])[None]
             x0 = origin[0] + start * d_bad[..., 0]
