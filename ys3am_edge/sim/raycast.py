@@ -53,12 +53,14 @@ def chain(points: np.ndarray, radii: np.ndarray, obj: int, s_start: float = 0.0)
     return Capsules(a, b, np.asarray(radii, float), np.full(len(a), obj, int), s0, seg)
 
 
-def intersect(o: np.ndarray, d: np.ndarray, a: np.ndarray, b: np.ndarray, r: np.ndarray
-              ) -> tuple[np.ndarray, np.ndarray]:
+def intersect(o: np.ndarray, d: np.ndarray, a: np.ndarray, b: np.ndarray, r: np.ndarray,
+              graze: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """First hit of rays o + t d with capsules (a, b, r), all arrays broadcast over N.
 
     Returns (t, w): ray parameter (inf where missed; d need not be unit, so with z-normalized
-    camera rays t is the z depth) and w in [0, 1], the hit's position along a-b.
+    camera rays t is the z depth) and w in [0, 1], the hit's position along a-b. With `graze` > 0,
+    rays that miss by a relative discriminant under `graze` count as (tangent) hits: a float32 pass
+    uses this so that no hit is lost to rounding, and float64 then decides.
     """
     o = np.broadcast_to(o, a.shape)
     d = np.broadcast_to(d, a.shape)
@@ -77,9 +79,9 @@ def intersect(o: np.ndarray, d: np.ndarray, a: np.ndarray, b: np.ndarray, r: np.
     qc = bb * oo - bo * bo - r2 * bb
     disc = qb * qb - qa * qc
     t = np.full(len(bb), np.inf, dtype=bb.dtype)
-    hit = disc >= 0.0
+    hit = disc >= (-graze * qb * qb if graze else 0.0)
     with np.errstate(divide="ignore", invalid="ignore"):
-        t_body = (-qb - np.sqrt(np.where(hit, disc, 0.0))) / qa
+        t_body = (-qb - np.sqrt(np.where(hit, np.maximum(disc, 0.0), 0.0))) / qa
     y = bo + t_body * bd  # projection of the hit on a-b, times |ba|
     body = hit & (qa > 1e-12 * bb * dd) & (y > 0.0) & (y < bb)
     t[body] = t_body[body]
@@ -96,8 +98,8 @@ def intersect(o: np.ndarray, d: np.ndarray, a: np.ndarray, b: np.ndarray, r: np.
         sdd = dd[idx]
         sc = np.einsum("ij,ij->i", oc, oc) - r2[idx]
         sdisc = sb * sb - sdd * sc
-        ok = sdisc >= 0.0
-        ts = (-sb - np.sqrt(np.where(ok, sdisc, 0.0))) / sdd
+        ok = sdisc >= (-graze * sb * sb if graze else 0.0)
+        ts = (-sb - np.sqrt(np.where(ok, np.maximum(sdisc, 0.0), 0.0))) / sdd
         t[idx[ok]] = ts[ok]
     t[t <= 0.0] = np.inf  # behind the ray origin (or origin inside the capsule)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -180,7 +182,7 @@ def cast_perspective(caps: Capsules, fx: float, fy: float, ppx: float, ppy: floa
     # float64, so the rendered depth is exact to well under a micrometre.
     allp = np.arange(len(u))
     t, w = intersect(np.zeros((1, 3), f32), rays(allp, f32), a[lseg].astype(f32), b[lseg].astype(f32),
-                     r[lseg].astype(f32))
+                     r[lseg].astype(f32), graze=1e-4)
 
     def refine(sel):
         return intersect(np.zeros((1, 3)), rays(sel, np.float64), a[lseg[sel]], b[lseg[sel]], r[lseg[sel]])
