@@ -127,7 +127,14 @@ def render_frame(seed: int, index: int, settings: RenderSettings = RenderSetting
         cs, cw = seg_ci, w_ci.astype(np.float32)
         A = caps_c.a[cs].astype(np.float32)
         D = (caps_c.b[cs] - caps_c.a[cs]).astype(np.float32)
-        n = P_c - (A + cw[:, None] * D)
+        # Smooth shading: inside a chain the normal is taken perpendicular to the segment's line,
+        # so the small radius steps at joints do not show as rings; the chain's two end caps (the
+        # apex, the buried stub) keep their true spherical normals.
+        last = np.append(caps_obj[1:] != caps_obj[:-1], True)
+        first = np.insert(caps_obj[1:] != caps_obj[:-1], 0, True)
+        w_line = np.einsum("ij,ij->i", P_c - A, D) / np.einsum("ij,ij->i", D, D)
+        w_line = np.where((last[cs] & (w_line > 1)) | (first[cs] & (w_line < 0)), cw, w_line)
+        n = P_c - (A + w_line[:, None] * D)
         n /= np.sqrt(np.einsum("ij,ij->i", n, n))[:, None] + np.float32(1e-12)
         radius[ci] = caps_c.r[cs]
         objs = caps_obj[cs]
@@ -209,6 +216,9 @@ class ShadowMap:
         self.h = int(np.ceil((hi_b - self.lo_b) / self.TEXEL)) + 1
         origin = self.centre + self.lo_a * e1 + self.lo_b * e2 + self.FAR * L
         pieces, _, _, _ = split_long(caps, MAX_PIECE_M)
+        # Thin casters are widened to a texel so their shadows are lines, not dotted lines (the
+        # sun's half-degree disc blurs a 1 mm branch's shadow over a few mm anyway).
+        pieces.r = np.maximum(pieces.r, 0.6 * self.TEXEL)
         res = cast_orthographic(pieces, origin, e1, e2, -L, self.TEXEL, self.w, self.h)
         self.occ = res.t.reshape(self.h, self.w).astype(np.float32)
 

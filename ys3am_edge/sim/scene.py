@@ -122,7 +122,7 @@ def make_spear(rng: np.random.Generator, base_xy: np.ndarray, terrain: Terrain, 
     head = min(max(0.025, 0.12 * length), 0.45 * length)
     n_body = int(np.clip(np.ceil((length - head) / 0.022), 3, 16))
     stations = np.concatenate([np.linspace(0.0, length - head, n_body + 1),
-                               (length - head) + head * np.array([0.35, 0.65, 0.85, 1.0])])
+                               (length - head) + head * np.array([0.25, 0.5, 0.7, 0.85, 0.95, 1.0])])
     h, _, _ = terrain.sample(np.array([base_xy[0]]), np.array([base_xy[1]]))
     base = np.array([base_xy[0], base_xy[1], float(h[0])])
     axis = bent_polyline(base, d0, length, bend_axis, bend, stations)
@@ -130,7 +130,9 @@ def make_spear(rng: np.random.Generator, base_xy: np.ndarray, terrain: Terrain, 
     uh = (length - head) / length
     body = r0 * (1.0 - 0.28 * u)
     q = np.clip((u - uh) / (1.0 - uh), 0.0, 1.0)
-    head_r = r0 * (1.0 - 0.28 * uh) * (1.0 + 0.1 * np.sin(np.pi * q * 0.8)) * np.sqrt(np.clip(1.0 - q ** 2.2, 0, 1))
+    # The bud: a little fuller than the stem below it, closing to a blunt point.
+    head_r = r0 * (1.0 - 0.28 * uh) * (1.0 + 0.08 * np.sin(np.pi * np.minimum(q * 1.6, 1.0))) * \
+        np.clip(1.0 - q ** 2.0, 0, 1) ** 0.7
     radius = np.where(u <= uh, body, head_r)
     radius[-1] = max(0.3 * r0, 0.0015)
     radius = np.maximum(radius, 0.0015)
