@@ -151,19 +151,48 @@ class Section:
 
 @dataclass(frozen=True)
 class StemModel:
-    """A spear modelled as a stack of sections, bottom first."""
+    """A spear modelled as a stack of sections, bottom first, with its cut point.
+
+    `status` is "ok" or a rejection reason code; a rejected stem has no cut point (NaN fields).
+    """
 
     stem_id: int
-    status: str  # "ok" or a rejection reason
-    top_m: tuple[float, float, float]
-    bottom_m: tuple[float, float, float]
-    base_seen: bool
+    status: str
+    top_m: tuple[float, float, float] = (float("nan"),) * 3
+    bottom_m: tuple[float, float, float] = (float("nan"),) * 3
+    base_seen: bool = False
     sections: tuple[Section, ...] = ()
     max_rmse_m: float = float("nan")
+    length_m: float = float("nan")  # along the section centres from bottom to top
+    cut_point_m: tuple[float, float, float] = (float("nan"),) * 3
+    approach: tuple[float, float, float] = (float("nan"),) * 3  # unit, from the camera side onto the stem
+    cut_radius_m: float = float("nan")
+    cut_uncertainty_m: float = float("nan")
 
     @property
-    def length_m(self) -> float:
-        return float(sum(s.length_m for s in self.sections))
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+    @property
+    def n_sections(self) -> int:
+        return len(self.sections)
+
+    def to_json(self) -> dict:
+        """JSON-ready dict; values that do not exist (a rejected stem's) are null, never NaN."""
+        def n(x):
+            x = float(x)
+            return round(x, 6) if math.isfinite(x) else None
+
+        def r(v):
+            vals = [n(x) for x in v]
+            return None if any(x is None for x in vals) else vals
+        return {"id": self.stem_id, "status": self.status, "length_m": n(self.length_m),
+                "top_m": r(self.top_m), "bottom_m": r(self.bottom_m), "base_seen": self.base_seen,
+                "cut_point_m": r(self.cut_point_m), "approach": r(self.approach),
+                "radius_m": n(self.cut_radius_m), "uncertainty_m": n(self.cut_uncertainty_m),
+                "n_sections": self.n_sections, "max_rmse_m": n(self.max_rmse_m),
+                "sections": [{"center_m": r(sec.center_m), "radius_m": n(sec.radius_m),
+                              "length_m": n(sec.length_m), "rmse_m": n(sec.rmse_m)} for sec in self.sections]}
 
 
 @dataclass(frozen=True)
