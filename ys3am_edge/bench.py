@@ -42,3 +42,38 @@ def bench_sim(frames: int = 30, resolution: str = "640x480", seed: int = 1000, r
             "p95_ms": float(np.percentile(t, 95)), "max_ms": float(t.max()), "mean_ms": float(t.mean()),
             "run_medians_ms": [float(np.median(x)) for x in runs],
             "stage_median_ms": {k: float(np.median(v.min(axis=0))) for k, v in stages.items()}}
+
+
+def bench_geometry(frames: int = 20, seed: int = 2024) -> dict:
+    """Time of depth completion + section model per spear (true masks, simulated D435i depth), one
+    core; each spear modelled three times, the fastest kept. Frames are rendered first, untimed."""
+    import cv2
+
+    from ys3am_edge.geometry.frame import near_spears, soil_points
+    from ys3am_edge.geometry.soil import fit_soil_plane
+    from ys3am_edge.geometry.stem import model_stem_pixels
+    from ys3am_edge.sim.render import RenderSettings, render_frame
+
+    cv2.setNumThreads(1)
+    per, soil = [], []
+    for i in range(frames):
+        f = render_frame(seed, i, RenderSettings(weather=("sunny", "cloudy")[i % 2]))
+        depth = f.depth.astype(np.float32) * np.float32(0.001)
+        t0 = time.perf_counter()
+        pts = near_spears(soil_points(depth, f.labels > 0, f.intrinsics), f.labels, depth, f.intrinsics)
+        plane, _ = fit_soil_plane(pts)
+        soil.append((time.perf_counter() - t0) * 1e3)
+        local = pts[:: max(len(pts) // 4000, 1)]
+        vs, us = np.nonzero(f.labels)
+        lab = f.labels[vs, us]
+        for k in range(1, int(f.labels.max()) + 1):
+            sel = lab == k
+            best = np.inf
+            for _ in range(3):
+                t0 = time.perf_counter()
+                model_stem_pixels(k, us[sel], vs[sel], depth, f.intrinsics, plane, soil_points=local)
+                best = min(best, (time.perf_counter() - t0) * 1e3)
+            per.append(best)
+    per = np.array(per)
+    return {"spears": len(per), "median_ms": float(np.median(per)), "p95_ms": float(np.percentile(per, 95)),
+            "soil_plane_median_ms": float(np.median(soil)), "steps_ms": {}}

@@ -106,6 +106,24 @@ def build_parser() -> argparse.ArgumentParser:
     preview.add_argument("--out", type=_png_path, required=True, help="PNG file to write")
     _add_sim_options(preview)
 
+    proc = sub.add_parser("process", help="one RGB-D capture to stem models and cut points")
+    proc.add_argument("--color", type=Path, required=True, help="color PNG/JPEG")
+    proc.add_argument("--depth", type=Path, required=True, help="16-bit depth PNG aligned to color")
+    proc.add_argument("--intrinsics", type=Path, required=True, help="intrinsics JSON (RealSense fields)")
+    proc.add_argument("--labels", type=Path, help="instance-label PNG (0 background, k = spear k)")
+    proc.add_argument("--json", action="store_true", help="print one JSON object")
+    proc.add_argument("--overlay", type=_png_path, help="write the sections drawn on the image to this PNG")
+    proc.add_argument("--config", type=Path, help="TOML config file")
+
+    ev = sub.add_parser("eval", help="accuracy evaluations")
+    esub = ev.add_subparsers(dest="eval_command", metavar="WHAT")
+    esub.required = True
+    eg = esub.add_parser("geometry", help="stem geometry vs simulator truth (ours and the paper's method)")
+    eg.add_argument("--frames", type=_int_in(1, 5000), default=100)
+    eg.add_argument("--seed", type=_int_in(0, 2**31 - 1), default=2024)
+    eg.add_argument("--out", type=Path, help="also write the report (Markdown) here")
+    eg.add_argument("--json", action="store_true", help="print the raw results as JSON")
+
     bench = sub.add_parser("bench", help="benchmarks (timings; never asserted in tests)")
     bsub = bench.add_subparsers(dest="bench_command", metavar="WHAT")
     bsub.required = True
@@ -113,6 +131,9 @@ def build_parser() -> argparse.ArgumentParser:
     bsim.add_argument("--frames", type=_int_in(1, 10000), default=30)
     bsim.add_argument("--resolution", choices=RESOLUTIONS, default="640x480")
     bsim.add_argument("--seed", type=_int_in(0, 2**31 - 1), default=1000)
+    bgeo = bsub.add_parser("geometry", help="completion + section model time per spear, one core")
+    bgeo.add_argument("--frames", type=_int_in(1, 1000), default=20)
+    bgeo.add_argument("--seed", type=_int_in(0, 2**31 - 1), default=2024)
     bsim.add_argument("--repeats", type=_int_in(1, 20), default=3, help="renders per frame; the fastest is kept")
     bsim.add_argument("--json", action="store_true", help="print the result as JSON")
     return parser
@@ -184,9 +205,65 @@ def _cmd_run(args) -> int:
     return 0
 
 
-def _cmd_bench(args) -> int:
-    from ys3am_edge.bench import bench_sim
+def _cmd_process(args) -> int:
+    from ys3am_edge.geometry.process import draw_overlay, load_capture, process_capture
+    from ys3am_edge.geometry.stem import params_from_config
 
+    cfg = load_config(args.config)
+    if args.labels is None:
+        raise UserError("process: --labels is required until the detection and segmentation models ship "
+                        "(issue 4); give an instance-label PNG")
+    color, depth, intr, labels = load_capture(args.color, args.depth, args.intrinsics, args.labels)
+    geo = process_capture(color, depth, intr, labels, params_from_config(cfg))
+    if args.overlay:
+        args.overlay.parent.mkdir(parents=True, exist_ok=True)
+        cv2_write(args.overlay, draw_overlay(color, geo, intr))
+    if args.json:
+        print(json.dumps(geo.to_json()))
+    else:
+        plane = "none found" if geo.soil_plane is None else ", ".join(f"{x:.4f}" for x in geo.soil_plane)
+        print(f"soil plane: {plane}")
+        for st in geo.stems:
+            if st.ok:
+                c = ", ".join(f"{x:.3f}" for x in st.cut_point_m)
+                print(f"stem {st.stem_id}: length {st.length_m * 100:.1f} cm, cut at ({c}) m, radius "
+                      f"{st.cut_radius_m * 1000:.1f} mm, base {'seen' if st.base_seen else 'inferred'}, "
+                      f"{st.n_sections} sections")
+            else:
+                print(f"stem {st.stem_id}: rejected ({st.status})")
+    return 0
+
+
+def cv2_write(path: Path, img) -> None:
+    import cv2
+
+    if not cv2.imwrite(str(path), img):
+        raise UserError(f"{path}: cannot write")
+
+
+def _cmd_eval(args) -> int:
+    from ys3am_edge.eval.geometry import report_markdown, run_benchmark
+
+    res = run_benchmark(frames=args.frames, seed=args.seed)
+    text = report_markdown(res)
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(f"# Geometry accuracy\n\nProduced by `ys3am-edge eval geometry --frames {args.frames} "
+                            f"--seed {args.seed}`.\n\n" + text)
+    print(json.dumps(res) if args.json else text)
+    return 0
+
+
+def _cmd_bench(args) -> int:
+    from ys3am_edge.bench import bench_geometry, bench_sim
+
+    if args.bench_command == "geometry":
+        r = bench_geometry(args.frames, args.seed)
+        print(f"completion + section model, one core, {r['spears']} spears in {args.frames} frames: median "
+              f"{r['median_ms']:.2f} ms per spear, p95 {r['p95_ms']:.2f} ms (goal <= 1 ms median); "
+              f"soil plane {r['soil_plane_median_ms']:.2f} ms per frame")
+        print("  median ms per step: " + ", ".join(f"{k} {v:.3f}" for k, v in r["steps_ms"].items()))
+        return 0
     result = bench_sim(args.frames, args.resolution, args.seed, args.repeats)
     if args.json:
         print(json.dumps(result))
@@ -203,7 +280,8 @@ def _cmd_bench(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    handlers = {"config": _cmd_config, "sim": _cmd_sim, "run": _cmd_run, "bench": _cmd_bench}
+    handlers = {"config": _cmd_config, "sim": _cmd_sim, "run": _cmd_run, "bench": _cmd_bench,
+                "process": _cmd_process, "eval": _cmd_eval}
     try:
         return handlers[args.command](args)
     except UserError as err:

@@ -82,6 +82,20 @@ class HarvestConfig:
 
 
 @dataclass
+class GeometryConfig:
+    """The section model (paper section 2.6) and depth completion."""
+
+    epsilon_m: float = _f(0.005, "adaptive sections: add sections until MAX(RMSE_i) is below this",
+                          range=(0.0005, 0.05))
+    min_sections: int = _f(4, "first section count tried", range=(1, 20))
+    max_sections: int = _f(10, "most sections", range=(1, 40))
+    min_depth_pixels: int = _f(15, "a spear with fewer valid depth pixels in its eroded mask is rejected",
+                               range=(1, 100000))
+    max_distance_m: float = _f(2.0, "depth beyond this is ignored (paper: 2 m)", range=(0.3, 10.0))
+    completion_iterations: int = _f(8, "most 9x9 dilation rounds of the depth completion", range=(1, 100))
+
+
+@dataclass
 class RunConfig:
     """The main job (`ys3am-edge run`)."""
 
@@ -94,6 +108,7 @@ class RunConfig:
 class Config:
     sim: SimConfig = _f(None, "simulator", factory=SimConfig)
     harvest: HarvestConfig = _f(None, "harvest", factory=HarvestConfig)
+    geometry: GeometryConfig = _f(None, "stem geometry", factory=GeometryConfig)
     run: RunConfig = _f(None, "main job", factory=RunConfig)
 
 

@@ -65,6 +65,7 @@ def run_benchmark(frames: int = 60, seed: int = 2024, min_visible: float = 0.5, 
     weathers = {"sunny": 0, "cloudy": 0}
     rejected: dict[str, dict[str, int]] = {"ours": {}, "paper": {}}
     times = []
+    tip_hidden = 0
     progress = Progress(frames, "geometry benchmark", "frames")
     for i in range(frames):
         weather = ("sunny", "cloudy")[i % 2]
@@ -79,6 +80,9 @@ def run_benchmark(frames: int = 60, seed: int = 2024, min_visible: float = 0.5, 
         ours = {s.stem_id: s for s in geo.stems}
         for sp in f.truth["spears"]:
             if sp["visible_fraction"] < min_visible or sp["visible_pixels"] < min_pixels:
+                continue
+            if not sp["tip_visible"]:  # its length cannot be measured from this view
+                tip_hidden += 1
                 continue
             k = sp["id"]
             mask = f.labels == k
@@ -98,6 +102,7 @@ def run_benchmark(frames: int = 60, seed: int = 2024, min_visible: float = 0.5, 
     per_stem = np.array([t for t, n in times for _ in range(n)]) / np.array([max(n, 1) for t, n in times
                                                                               for _ in range(n)])
     return {"frames": frames, "seed": seed, "spears_graded": weathers, "min_visible": min_visible,
+            "tip_hidden_skipped": tip_hidden,
             "rejected": rejected,
             "summary": {m: {v: _summary(results[m][v]) for v in VARIANTS} for m in results},
             "base_hidden": {m: _summary([r for r in results[m]["adaptive"] if not r["base_seen_true"]])
@@ -112,7 +117,9 @@ GOALS = {"length_rmse_mm": 5.0, "bottom_depth_rmse_mm": 5.0, "top_depth_rmse_mm"
 def report_markdown(res: dict) -> str:
     s = res["summary"]
     lines = [f"Benchmark: {res['frames']} frames (seed {res['seed']}), sunny and cloudy alternating; graded spears "
-             f"(visible fraction >= {res['min_visible']}): {res['spears_graded']}.", ""]
+             f"(visible fraction >= {res['min_visible']}, tip in view): {res['spears_graded']}; "
+             f"{res['tip_hidden_skipped']} more had their tip hidden (length not measurable) and were skipped. "
+             "Rejected spears (reason codes below) are not in the error figures.", ""]
     lines += ["| metric | goal | ours (adaptive) | paper as written (adaptive) |", "|---|---|---|---|"]
     for key, goal in GOALS.items():
         o, p = s["ours"]["adaptive"].get(key, float("nan")), s["paper"]["adaptive"].get(key, float("nan"))

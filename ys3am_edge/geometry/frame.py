@@ -10,7 +10,7 @@ import numpy as np
 
 from ys3am_edge.geometry.deproject import deproject
 from ys3am_edge.geometry.soil import fit_soil_plane
-from ys3am_edge.geometry.stem import GeometryParams, model_stem, rejected
+from ys3am_edge.geometry.stem import GeometryParams, model_stem_pixels, rejected
 from ys3am_edge.types import Intrinsics, StemModel
 
 
@@ -59,16 +59,20 @@ def model_frame(labels: np.ndarray, depth_m: np.ndarray, intr: Intrinsics,
     rejected with a reason code instead."""
     timing = {}
     t0 = time.perf_counter()
-    ids = [int(k) for k in np.unique(labels) if k != 0]
+    vs, us = np.nonzero(labels)
+    lab = labels[vs, us]
+    ids = [int(k) for k in np.unique(lab)]
     pts = soil_points(depth_m, labels > 0, intr)
     pts = near_spears(pts, labels, depth_m, intr)
     plane, rms = fit_soil_plane(pts)
+    local = pts[:: max(len(pts) // 4000, 1)]  # enough for a local median, cheap to search
     timing["soil_plane"] = (time.perf_counter() - t0) * 1e3
     t1 = time.perf_counter()
     stems = []
     for k in ids:
         try:
-            stems.append(model_stem(k, labels == k, depth_m, intr, plane, params, pts))
+            sel = lab == k
+            stems.append(model_stem_pixels(k, us[sel], vs[sel], depth_m, intr, plane, params, local))
         except (np.linalg.LinAlgError, ValueError, FloatingPointError, ZeroDivisionError) as err:
             stems.append(rejected(k, f"model_error:{type(err).__name__}"))
     timing["stems"] = (time.perf_counter() - t1) * 1e3

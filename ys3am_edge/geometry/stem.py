@@ -47,26 +47,51 @@ class GeometryParams:
     min_depth_pixels: int = 15
     min_length_m: float = 0.02
     base_gap_m: float = 0.015  # the visible spear reaches within this of the soil: base seen
+    max_base_gap_m: float = 0.10  # a base further than this below the visible part is not guessed
     local_soil_radius_m: float = 0.05
     completion: CompletionParams = field(default_factory=CompletionParams)
+
+
+def params_from_config(cfg) -> GeometryParams:
+    """GeometryParams from a validated Config (its [geometry] and [harvest] tables)."""
+    g = cfg.geometry
+    return GeometryParams(cut_height_m=cfg.harvest.cut_height_m, epsilon_m=g.epsilon_m,
+                          min_sections=min(g.min_sections, g.max_sections), max_sections=g.max_sections,
+                          min_depth_pixels=g.min_depth_pixels,
+                          completion=CompletionParams(max_distance_m=g.max_distance_m,
+                                                      max_iterations=g.completion_iterations))
 
 
 def rejected(stem_id: int, reason: str) -> StemModel:
     return StemModel(stem_id=stem_id, status=reason)
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (N,3) with (3,) (np.cross has a large fixed cost)."""
+    return np.stack([a[:, 1] * b[2] - a[:, 2] * b[1], a[:, 2] * b[0] - a[:, 0] * b[2],
+                     a[:, 0] * b[1] - a[:, 1] * b[0]], axis=1)
+
+
+def _median(x: np.ndarray) -> float:
+    """np.median without its fixed overhead (it dominates on the ~100 values used here)."""
+    n = len(x)
+    part = np.partition(x, [(n - 1) // 2, n // 2])
+    return 0.5 * float(part[(n - 1) // 2] + part[n // 2])
+
+
 def _robust_line(p: np.ndarray, floor_m: float = 0.012) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Centre, unit direction and inlier mask of a 3D line through points (SVD; points further
-    than 3 MAD, and at least `floor_m`, from it are dropped: the floor keeps the ends of a bent
-    spear, whose sagitta reaches ~1 cm, while an occluder's depth is several cm off)."""
+    """Centre, unit direction and inlier mask of a 3D line through points (principal axis; points
+    further than 3 MAD, and at least `floor_m`, from it are dropped: the floor keeps the ends of a
+    bent spear, whose sagitta reaches ~1 cm, while an occluder's depth is several cm off)."""
     keep = np.ones(len(p), bool)
     for _ in range(2):
         c = p[keep].mean(axis=0)
-        _, _, vt = np.linalg.svd(p[keep] - c, full_matrices=False)
-        d = vt[0]
-        r = np.linalg.norm(np.cross(p - c, d), axis=1)
-        med = np.median(r[keep])
-        mad = np.median(np.abs(r[keep] - med)) + 1e-9
+        q = p[keep] - c
+        _, vecs = np.linalg.eigh(q.T @ q)
+        d = vecs[:, -1]
+        r = np.linalg.norm(_cross(p - c, d), axis=1)
+        med = _median(r[keep])
+        mad = _median(np.abs(r[keep] - med)) + 1e-9
         new = r < max(med + 3 * 1.4826 * mad, floor_m)
         if new.sum() < 3 or np.array_equal(new, keep):
             break
@@ -144,8 +169,15 @@ def model_stem(stem_id: int, mask: np.ndarray, depth_m: np.ndarray, intr: Intrin
     """Model one spear. `mask` bool HxW, `depth_m` float32 HxW metres (0 invalid); `plane` the soil
     plane [a, b, c, d] (unit normal up) or None; `soil_points` (N,3) for the local soil height;
     `n_sections` fixes N instead of choosing it adaptively."""
-    H, W = mask.shape
     vs, us = np.nonzero(mask)
+    return model_stem_pixels(stem_id, us, vs, depth_m, intr, plane, params, soil_points, n_sections)
+
+
+def model_stem_pixels(stem_id: int, us: np.ndarray, vs: np.ndarray, depth_m: np.ndarray, intr: Intrinsics,
+                      plane: np.ndarray | None, params: GeometryParams = GeometryParams(),
+                      soil_points: np.ndarray | None = None, n_sections: int | None = None) -> StemModel:
+    """`model_stem` for a spear given as its pixel coordinates (columns us, rows vs)."""
+    H, W = depth_m.shape
     if len(us) == 0:
         return rejected(stem_id, "empty_mask")
     if len(us) < params.min_mask_pixels:
@@ -156,7 +188,9 @@ def model_stem(stem_id: int, mask: np.ndarray, depth_m: np.ndarray, intr: Intrin
         return rejected(stem_id, "no_soil_plane")
     x0, x1 = max(int(us.min()) - 6, 0), min(int(us.max()) + 7, W)
     y0, y1 = max(int(vs.min()) - 6, 0), min(int(vs.max()) + 7, H)
-    filled, n_seed = complete_depth(depth_m[y0:y1, x0:x1], mask[y0:y1, x0:x1], params.completion)
+    roi_mask = np.zeros((y1 - y0, x1 - x0), bool)
+    roi_mask[vs - y0, us - x0] = True
+    filled, n_seed = complete_depth(depth_m[y0:y1, x0:x1], roi_mask, params.completion)
     if n_seed < params.min_depth_pixels:
         return rejected(stem_id, "too_few_depth")
     z = filled[vs - y0, us - x0].astype(np.float64)
@@ -180,7 +214,7 @@ def model_stem(stem_id: int, mask: np.ndarray, depth_m: np.ndarray, intr: Intrin
     tmax = np.full(nb, -np.inf)
     np.minimum.at(tmin, b, t_px)
     np.maximum.at(tmax, b, t_px)
-    tc = 0.5 * (tmin + tmax)
+    tc = np.where(cnt > 0, 0.5 * (np.where(cnt > 0, tmin, 0) + np.where(cnt > 0, tmax, 0)), 0.0)
     width_px = cnt / params.bin_px
     central = np.abs(t_px - tc[b]) <= np.maximum(1.0, 0.25 * width_px[b])
     zb = _grouped_median(z[central], b[central], nb)
@@ -204,7 +238,7 @@ def model_stem(stem_id: int, mask: np.ndarray, depth_m: np.ndarray, intr: Intrin
     if abs(d @ n_up) < 0.17:  # within 10 degrees of lying on the soil
         return rejected(stem_id, "axis_parallel_to_soil")
     rays = P / np.linalg.norm(P, axis=1, keepdims=True)
-    sin_a = np.linalg.norm(np.cross(rays, d), axis=1)
+    sin_a = np.linalg.norm(_cross(rays, d), axis=1)
     A = P + rays * (r / np.maximum(sin_a, 0.3))[:, None]
     centre, d, keep = _robust_line(A)
     if d @ n_up < 0:
@@ -217,7 +251,7 @@ def model_stem(stem_id: int, mask: np.ndarray, depth_m: np.ndarray, intr: Intrin
     # the top bins). Meeting the apex pixel's ray with the axis would be ill-conditioned when the
     # camera looks down along the spear.
     s2 = s_c[keep]
-    top_sign = 1.0 if np.polyfit(s2, s_ax, 1)[0] >= 0 else -1.0
+    top_sign = 1.0 if np.dot(s2 - s2.mean(), s_ax - s_ax.mean()) >= 0 else -1.0
     order = np.argsort(s2 * top_sign)
     upper = order[-max(3, len(order) // 3):]
     ds2 = np.abs(np.diff(s2[upper][np.argsort(s2[upper])]))
@@ -242,7 +276,8 @@ def model_stem(stem_id: int, mask: np.ndarray, depth_m: np.ndarray, intr: Intrin
     t_lo = -(n_up @ c_lo + plane[3]) / (n_up @ d_lo)
     if soil_points is not None and len(soil_points):
         guess = c_lo + t_lo * d_lo
-        near = soil_points[np.linalg.norm(soil_points - guess, axis=1) < params.local_soil_radius_m]
+        dd = soil_points - guess
+        near = soil_points[np.einsum("ij,ij->i", dd, dd) < params.local_soil_radius_m ** 2]
         if len(near) >= 20:
             plane_l[3] = plane[3] - float(np.median(near @ n_up + plane[3]))
             t_lo = -(n_up @ c_lo + plane_l[3]) / (n_up @ d_lo)
@@ -252,7 +287,15 @@ def model_stem(stem_id: int, mask: np.ndarray, depth_m: np.ndarray, intr: Intrin
         return rejected(stem_id, "too_short")
     lowest = float(s_ax.min())
     base_seen = (lowest - s_bot) * (n_up @ d) < params.base_gap_m
+    if (lowest - s_bot) > params.max_base_gap_m:
+        return rejected(stem_id, "base_too_far")  # a guess that long is not a cut point
     top = centre + s_top * d
+    # The modelled apex must reproject onto the mask's far end; if not, the fit went wrong.
+    uv_top = np.array([top[0] / top[2] * intr.fx + intr.ppx, top[1] / top[2] * intr.fy + intr.ppy])
+    far = np.array([u[i_far], v[i_far]]) if (i_far := int(np.argmax(s_px * top_sign))) >= 0 else uv_top
+    span = float(s_px.max() - s_px.min())
+    if np.linalg.norm(uv_top - far) > max(8.0, 0.1 * span):
+        return rejected(stem_id, "inconsistent_top")
 
     best = None
     for n in ([n_sections] if n_sections else range(params.min_sections, params.max_sections + 1)):

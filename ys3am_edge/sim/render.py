@@ -252,6 +252,15 @@ def _boxes(masks: np.ndarray) -> tuple[list[list[float] | None], np.ndarray]:
     return boxes, counts
 
 
+def _seen_near(labels: np.ndarray, uv: np.ndarray, label: int, radius: int = 2) -> bool:
+    """Whether `label` is visible within `radius` pixels of pixel position uv."""
+    H, W = labels.shape
+    u, v = int(round(uv[0])), int(round(uv[1]))
+    if not (0 <= u < W and 0 <= v < H):
+        return False
+    return bool((labels[max(v - radius, 0):v + radius + 1, max(u - radius, 0):u + radius + 1] == label).any())
+
+
 def _r(v, nd=6):
     return [round(float(x), nd) for x in np.ravel(v)]
 
@@ -282,12 +291,7 @@ def _truth(scene, pose, intr, labels, cast, parent, w0, ws, weather, seed, index
         vis, am = int(vis_counts[k]), int(am_counts[k])
         amodal_box = am_boxes[k]
         axis_c = pose.to_camera(sp.axis)
-        base_px = project(axis_c[:1], intr)[0]
-        bu, bv = int(round(base_px[0])), int(round(base_px[1]))
-        base_visible = False
-        if 0 <= bu < W and 0 <= bv < H:
-            win = labels[max(bv - 2, 0):bv + 3, max(bu - 2, 0):bu + 3]
-            base_visible = bool((win == k + 1).any())
+        base_visible, tip_visible = (_seen_near(labels, project(axis_c[j:j + 1], intr)[0], k + 1) for j in (0, -1))
         spears.append({
             "id": k + 1,
             "cluster": sp.cluster,
@@ -302,6 +306,7 @@ def _truth(scene, pose, intr, labels, cast, parent, w0, ws, weather, seed, index
             "tip_m": _r(axis_c[-1]),
             "length_m": round(float(np.sum(np.linalg.norm(np.diff(sp.axis, axis=0), axis=1))), 6),
             "base_visible": base_visible,
+            "tip_visible": tip_visible,
             "cut_point_m": _r(pose.to_camera(sp.cut_point[None])[0]),
             "cut_height_m": scene.cut_height,
         })

@@ -1,0 +1,79 @@
+"""`ys3am-edge process`: one D435i capture (color, aligned depth, intrinsics, instance labels) to
+stem models and cut points, as JSON and optionally an overlay picture."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ys3am_edge.errors import UserError
+from ys3am_edge.geometry.frame import FrameGeometry, model_frame
+from ys3am_edge.geometry.stem import GeometryParams
+from ys3am_edge.types import Intrinsics
+
+
+def _read(path: Path, what: str, flags: int) -> np.ndarray:
+    if not path.exists():
+        raise UserError(f"{what} {path}: no such file")
+    data = np.fromfile(str(path), np.uint8)
+    img = cv2.imdecode(data, flags) if data.size else None
+    if img is None:
+        raise UserError(f"{what} {path}: not a readable image")
+    return img
+
+
+def load_capture(color: Path, depth: Path, intrinsics: Path, labels: Path | None):
+    intr = Intrinsics.load_json(intrinsics)
+    col = _read(color, "--color", cv2.IMREAD_COLOR)
+    dep = _read(depth, "--depth", cv2.IMREAD_UNCHANGED)
+    if dep.dtype != np.uint16 or dep.ndim != 2:
+        raise UserError(f"--depth {depth}: expected a 16-bit single-channel PNG in depth units, got "
+                        f"{dep.dtype} with shape {dep.shape}")
+    lab = None
+    if labels is not None:
+        lab = _read(labels, "--labels", cv2.IMREAD_UNCHANGED)
+        if lab.ndim != 2 or lab.dtype not in (np.uint8, np.uint16):
+            raise UserError(f"--labels {labels}: expected a single-channel 8- or 16-bit instance-label PNG, got "
+                            f"{lab.dtype} with shape {lab.shape}")
+    size = (intr.height, intr.width)
+    for name, img in (("--color", col), ("--depth", dep), ("--labels", lab)):
+        if img is not None and img.shape[:2] != size:
+            raise UserError(f"{name}: image is {img.shape[1]}x{img.shape[0]} but the intrinsics say "
+                            f"{intr.width}x{intr.height}")
+    return cv2.cvtColor(col, cv2.COLOR_BGR2RGB), dep, intr, lab
+
+
+def process_capture(color: np.ndarray, depth: np.ndarray, intr: Intrinsics, labels: np.ndarray,
+                    params: GeometryParams) -> FrameGeometry:
+    depth_m = depth.astype(np.float32) * np.float32(intr.depth_scale)
+    return model_frame(labels.astype(np.int64), depth_m, intr, params)
+
+
+def draw_overlay(color_rgb: np.ndarray, geo: FrameGeometry, intr: Intrinsics) -> np.ndarray:
+    """BGR picture: each section as its projected outline, bottom (cyan), top (yellow), cut point
+    (red cross), rejected stems' ids in grey."""
+    from ys3am_edge.sim.camera import project
+
+    out = cv2.cvtColor(color_rgb, cv2.COLOR_RGB2BGR)
+    for st in geo.stems:
+        if not st.ok:
+            continue
+        for sec in st.sections:
+            c = np.array(sec.center_m)
+            a = np.array(sec.axis)
+            side = np.cross(a, c / np.linalg.norm(c))
+            side /= np.linalg.norm(side) + 1e-12
+            h = 0.5 * sec.length_m * a
+            r = sec.radius_m * side
+            quad = np.array([c - h - r, c - h + r, c + h + r, c + h - r])
+            pts = np.round(project(quad, intr) * 4).astype(np.int32)
+            cv2.polylines(out, [pts], True, (0, 255, 0), 1, cv2.LINE_AA, shift=2)
+        for p, col in ((st.bottom_m, (255, 255, 0)), (st.top_m, (0, 255, 255))):
+            q = np.round(project(np.array([p]), intr)[0]).astype(int)
+            cv2.circle(out, tuple(q), 4, col, -1 if (col != (255, 255, 0) or st.base_seen) else 1)
+        q = np.round(project(np.array([st.cut_point_m]), intr)[0]).astype(int)
+        cv2.drawMarker(out, tuple(q), (0, 0, 255), cv2.MARKER_TILTED_CROSS, 10, 2)
+        cv2.putText(out, str(st.stem_id), tuple(q + [6, 0]), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1)
+    return out
