@@ -291,7 +291,7 @@ def _truth(scene, pose, intr, labels, cast, parent, w0, ws, weather, seed, index
         vis, am = int(vis_counts[k]), int(am_counts[k])
         amodal_box = am_boxes[k]
         axis_c = pose.to_camera(sp.axis)
-        base_visible, tip_visible = (_seen_near(labels, project(axis_c[j:j + 1], intr)[0], k + 1) for j in (0, -1))
+        base_visible, tip_visible = (_seen_near(labels, project(axis_c[[j]], intr)[0], k + 1) for j in (0, -1))
         spears.append({
             "id": k + 1,
             "cluster": sp.cluster,
