@@ -123,6 +123,10 @@ def build_parser() -> argparse.ArgumentParser:
     eg.add_argument("--seed", type=_int_in(0, 2**31 - 1), default=2024)
     eg.add_argument("--out", type=Path, help="also write the report (Markdown) here")
     eg.add_argument("--json", action="store_true", help="print the raw results as JSON")
+    ec = esub.add_parser("completion", help="depth completion: ours vs IP_BASIC vs librealsense hole filling")
+    ec.add_argument("--frames", type=_int_in(1, 5000), default=20)
+    ec.add_argument("--seed", type=_int_in(0, 2**31 - 1), default=7)
+    ec.add_argument("--out", type=Path, help="also write the report (Markdown) here")
 
     bench = sub.add_parser("bench", help="benchmarks (timings; never asserted in tests)")
     bsub = bench.add_subparsers(dest="bench_command", metavar="WHAT")
@@ -242,6 +246,17 @@ def cv2_write(path: Path, img) -> None:
 
 
 def _cmd_eval(args) -> int:
+    if args.eval_command == "completion":
+        from ys3am_edge.eval import completion
+
+        res = completion.run(args.frames, args.seed)
+        text = completion.report_markdown(res)
+        if args.out:
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            args.out.write_text(f"# Depth completion\n\nProduced by `ys3am-edge eval completion --frames {args.frames} "
+                                f"--seed {args.seed}`.\n\n" + text)
+        print(text)
+        return 0
     from ys3am_edge.eval.geometry import report_markdown, run_benchmark
 
     res = run_benchmark(frames=args.frames, seed=args.seed)

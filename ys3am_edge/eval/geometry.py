@@ -129,19 +129,21 @@ def report_markdown(res: dict) -> str:
                  f"| {s['paper']['adaptive']['graded']} / {sum(res['rejected']['paper'].values())} |")
     lines += ["", f"Rejections: ours {res['rejected']['ours']}, paper {res['rejected']['paper']}.", ""]
     bh = res["base_hidden"]
+    nan = float("nan")
     if bh["ours"].get("graded"):
         lines += [f"Spears whose base is hidden ({bh['ours']['graded']}): bottom-depth RMSE ours "
-                  f"{bh['ours']['bottom_depth_rmse_mm']:.2f} mm vs paper {bh['paper'].get('bottom_depth_rmse_mm', float('nan')):.2f} mm; "
+                  f"{bh['ours']['bottom_depth_rmse_mm']:.2f} mm vs paper "
+                  f"{bh['paper'].get('bottom_depth_rmse_mm', nan):.2f} mm; "
                   f"cut p95 ours {bh['ours']['cut_error_p95_mm']:.2f} mm vs paper "
-                  f"{bh['paper'].get('cut_error_p95_mm', float('nan')):.2f} mm.", ""]
+                  f"{bh['paper'].get('cut_error_p95_mm', nan):.2f} mm.", ""]
     lines += ["Tables 9-11 analogues (section count N): MAX(RMSE_i) mean, length RMSE, mean width error.", "",
               "| N | ours MAX(RMSE_i) mm | paper MAX(RMSE_i) mm | ours length RMSE mm | paper length RMSE mm "
               "| ours width err % | paper width err % |", "|---|---|---|---|---|---|---|"]
     for v in VARIANTS:
         o, p = s["ours"][v], s["paper"][v]
-        lines.append(f"| {v} | {o.get('max_rmse_mean_mm', float('nan')):.2f} | {p.get('max_rmse_mean_mm', float('nan')):.2f} | "
-                     f"{o.get('length_rmse_mm', float('nan')):.2f} | {p.get('length_rmse_mm', float('nan')):.2f} | "
-                     f"{o.get('width_error_mean_pct', float('nan')):.2f} | {p.get('width_error_mean_pct', float('nan')):.2f} |")
+        cells = [f"{x.get(k, nan):.2f}" for k in ("max_rmse_mean_mm", "length_rmse_mm", "width_error_mean_pct")
+                 for x in (o, p)]
+        lines.append(f"| {v} | " + " | ".join(cells) + " |")
     lines += ["", f"Completion + model, median per spear: {res['model_ms_per_spear_median']:.2f} ms "
               "(inside the benchmark; see `ys3am-edge bench geometry` for the isolated figure)."]
     return "\n".join(lines) + "\n"

@@ -5,7 +5,8 @@ edge pixels carry the flying pixels and the occlusion band); keep the valid dept
 eroded mask. The paper's V-channel filter is not repeated: the V channel of a colour-mapped depth
 is a monotonic function of depth, so it only removes a depth range, which the distance threshold
 already does (a filter around the spear's median depth was tried and dropped: a spear seen along
-its length spans 30 cm of depth, and such a filter discarded its far end). Then fill the rest of the mask by repeated dilation with a 9x9 ellipse, nearest depth winning (as
+its length spans 30 cm of depth, and such a filter discarded its far end).
+Then fill the rest of the mask by repeated dilation with a 9x9 ellipse, nearest depth winning (as
 IP_BASIC does by dilating inverted depth), until no hole is left, the largest change falls under
 `threshold_m`, or `max_iterations` is reached.
 
