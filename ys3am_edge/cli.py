@@ -21,28 +21,28 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(2)
 
 
-def _int_in(lo: int, hi: int):
-    def parse(text: str) -> int:
+def _number_in(kind: type, lo: float, hi: float):
+    """argparse type: a `kind` (int or float) within [lo, hi], else a one-line error."""
+    noun = "an integer" if kind is int else "a number"
+
+    def parse(text: str):
         try:
-            v = int(text)
+            v = kind(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+            raise argparse.ArgumentTypeError(f"{text!r} is not {noun}") from None
         if not lo <= v <= hi:
-            raise argparse.ArgumentTypeError(f"{v} is out of range {lo}..{hi}")
+            rng = f"{lo}..{hi}" if kind is int else f"{lo:g}..{hi:g}"
+            raise argparse.ArgumentTypeError(f"{v} is out of range {rng}")
         return v
     return parse
+
+
+def _int_in(lo: int, hi: int):
+    return _number_in(int, lo, hi)
 
 
 def _float_in(lo: float, hi: float):
-    def parse(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-        if not lo <= v <= hi:
-            raise argparse.ArgumentTypeError(f"{v} is out of range {lo:g}..{hi:g}")
-        return v
-    return parse
+    return _number_in(float, lo, hi)
 
 
 def _augment_list(text: str) -> tuple[str, ...]:
