@@ -115,6 +115,20 @@ def _grouped_median(values: np.ndarray, groups: np.ndarray, n: int) -> np.ndarra
     return out
 
 
+def _grouped_quantile(values: np.ndarray, groups: np.ndarray, n: int, q: float) -> np.ndarray:
+    """The q-quantile (nearest rank) of `values` per group 0..n-1 (nan for empty groups)."""
+    out = np.full(n, np.nan)
+    if len(values) == 0:
+        return out
+    order = np.lexsort((values, groups))
+    counts = np.bincount(groups, minlength=n)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    has = counts > 0
+    pick = starts[has] + np.minimum((q * (counts[has] - 1) + 0.5).astype(np.int64), counts[has] - 1)
+    out[has] = values[order][pick]
+    return out
+
+
 def _sections(A: np.ndarray, s: np.ndarray, r: np.ndarray, s_bot: float, s_top: float, n: int,
               centre: np.ndarray, d: np.ndarray):
     """N sections between s_bot and s_top of axis points A (param s along d from centre).
@@ -147,7 +161,8 @@ def _sections(A: np.ndarray, s: np.ndarray, r: np.ndarray, s_bot: float, s_top: 
         off = dev - (dev * dirs[k]).sum(axis=1, keepdims=True) * dirs[k]
         sq = np.bincount(k, (off ** 2).sum(axis=1), n)
         rmse[full] = np.sqrt(sq[full] / cnt[full])
-    radii = _grouped_median(rk, k, n)
+    # Occluders only ever narrow a bin's width: an upper quantile resists them better than the median.
+    radii = _grouped_quantile(rk, k, n, 0.7)
     return centres, dirs, radii, rmse, edges
 
 
@@ -310,7 +325,13 @@ def model_stem_pixels(stem_id: int, us: np.ndarray, vs: np.ndarray, depth_m: np.
     if not have.any():
         return rejected(stem_id, "no_width")
     idx_have = np.nonzero(have)[0]
-    rad = rad[idx_have[np.abs(np.arange(n)[:, None] - idx_have[None]).argmin(axis=1)]]
+    if len(idx_have) >= 2:
+        # Sections without visible width (a hidden base) follow the taper of those with it.
+        mids = np.arange(n, dtype=float)
+        slope, icpt = np.polyfit(mids[idx_have], rad[idx_have], 1)
+        rad = np.where(have, rad, np.clip(icpt + slope * mids, rad[idx_have].min(), rad[idx_have].max() * 1.3))
+    else:
+        rad = np.full(n, rad[idx_have[0]])
     poly = np.vstack([bottom, cen, top])
     seg_len = np.linalg.norm(np.diff(poly, axis=0), axis=1)
     length = float(seg_len.sum())
