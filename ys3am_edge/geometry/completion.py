@@ -2,7 +2,8 @@
 
 Steps: drop depth beyond the 2 m distance threshold; erode the spear mask with a 3x3 ellipse (its
 edge pixels carry the flying pixels and the occlusion band); keep the valid depth inside the
-eroded mask. The paper's V-channel filter is not repeated: the V channel of a colour-mapped depth
+eroded mask, less isolated pixels (under a fifth of their 5x5 neighbourhood valid: flying pixels and
+the D435i's near-range garbage). The paper's V-channel filter is not repeated: the V channel of a colour-mapped depth
 is a monotonic function of depth, so it only removes a depth range, which the distance threshold
 already does (a filter around the spear's median depth was tried and dropped: a spear seen along
 its length spans 30 cm of depth, and such a filter discarded its far end).
@@ -45,6 +46,10 @@ def complete_depth(depth_m: np.ndarray, mask: np.ndarray, params: CompletionPara
         eroded = mask.astype(bool)
     d = depth_m.astype(np.float32)
     seed = eroded & (d > 0) & (d < params.max_distance_m)
+    # Isolated valid pixels inside a hole are flying pixels or near-range garbage, not depth: a
+    # seed needs at least a fifth of its 5x5 neighbourhood valid too.
+    density = cv2.boxFilter(seed.astype(np.float32), -1, (5, 5), normalize=True, borderType=cv2.BORDER_CONSTANT)
+    seed &= density >= 0.2
     n_seed = int(seed.sum())
     filled = np.where(seed, d, np.float32(0))
     if n_seed == 0:

@@ -13,8 +13,9 @@ Our method (`model_stem`), each step chosen by measurement on the simulator (doc
    being the bin's radius from the mask width at its depth. (A circle fitted to the visible arc,
    three-point or least-squares, is dominated by depth noise at these radii: ~1 mm noise on a
    4-10 mm radius; the silhouette width is far steadier.)
-4. Top key point: the mask pixel furthest along the axis at the top end, its ray met with the
-   axis. Bottom key point: where the axis meets the soil plane, its offset refined on soil within
+4. Top key point: the mask's far end. Seen from the side, its pixel's ray met with the axis; seen
+   along the stem (ray within 35 degrees of the axis, where that is ill-conditioned), the last
+   bin with depth plus the remaining mask length at the local metres per pixel. Bottom key point: where the axis meets the soil plane, its offset refined on soil within
    5 cm of the spear (median), so a base hidden by weeds or a clod is still found; `base_seen`
    says whether the lowest visible part of the spear reaches the soil.
 5. N equal sections between bottom and top (N = 4, 5, ... 10 until MAX(RMSE_i) < epsilon,
@@ -30,7 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ys3am_edge.geometry.completion import CompletionParams, complete_depth
-from ys3am_edge.geometry.deproject import deproject
+from ys3am_edge.geometry.deproject import deproject, normalized_rays
 from ys3am_edge.types import Intrinsics, Section, StemModel
 
 NAN3 = (float("nan"),) * 3
@@ -208,10 +209,12 @@ def model_stem_pixels(stem_id: int, us: np.ndarray, vs: np.ndarray, depth_m: np.
     filled, n_seed = complete_depth(depth_m[y0:y1, x0:x1], roi_mask, params.completion)
     if n_seed < params.min_depth_pixels:
         return rejected(stem_id, "too_few_depth")
+    # The 2D analysis (bins, widths, the mask's far end) uses every mask pixel; depth only where
+    # the completion reached (a spear in another object's stereo shadow can lack it for most of
+    # its length, and its mask still says where it goes).
     z = filled[vs - y0, us - x0].astype(np.float64)
-    ok = z > 0
-    u, v, z = us[ok].astype(np.float64), vs[ok].astype(np.float64), z[ok]
-    if len(u) < params.min_mask_pixels:
+    u, v = us.astype(np.float64), vs.astype(np.float64)
+    if int((z > 0).sum()) < params.min_depth_pixels:
         return rejected(stem_id, "too_few_depth")
 
     # 2D principal axis and bins along it.
@@ -231,7 +234,7 @@ def model_stem_pixels(stem_id: int, us: np.ndarray, vs: np.ndarray, depth_m: np.
     np.maximum.at(tmax, b, t_px)
     tc = np.where(cnt > 0, 0.5 * (np.where(cnt > 0, tmin, 0) + np.where(cnt > 0, tmax, 0)), 0.0)
     width_px = cnt / params.bin_px
-    central = np.abs(t_px - tc[b]) <= np.maximum(1.0, 0.25 * width_px[b])
+    central = (np.abs(t_px - tc[b]) <= np.maximum(1.0, 0.25 * width_px[b])) & (z > 0)
     zb = _grouped_median(z[central], b[central], nb)
     good = np.isfinite(zb) & (cnt > 0)
     good[[0, nb - 1]] = False  # end bins are partial
@@ -272,8 +275,19 @@ def model_stem_pixels(stem_id: int, us: np.ndarray, vs: np.ndarray, depth_m: np.
     ds2 = np.abs(np.diff(s2[upper][np.argsort(s2[upper])]))
     dax = np.abs(np.diff(s_ax[upper][np.argsort(s2[upper])]))
     m_per_px = float(np.sum(dax) / max(np.sum(ds2), 1e-9))
-    extra_px = max(float(np.max(s_px * top_sign)) - float(np.max(s2 * top_sign)), 0.0)
+    i_far = int(np.argmax(s_px * top_sign))
+    extra_px = max(float(s_px[i_far] * top_sign) - float(np.max(s2 * top_sign)), 0.0)
     s_top = float(s_ax[order[-1]]) + extra_px * m_per_px
+    # Where the camera sees the spear from the side, meeting the far-end pixel's ray with the axis
+    # is exact for a straight spear and does not assume a constant scale over a long extension.
+    ray = np.array([*normalized_rays(u[i_far], v[i_far], intr), 1.0])
+    ray /= np.linalg.norm(ray)
+    cos_ra = float(ray @ d)
+    if abs(cos_ra) < np.cos(np.radians(35.0)) and extra_px > 0:
+        # Closest point on the line centre + s d to the ray t * ray.
+        s_ray = (cos_ra * (ray @ centre) - d @ centre) / (1.0 - cos_ra * cos_ra)
+        if s_ray > float(s_ax[order[-1]]):
+            s_top = s_ray
 
     # Bottom: the axis meets the soil. The line through the lowest third of the visible axis is
     # extended (a bent spear's base follows its lower part, not its overall line), to the soil
@@ -307,7 +321,7 @@ def model_stem_pixels(stem_id: int, us: np.ndarray, vs: np.ndarray, depth_m: np.
     top = centre + s_top * d
     # The modelled apex must reproject onto the mask's far end; if not, the fit went wrong.
     uv_top = np.array([top[0] / top[2] * intr.fx + intr.ppx, top[1] / top[2] * intr.fy + intr.ppy])
-    far = np.array([u[i_far], v[i_far]]) if (i_far := int(np.argmax(s_px * top_sign))) >= 0 else uv_top
+    far = np.array([u[i_far], v[i_far]])
     span = float(s_px.max() - s_px.min())
     if np.linalg.norm(uv_top - far) > max(8.0, 0.1 * span):
         return rejected(stem_id, "inconsistent_top")
