@@ -318,6 +318,31 @@ def model_stem_pixels(stem_id: int, us: np.ndarray, vs: np.ndarray, depth_m: np.
     base_seen = (lowest - s_bot) * (n_up @ d) < params.base_gap_m
     if (lowest - s_bot) > params.max_base_gap_m:
         return rejected(stem_id, "base_too_far")  # a guess that long is not a cut point
+    if base_seen:
+        # The mask shows where the spear enters the soil: the ray through its bottom-end centre
+        # meets the soil at the stem's front; the axis is one radius further back. Laterally this
+        # is far better than extending a 3D line fitted to noisy depth.
+        end = int(np.argmin(s_px * top_sign))
+        s_end = float(s_px[end])
+        # The centreline near the end, from the full bins next to it (the end bin itself is cut
+        # obliquely by the soil line and would pull the centre sideways).
+        filled_bins = np.nonzero(cnt > 0)[0]
+        near_end = filled_bins[np.argsort(np.abs(filled_bins - b[end]))][1:7]
+        s_bins = s_px.min() + (near_end + 0.5) * params.bin_px
+        t_end = float(np.polyval(np.polyfit(s_bins, tc[near_end], 1), s_end)) if len(near_end) >= 3 \
+            else float(tc[b[end]])
+        ub = c2 + s_end * e + t_end * n2
+        ray_b = np.array([*normalized_rays(ub[0], ub[1], intr), 1.0])
+        den = float(n_up @ ray_b)
+        if abs(den) > 1e-6:
+            hit = ray_b * (-plane_l[3] / den)
+            horiz = ray_b / np.linalg.norm(ray_b)
+            horiz = horiz - (horiz @ n_up) * n_up
+            r0 = float(np.median(r[np.argsort(s_ax)[:3]]))
+            cand = hit + r0 * horiz / max(np.linalg.norm(horiz), 1e-9)
+            if np.linalg.norm(cand - bottom) < 0.03:  # agrees with the 3D line: take it
+                bottom = cand
+                s_bot = float((bottom - centre) @ d)
     top = centre + s_top * d
     # The modelled apex must reproject onto the mask's far end; if not, the fit went wrong.
     uv_top = np.array([top[0] / top[2] * intr.fx + intr.ppx, top[1] / top[2] * intr.fy + intr.ppy])
