@@ -162,8 +162,21 @@ def _sections(A: np.ndarray, s: np.ndarray, r: np.ndarray, s_bot: float, s_top: 
         off = dev - (dev * dirs[k]).sum(axis=1, keepdims=True) * dirs[k]
         sq = np.bincount(k, (off ** 2).sum(axis=1), n)
         rmse[full] = np.sqrt(sq[full] / cnt[full])
-    # Occluders only ever narrow a bin's width: an upper quantile resists them better than the median.
-    radii = _grouped_quantile(rk, k, n, 0.7)
+    # Radius at each section's middle from a straight line r(s) through its bins (the stem tapers,
+    # fast in the head), after dropping bins an occluder narrowed (under 85 % of the section's
+    # 70th percentile); sections with under 3 such bins keep the percentile itself.
+    wk = np.isfinite(rk)  # bins near the mask ends carry no width
+    upper = _grouped_quantile(rk[wk], k[wk], n, 0.7)
+    use = wk & (rk >= 0.85 * np.nan_to_num(upper[k], nan=np.inf))
+    kk, ss, rr = k[use], s[inside][use], rk[use]
+    c = np.bincount(kk, minlength=n).astype(float)
+    S1, S2 = np.bincount(kk, ss, n), np.bincount(kk, ss * ss, n)
+    R1, SR = np.bincount(kk, rr, n), np.bincount(kk, ss * rr, n)
+    den = c * S2 - S1 * S1
+    fit = (c >= 3) & (np.abs(den) > 1e-18)
+    slope = np.where(fit, (c * SR - S1 * R1) / np.where(fit, den, 1.0), 0.0)
+    icpt = np.where(c > 0, (R1 - slope * S1) / np.maximum(c, 1), 0.0)
+    radii = np.where(fit, icpt + slope * mids, upper)
     return centres, dirs, radii, rmse, edges
 
 
