@@ -377,13 +377,26 @@ def model_stem_pixels(stem_id: int, us: np.ndarray, vs: np.ndarray, depth_m: np.
     if not have.any():
         return rejected(stem_id, "no_width")
     idx_have = np.nonzero(have)[0]
-    if len(idx_have) >= 2:
-        # Sections without visible width (a hidden base) follow the taper of those with it.
-        mids = np.arange(n, dtype=float)
-        slope, icpt = np.polyfit(mids[idx_have], rad[idx_have], 1)
-        rad = np.where(have, rad, np.clip(icpt + slope * mids, rad[idx_have].min(), rad[idx_have].max() * 1.3))
+    # The stem's taper: a line r(s) through all its bins below the head, refitted twice without
+    # the bins more than 10 % under it (occluders only ever narrow a bin). A section with no width
+    # of its own (a hidden base) or one narrower than 80 % of the taper (an occluder over most of
+    # it) takes the taper's value at its middle.
+    mids_s = 0.5 * (edges[:-1] + edges[1:])
+    body = s_ax < s_bot + 0.85 * (s_top - s_bot)
+    taper = None
+    if body.sum() >= 4:
+        sel = body.copy()
+        for _ in range(3):
+            slope, icpt = np.polyfit(s_ax[sel], r[sel], 1)
+            line = icpt + slope * s_ax
+            sel = body & (r >= 0.9 * line)
+            if sel.sum() < 4:
+                break
+        taper = np.clip(icpt + slope * mids_s, 0.5 * np.nanmin(rad), 1.5 * np.nanmax(rad))
+    if taper is not None:
+        rad = np.where(~have | (rad < 0.8 * taper), taper, rad)
     else:
-        rad = np.full(n, rad[idx_have[0]])
+        rad = rad[idx_have[np.abs(np.arange(n)[:, None] - idx_have[None]).argmin(axis=1)]]
     poly = np.vstack([bottom, cen, top])
     seg_len = np.linalg.norm(np.diff(poly, axis=0), axis=1)
     length = float(seg_len.sum())
