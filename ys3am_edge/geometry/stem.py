@@ -1,27 +1,34 @@
 """One spear from its mask and depth: axis, key points, adaptive sections, base on the soil, cut point.
 
-Our method (`model_stem`), each step chosen by measurement on the simulator (docs/geometry.md):
+Our method (`model_stem`), each step chosen by measurement on the simulator
+(`ys3am-edge eval geometry`, docs/geometry-accuracy.md):
 
 1. Depth completion inside the mask (completion.py).
-2. The mask is cut into 3 px bins along its 2D principal axis. Per bin: the mid-point of the
-   mask's extent across the axis (a centreline that follows a curved spear), the mask width from
-   its area (pixel count / bin length: unbiased whatever the spear's angle in the image), and the
-   median completed depth of the central band. Deprojected, these are points on the spear's front
-   ridge line.
-3. A robust 3D line (SVD, residuals over 3 MAD rejected) through them gives the axis direction.
-   Each ridge point is pushed back along its pixel ray by r / sin(ray, axis) onto the axis, r
-   being the bin's radius from the mask width at its depth. (A circle fitted to the visible arc,
-   three-point or least-squares, is dominated by depth noise at these radii: ~1 mm noise on a
-   4-10 mm radius; the silhouette width is far steadier.)
+2. The mask is cut into 3 px bins along its 2D principal axis (all mask pixels; depth only where
+   the completion reached). Per bin: the mid-point of the mask's extent across the axis (a
+   centreline that follows a curved spear), the mask width from its area (pixel count / bin
+   length: unbiased whatever the spear's angle in the image), and the median completed depth of
+   the central band. Deprojected, these are points on the spear's front ridge line.
+3. A robust 3D line (principal axis; points over 3 MAD and 12 mm off dropped) gives the axis
+   direction. Each ridge point is pushed back along its pixel ray by r / sin(ray, axis) onto the
+   axis, r being the bin's radius from the mask width at its depth. (A circle fitted to the
+   visible arc, three-point or least-squares, is dominated by depth noise at these radii: ~1 mm
+   noise on a 4-10 mm radius; the silhouette width is far steadier. The paper's three-point
+   circles measure 137 % mean width error on the benchmark.)
 4. Top key point: the mask's far end. Seen from the side, its pixel's ray met with the axis; seen
    along the stem (ray within 35 degrees of the axis, where that is ill-conditioned), the last
-   bin with depth plus the remaining mask length at the local metres per pixel. Bottom key point: where the axis meets the soil plane, its offset refined on soil within
-   5 cm of the spear (median), so a base hidden by weeds or a clod is still found; `base_seen`
-   says whether the lowest visible part of the spear reaches the soil.
-5. N equal sections between bottom and top (N = 4, 5, ... 10 until MAX(RMSE_i) < epsilon,
+   bin with depth plus the remaining mask length at the local metres per pixel.
+5. Bottom key point: where the line through the lowest third of the axis meets the soil plane,
+   its offset refined on soil within 5 cm (median), so a base hidden by weeds or a clod is still
+   found. When the visible spear reaches the soil (`base_seen`), the ray through the mask's
+   bottom-end centreline meets the soil at the stem's front and the base is one radius behind:
+   laterally better than extending a line through noisy depth.
+6. N equal sections between bottom and top (N = 4, 5, ... 10 until MAX(RMSE_i) < epsilon,
    paper §2.6.4): each a local line through its axis points (batched covariance eigen-solve),
-   its radius the median of its bins', RMSE_i the RMS offset of its axis points from its line.
-6. Cut point: on the section polyline at `cut_height_m` above the soil (below it if negative).
+   RMSE_i the RMS offset of its axis points from its line; its radius from a line r(s) through its
+   unoccluded bins, or from the stem's robust taper where it has no width or an occluder narrowed
+   it (occluders only ever narrow the silhouette).
+7. Cut point: on the section polyline at `cut_height_m` above the soil (below it if negative).
 """
 
 from __future__ import annotations
