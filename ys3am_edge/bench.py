@@ -76,4 +76,4 @@ def bench_geometry(frames: int = 20, seed: int = 2024) -> dict:
             per.append(best)
     per = np.array(per)
     return {"spears": len(per), "median_ms": float(np.median(per)), "p95_ms": float(np.percentile(per, 95)),
-            "soil_plane_median_ms": float(np.median(soil)), "steps_ms": {}}
+            "soil_plane_median_ms": float(np.median(soil))}

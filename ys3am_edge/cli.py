@@ -277,7 +277,6 @@ def _cmd_bench(args) -> int:
         print(f"completion + section model, one core, {r['spears']} spears in {args.frames} frames: median "
               f"{r['median_ms']:.2f} ms per spear, p95 {r['p95_ms']:.2f} ms (goal <= 1 ms median); "
               f"soil plane {r['soil_plane_median_ms']:.2f} ms per frame")
-        print("  median ms per step: " + ", ".join(f"{k} {v:.3f}" for k, v in r["steps_ms"].items()))
         return 0
     result = bench_sim(args.frames, args.resolution, args.seed, args.repeats)
     if args.json:

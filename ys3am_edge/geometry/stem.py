@@ -80,6 +80,15 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
                      a[:, 0] * b[1] - a[:, 1] * b[0]], axis=1)
 
 
+def _linefit(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """Least-squares slope and intercept of y = a x + b (np.polyfit costs ~50 us a call)."""
+    xm, ym = float(x.mean()), float(y.mean())
+    dx = x - xm
+    sxx = float(dx @ dx)
+    a = float(dx @ (y - ym)) / sxx if sxx > 0 else 0.0
+    return a, ym - a * xm
+
+
 def _median(x: np.ndarray) -> float:
     """np.median without its fixed overhead (it dominates on the ~100 values used here)."""
     n = len(x)
@@ -328,7 +337,7 @@ def model_stem_pixels(stem_id: int, us: np.ndarray, vs: np.ndarray, depth_m: np.
         dd = soil_points - guess
         near = soil_points[np.einsum("ij,ij->i", dd, dd) < params.local_soil_radius_m ** 2]
         if len(near) >= 20:
-            plane_l[3] = plane[3] - float(np.median(near @ n_up + plane[3]))
+            plane_l[3] = plane[3] - _median(near @ n_up + plane[3])
             t_lo = -(n_up @ c_lo + plane_l[3]) / (n_up @ d_lo)
     bottom = c_lo + t_lo * d_lo
     s_bot = float((bottom - centre) @ d)
@@ -349,7 +358,7 @@ def model_stem_pixels(stem_id: int, us: np.ndarray, vs: np.ndarray, depth_m: np.
         filled_bins = np.nonzero(cnt > 0)[0]
         near_end = filled_bins[np.argsort(np.abs(filled_bins - b[end]))][1:7]
         s_bins = s_px.min() + (near_end + 0.5) * params.bin_px
-        t_end = float(np.polyval(np.polyfit(s_bins, tc[near_end], 1), s_end)) if len(near_end) >= 3 \
+        t_end = float(np.polyval(_linefit(s_bins, tc[near_end]), s_end)) if len(near_end) >= 3 \
             else float(tc[b[end]])
         ub = c2 + s_end * e + t_end * n2
         ray_b = np.array([*normalized_rays(ub[0], ub[1], intr), 1.0])
@@ -358,7 +367,7 @@ def model_stem_pixels(stem_id: int, us: np.ndarray, vs: np.ndarray, depth_m: np.
             hit = ray_b * (-plane_l[3] / den)
             horiz = ray_b / np.linalg.norm(ray_b)
             horiz = horiz - (horiz @ n_up) * n_up
-            r0 = float(np.median(r[np.argsort(s_ax)[:3]]))
+            r0 = _median(r[np.argsort(s_ax)[:3]])
             cand = hit + r0 * horiz / max(np.linalg.norm(horiz), 1e-9)
             if np.linalg.norm(cand - bottom) < 0.03:  # agrees with the 3D line: take it
                 bottom = cand
@@ -394,7 +403,7 @@ def model_stem_pixels(stem_id: int, us: np.ndarray, vs: np.ndarray, depth_m: np.
     if body.sum() >= 4:
         sel = body.copy()
         for _ in range(3):
-            slope, icpt = np.polyfit(s_ax[sel], r[sel], 1)
+            slope, icpt = _linefit(s_ax[sel], r[sel])
             line = icpt + slope * s_ax
             sel = body & (r >= 0.9 * line)
             if sel.sum() < 4:
