@@ -7,14 +7,10 @@ not cut by the image border is graded against the simulator's exact truth.
 
 from __future__ import annotations
 
-import time
-from dataclasses import replace
-
 import numpy as np
 
-from ys3am_edge.geometry.frame import model_frame, near_spears, soil_points
+from ys3am_edge.geometry.frame import model_frame
 from ys3am_edge.geometry.paper import model_stem_paper
-from ys3am_edge.geometry.soil import fit_soil_plane
 from ys3am_edge.geometry.stem import GeometryParams, model_stem
 from ys3am_edge.progress import Progress
 from ys3am_edge.sim.render import RenderSettings, render_frame
@@ -64,19 +60,17 @@ def run_benchmark(frames: int = 60, seed: int = 2024, min_visible: float = 0.5, 
     results = {m: {v: [] for v in VARIANTS} for m in ("ours", "paper")}
     weathers = {"sunny": 0, "cloudy": 0}
     rejected: dict[str, dict[str, int]] = {"ours": {}, "paper": {}}
-    times = []
+    per_stem: list[float] = []
     tip_hidden = 0
     progress = Progress(frames, "geometry benchmark", "frames")
     for i in range(frames):
         weather = ("sunny", "cloudy")[i % 2]
         f = render_frame(seed, i, RenderSettings(weather=weather, cut_height_m=params.cut_height_m))
         depth = f.depth.astype(np.float32) * np.float32(f.intrinsics.depth_scale)
-        t0 = time.perf_counter()
         geo = model_frame(f.labels, depth, f.intrinsics, params)
-        times.append((geo.timing_ms["stems"], len(geo.stems)))
-        pts = near_spears(soil_points(depth, f.labels > 0, f.intrinsics), f.labels, depth, f.intrinsics)
-        plane, _ = fit_soil_plane(pts)
-        del t0
+        if geo.stems:
+            per_stem.append(geo.timing_ms["per_stem"])
+        plane, pts = geo.soil_plane, geo.soil_points
         ours = {s.stem_id: s for s in geo.stems}
         for sp in f.truth["spears"]:
             if sp["visible_fraction"] < min_visible or sp["visible_pixels"] < min_pixels:
@@ -99,15 +93,13 @@ def run_benchmark(frames: int = 60, seed: int = 2024, min_visible: float = 0.5, 
                         continue
                     results[method][variant].append(g)
         progress.update()
-    per_stem = np.array([t for t, n in times for _ in range(n)]) / np.array([max(n, 1) for t, n in times
-                                                                              for _ in range(n)])
     return {"frames": frames, "seed": seed, "spears_graded": weathers, "min_visible": min_visible,
             "tip_hidden_skipped": tip_hidden,
             "rejected": rejected,
             "summary": {m: {v: _summary(results[m][v]) for v in VARIANTS} for m in results},
             "base_hidden": {m: _summary([r for r in results[m]["adaptive"] if not r["base_seen_true"]])
                             for m in results},
-            "model_ms_per_spear_median": float(np.median(per_stem)) if len(per_stem) else float("nan")}
+            "model_ms_per_spear_median": float(np.median(per_stem)) if per_stem else float("nan")}
 
 
 GOALS = {"length_rmse_mm": 5.0, "bottom_depth_rmse_mm": 5.0, "top_depth_rmse_mm": 10.0,
@@ -147,7 +139,3 @@ def report_markdown(res: dict) -> str:
     lines += ["", f"Completion + model, median per spear: {res['model_ms_per_spear_median']:.2f} ms "
               "(inside the benchmark; see `ys3am-edge bench geometry` for the isolated figure)."]
     return "\n".join(lines) + "\n"
-
-
-def default_params() -> GeometryParams:
-    return replace(GeometryParams())

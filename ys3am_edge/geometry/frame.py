@@ -20,6 +20,7 @@ class FrameGeometry:
     soil_plane: np.ndarray | None
     soil_rms_m: float
     timing_ms: dict = field(default_factory=dict)
+    soil_points: np.ndarray | None = None  # the (subsampled) soil points the stems' local offsets used
 
     def to_json(self) -> dict:
         plane = None if self.soil_plane is None else [round(float(x), 6) for x in self.soil_plane]
@@ -77,4 +78,4 @@ def model_frame(labels: np.ndarray, depth_m: np.ndarray, intr: Intrinsics,
             stems.append(rejected(k, f"model_error:{type(err).__name__}"))
     timing["stems"] = (time.perf_counter() - t1) * 1e3
     timing["per_stem"] = timing["stems"] / max(len(ids), 1)
-    return FrameGeometry(stems, plane, rms, timing)
+    return FrameGeometry(stems, plane, rms, timing, local)

@@ -41,8 +41,6 @@ from ys3am_edge.geometry.completion import CompletionParams, complete_depth
 from ys3am_edge.geometry.deproject import deproject, normalized_rays
 from ys3am_edge.types import Intrinsics, Section, StemModel
 
-NAN3 = (float("nan"),) * 3
-
 
 @dataclass(frozen=True)
 class GeometryParams:
