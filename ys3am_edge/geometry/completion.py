@@ -8,8 +8,10 @@ is a monotonic function of depth, so it only removes a depth range, which the di
 already does (a filter around the spear's median depth was tried and dropped: a spear seen along
 its length spans 30 cm of depth, and such a filter discarded its far end).
 Then fill the rest of the mask by repeated dilation with a 9x9 ellipse, nearest depth winning (as
-IP_BASIC does by dilating inverted depth), until no hole is left, the largest change falls under
-`threshold_m`, or `max_iterations` is reached.
+IP_BASIC does by dilating inverted depth), until no hole is left, nothing more can be filled, or
+`max_iterations` is reached. (The paper stops when the largest change falls under a threshold;
+here a pixel, once filled, never changes again, so the largest change is zero exactly when nothing
+new was filled.)
 
 Also here, for the side-by-side measurement: `ip_basic_fill_in_fast`, a reimplementation of
 IP_BASIC's fast fill (whole image, no mask) scaled to metres.
@@ -30,7 +32,6 @@ ELLIPSE9 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (9, 9))
 class CompletionParams:
     max_distance_m: float = 2.0
     max_iterations: int = 8
-    threshold_m: float = 0.0005
 
 
 def complete_depth(depth_m: np.ndarray, mask: np.ndarray, params: CompletionParams = CompletionParams()
@@ -51,22 +52,22 @@ def complete_depth(depth_m: np.ndarray, mask: np.ndarray, params: CompletionPara
     density = cv2.boxFilter(seed.astype(np.float32), -1, (5, 5), normalize=True, borderType=cv2.BORDER_CONSTANT)
     seed &= density >= 0.2
     n_seed = int(seed.sum())
-    filled = np.where(seed, d, np.float32(0))
     if n_seed == 0:
-        return filled, 0
+        return np.zeros_like(d), 0
+    # Work on inverted depth (0 = empty), so that dilation lets the nearest surface win.
     inv_max = np.float32(params.max_distance_m + 1.0)
+    inv = np.where(seed, inv_max - d, np.float32(0))
     for _ in range(params.max_iterations):
-        holes = mask & (filled <= 0)
+        holes = mask & (inv <= 0)
         if not holes.any():
             break
-        inv = np.where(filled > 0, inv_max - filled, np.float32(0))
         grown = cv2.dilate(inv, ELLIPSE9)
-        new = np.where(holes & (grown > 0), inv_max - grown, filled)
-        change = float(np.abs(new - filled)[holes].max()) if holes.any() else 0.0
-        filled = new
-        if change < params.threshold_m:
+        take = holes & (grown > 0)
+        if not take.any():
             break
-    return np.where(mask, filled, np.float32(0)), n_seed
+        inv[take] = grown[take]
+    filled = np.where(mask & (inv > 0), inv_max - inv, np.float32(0))
+    return filled, n_seed
 
 
 def ip_basic_fill_in_fast(depth_m: np.ndarray, max_depth: float = 2.0) -> np.ndarray:

@@ -276,7 +276,10 @@ def model_stem_pixels(stem_id: int, us: np.ndarray, vs: np.ndarray, depth_m: np.
     mpp = np.hypot(n2[0] / intr.fx, n2[1] / intr.fy)
     r = 0.5 * width_px[idx] * zb[idx] * mpp
     r = 0.5 * width_px[idx] * (zb[idx] + r) * mpp  # the silhouette is at the axis' depth
-    centre, d, keep = _robust_line(P)
+    # The ridge line only sets the viewing angle of the push below; one unweighted fit suffices
+    # (the robust fit follows, on the axis points).
+    q3 = P - P.mean(axis=0)
+    d = np.linalg.eigh(q3.T @ q3)[1][:, -1]
     n_up = plane[:3]
     if d @ n_up < 0:
         d = -d
