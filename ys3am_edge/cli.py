@@ -128,6 +128,13 @@ def build_parser() -> argparse.ArgumentParser:
     ec.add_argument("--seed", type=_int_in(0, 2**31 - 1), default=7)
     ec.add_argument("--out", type=Path, help="also write the report (Markdown) here")
 
+    data = sub.add_parser("data", help="inspect training/evaluation datasets (YOLO-seg folders, COCO JSON)")
+    dsub = data.add_subparsers(dest="data_command", metavar="ACTION")
+    dsub.required = True
+    dcheck = dsub.add_parser("check", help="count images and instances, list every skipped label line")
+    dcheck.add_argument("data", help="DIR[,DIR...]: YOLO folders, COCO JSON files, or folders with coco.json")
+    dcheck.add_argument("--json", action="store_true")
+
     bench = sub.add_parser("bench", help="benchmarks (timings; never asserted in tests)")
     bsub = bench.add_subparsers(dest="bench_command", metavar="WHAT")
     bsub.required = True
@@ -245,6 +252,22 @@ def cv2_write(path: Path, img) -> None:
         raise UserError(f"{path}: cannot write")
 
 
+def _cmd_data(args) -> int:
+    from ys3am_edge.data import read_any
+
+    ds = read_any(args.data)
+    summ = ds.summary()
+    if args.json:
+        print(json.dumps({**summ, "problem_lines": ds.problems}))
+        return 0
+    print(f"{args.data}: {summ['images']} images, {summ['instances']} instances, {summ['empty_label_files']} empty "
+          f"label files, {summ['missing_label_files']} images without a label file, "
+          f"{summ['problems']} label lines skipped")
+    for line in ds.problems:
+        print("  " + line)
+    return 0
+
+
 def _cmd_eval(args) -> int:
     if args.eval_command == "completion":
         from ys3am_edge.eval import completion
@@ -295,7 +318,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     handlers = {"config": _cmd_config, "sim": _cmd_sim, "run": _cmd_run, "bench": _cmd_bench,
-                "process": _cmd_process, "eval": _cmd_eval}
+                "process": _cmd_process, "eval": _cmd_eval, "data": _cmd_data}
     try:
         return handlers[args.command](args)
     except UserError as err:
