@@ -58,14 +58,19 @@ def apply_d435i(z_true: np.ndarray, radius: np.ndarray, object_id: np.ndarray, s
     edge = valid & boundary & (zmax - zmin > 0.01) & (zmin < 1e3)
     coin = noisebank.uniform(rng, (h, w))
     fly = edge & (coin < cfg.flying_pixel_prob)
-    noisy = np.where(fly, zmin + noisebank.uniform(rng, (h, w)) * (zmax - zmin), noisy)
+    fi = np.flatnonzero(fly)
+    if len(fi):
+        mix = noisebank.uniform(rng, (h, w)).reshape(-1)[fi]
+        noisy.reshape(-1)[fi] = zmin.reshape(-1)[fi] + mix * (zmax.reshape(-1)[fi] - zmin.reshape(-1)[fi])
     invalid = ~valid
     invalid |= occlusion_band(np.where(valid, z, np.inf), fx_color, cfg.baseline_m)
     # Thin objects: the matcher's window straddles them; the narrower, the likelier they vanish.
-    width_px = 2.0 * radius * cfg.depth_fx_px / np.maximum(z, 1e-3)
-    if cfg.thin_px > 0:
-        p_drop = np.clip((cfg.thin_px - width_px) / cfg.thin_px * 1.3, 0.0, 0.97) * (radius > 0)
-        invalid |= noisebank.uniform(rng, (h, w), 2.5) < p_drop
+    ti = np.flatnonzero(radius.reshape(-1) > 0)
+    if cfg.thin_px > 0 and len(ti):
+        width_px = 2.0 * radius.reshape(-1)[ti] * cfg.depth_fx_px / np.maximum(z.reshape(-1)[ti], 1e-3)
+        p_drop = np.clip((cfg.thin_px - width_px) / cfg.thin_px * 1.3, 0.0, 0.97)
+        drop = noisebank.uniform(rng, (h, w), 2.5).reshape(-1)[ti] < p_drop
+        invalid.reshape(-1)[ti[drop]] = True
     # Edge dropouts beside the flying pixels.
     invalid |= edge & ~fly & (coin > 0.75)
     if sunny and saturated.any():

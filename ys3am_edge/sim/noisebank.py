@@ -26,9 +26,7 @@ def _bank(kind: str, sigma_px: float) -> np.ndarray:
     return field
 
 
-def gaussian(rng: np.random.Generator, shape: tuple[int, ...], sigma_px: float = 0.0) -> np.ndarray:
-    """Unit-variance Gaussian field of `shape` (H,W) or (H,W,3), correlated over `sigma_px`."""
-    bank = _bank("rgb" if len(shape) == 3 else "mono", float(sigma_px))
+def _crop(bank: np.ndarray, rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
     h, w = shape[:2]
     y0 = int(rng.integers(0, _SIZE - h + 1))
     x0 = int(rng.integers(0, _SIZE - w + 1))
@@ -37,9 +35,22 @@ def gaussian(rng: np.random.Generator, shape: tuple[int, ...], sigma_px: float =
         crop = crop[::-1]
     if rng.random() < 0.5:
         crop = crop[:, ::-1]
+    return crop
+
+
+def gaussian(rng: np.random.Generator, shape: tuple[int, ...], sigma_px: float = 0.0) -> np.ndarray:
+    """Unit-variance Gaussian field of `shape` (H,W) or (H,W,3), correlated over `sigma_px`."""
+    crop = _crop(_bank("rgb" if len(shape) == 3 else "mono", float(sigma_px)), rng, shape)
     return -crop if rng.random() < 0.5 else crop
 
 
+@cache
+def _uniform_bank(sigma_px: float) -> np.ndarray:
+    return (0.5 * (1.0 + np.tanh(_bank("mono", sigma_px) * np.float32(0.9)))).astype(np.float32)
+
+
 def uniform(rng: np.random.Generator, shape: tuple[int, int], sigma_px: float = 0.0) -> np.ndarray:
-    """A field with values roughly uniform in [0, 1], smooth over `sigma_px`."""
-    return 0.5 * (1.0 + np.tanh(gaussian(rng, shape, sigma_px) * np.float32(0.9)))
+    """A field with values roughly uniform in [0, 1], smooth over `sigma_px` (a read-only view)."""
+    crop = _crop(_uniform_bank(float(sigma_px)), rng, shape)
+    # 1 - u is as uniform as u: a cheap fourth symmetry.
+    return np.float32(1.0) - crop if rng.random() < 0.5 else crop
