@@ -1,0 +1,94 @@
+"""ONNX Runtime wrappers on real ONNX files: model-card checks, layouts of external YOLO exports,
+letterbox round trip, NMS."""
+
+import json
+
+import numpy as np
+import pytest
+
+from ys3am_edge.errors import UserError
+from ys3am_edge.perception.detector import Detector
+from ys3am_edge.perception.postprocess import decode, detect_layout, letterbox
+from ys3am_edge.perception.session import open_session, sha256_of
+
+onnx = pytest.importorskip("onnx", reason="the onnx package (dev extra) builds the test models")
+from onnx import TensorProto, helper, numpy_helper  # noqa: E402
+
+
+def _constant_model(path, out: np.ndarray, size: int = 64):
+    """A real ONNX graph: input [1,3,size,size] -> a fixed output (plus 0 x mean(input))."""
+    x = helper.make_tensor_value_info("images", TensorProto.FLOAT, [1, 3, size, size])
+    y = helper.make_tensor_value_info("output0", TensorProto.FLOAT, list(out.shape))
+    const = numpy_helper.from_array(out.astype(np.float32), "const")
+    zero = numpy_helper.from_array(np.zeros((), np.float32), "zero")
+    nodes = [helper.make_node("ReduceMean", ["images"], ["m"], keepdims=0),
+             helper.make_node("Mul", ["m", "zero"], ["z"]),
+             helper.make_node("Add", ["const", "z"], ["output0"])]
+    g = helper.make_graph(nodes, "const", [x], [y], initializer=[const, zero])
+    m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
+    onnx.save(m, str(path))
+    path.with_suffix(".json").write_text(json.dumps({"sha256": sha256_of(path), "input_size": size}))
+    return path
+
+
+def _boxes_v8(n=50, classes=1):
+    out = np.zeros((1, 4 + classes, n), np.float32)
+    out[0, :4, 0] = [20, 30, 8, 40]  # cx, cy, w, h in letterbox pixels
+    out[0, 4, 0] = 0.9
+    out[0, :4, 1] = [21, 31, 8, 40]  # a duplicate: suppressed by NMS
+    out[0, 4, 1] = 0.8
+    out[0, :4, 2] = [50, 20, 6, 20]
+    out[0, 4, 2] = 0.6
+    out[0, 4, 3] = 0.1  # below the confidence threshold
+    return out
+
+
+def test_v8_and_v5_layouts_decode_the_same(tmp_path):
+    v8 = _boxes_v8()
+    assert detect_layout(v8) == "v8"
+    rows = v8[0].T
+    v5 = np.concatenate([rows[:, :4], np.ones((len(rows), 1), np.float32), rows[:, 4:]], axis=1)[None]
+    assert detect_layout(v5) == "v5"
+    for out in (v8, v5):
+        boxes, scores, cls = decode(out, conf=0.25, iou=0.5)
+        assert len(boxes) == 2 and np.allclose(scores, [0.9, 0.6])
+        assert np.allclose(boxes[0], [16, 10, 24, 50])
+    with pytest.raises(UserError):
+        detect_layout(np.zeros((2, 3)))
+
+
+def test_detector_runs_an_onnx_model_and_maps_boxes_back(tmp_path):
+    model = _constant_model(tmp_path / "det.onnx", _boxes_v8())
+    det = Detector.open(model, conf=0.25)
+    rgb = np.zeros((48, 96, 3), np.uint8)  # letterboxed into 64x64: scale 2/3, pad_y 16
+    out = det(rgb)
+    assert len(out) == 2
+    x0, y0, x1, y1 = out[0].box_xyxy
+    assert np.allclose([x0, y0, x1, y1], [24, 0, 36, 48], atol=1e-6)  # clipped to the image
+
+
+def test_letterbox_round_trip():
+    rgb = np.zeros((480, 640, 3), np.uint8)
+    x, lb = letterbox(rgb, 320)
+    assert x.shape == (1, 3, 320, 320) and x.dtype == np.float32
+    b = np.array([[lb.pad_x + 10 * lb.scale, lb.pad_y + 20 * lb.scale, lb.pad_x + 110 * lb.scale,
+                   lb.pad_y + 220 * lb.scale]])
+    assert np.allclose(lb.to_image(b), [[10, 20, 110, 220]])
+
+
+def test_model_card_problems_are_one_line(tmp_path):
+    model = _constant_model(tmp_path / "det.onnx", _boxes_v8())
+    open_session(model)  # fine
+    with pytest.raises(UserError, match="no such file"):
+        open_session(tmp_path / "missing.onnx")
+    data = model.read_bytes()
+    model.write_bytes(data[: len(data) // 2])
+    with pytest.raises(UserError, match="does not match its card"):
+        open_session(model)
+    model.write_bytes(data)
+    model.with_suffix(".json").unlink()
+    with pytest.raises(UserError, match="model card"):
+        open_session(model)
+    open_session(model, require_card=False)
+    with pytest.raises(UserError, match="not available"):
+        open_session(model, provider="tensorrt", require_card=False)

@@ -1,0 +1,38 @@
+"""Spear detector on ONNX Runtime: letterbox, run, decode, NMS, back to image pixels.
+
+Our own exported models and external YOLO exports (v5/v7 and v8/11 layouts) run through the same
+class; the layout is recognised from the output shape.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ys3am_edge.perception.postprocess import decode, letterbox
+from ys3am_edge.perception.session import Session, open_session
+from ys3am_edge.types import Detection
+
+
+class Detector:
+    def __init__(self, session: Session, conf: float = 0.25, iou: float = 0.5):
+        self.session = session
+        self.size = int(session.input_shape[-1])
+        self.conf = conf
+        self.iou = iou
+
+    @classmethod
+    def open(cls, model: Path, provider: str = "cpu", threads: int = 2, require_card: bool = True,
+             conf: float = 0.25, iou: float = 0.5) -> Detector:
+        return cls(open_session(model, provider, threads, require_card), conf, iou)
+
+    def __call__(self, rgb: np.ndarray) -> list[Detection]:
+        x, lb = letterbox(rgb, self.size)
+        out = self.session.run(x)[0]
+        boxes, scores, classes = decode(out, self.conf, self.iou)
+        boxes = lb.to_image(boxes)
+        h, w = rgb.shape[:2]
+        boxes[:, [0, 2]] = boxes[:, [0, 2]].clip(0, w)
+        boxes[:, [1, 3]] = boxes[:, [1, 3]].clip(0, h)
+        return [Detection(tuple(map(float, b)), float(s), int(c)) for b, s, c in zip(boxes, scores, classes)]
