@@ -37,6 +37,9 @@ if [ ! -x .venv/bin/python ]; then
 fi
 extra=""
 [ "$mode" = test ] && extra="[dev]"
+# With YS3AM_WITH_TRAIN=1 (as .ci/run does) the `train` extra (torch 2.13.0, a CPU build on this
+# project's machines) comes too, so the train/export/quantize smoke test runs instead of skipping.
+[ "$mode" = test ] && [ "${YS3AM_WITH_TRAIN:-0}" = 1 ] && extra="[dev,train]"
 .venv/bin/python -m pip install -q --disable-pip-version-check --upgrade pip >/dev/null
 .venv/bin/python -m pip install -q --disable-pip-version-check -e ".${extra}"
 

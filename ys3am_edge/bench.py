@@ -77,3 +77,21 @@ def bench_geometry(frames: int = 20, seed: int = 2024) -> dict:
     per = np.array(per)
     return {"spears": len(per), "median_ms": float(np.median(per)), "p95_ms": float(np.percentile(per, 95)),
             "soil_plane_median_ms": float(np.median(soil))}
+
+
+def bench_detect(model, runs: int = 50, threads: int = 2) -> dict:
+    """Detector time per frame (letterbox + ORT run + decode) on a simulated 640x480 frame."""
+    from ys3am_edge.perception.detector import Detector
+    from ys3am_edge.sim.render import render_frame
+
+    det = Detector.open(model, threads=threads, require_card=False)
+    rgb = render_frame(5, 0).color
+    for _ in range(3):
+        det(rgb)
+    t = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        det(rgb)
+        t.append((time.perf_counter() - t0) * 1e3)
+    return {"median_ms": float(np.median(t)), "p95_ms": float(np.percentile(t, 95)),
+            "input": list(det.session.input_shape)}

@@ -123,10 +123,39 @@ def build_parser() -> argparse.ArgumentParser:
     eg.add_argument("--seed", type=_int_in(0, 2**31 - 1), default=2024)
     eg.add_argument("--out", type=Path, help="also write the report (Markdown) here")
     eg.add_argument("--json", action="store_true", help="print the raw results as JSON")
+    ed = esub.add_parser("detect", help="detection metrics of an ONNX detector on a YOLO-seg/COCO dataset")
+    ed.add_argument("--data", required=True, help="DIR[,DIR...] or COCO JSON")
+    ed.add_argument("--model", type=Path, default=Path("models/ys3am-lite-320-int8.onnx"))
+    ed.add_argument("--iou", type=_float_in(0.05, 0.95), default=0.5, help="IoU for precision/recall")
+    ed.add_argument("--conf", type=_float_in(0.0, 1.0), default=0.5, help="confidence for precision/recall")
+    ed.add_argument("--json", action="store_true")
     ec = esub.add_parser("completion", help="depth completion: ours vs IP_BASIC vs librealsense hole filling")
     ec.add_argument("--frames", type=_int_in(1, 5000), default=20)
     ec.add_argument("--seed", type=_int_in(0, 2**31 - 1), default=7)
     ec.add_argument("--out", type=Path, help="also write the report (Markdown) here")
+
+    tr = sub.add_parser("train", help="train models (needs the `train` extra: torch)")
+    tsub = tr.add_subparsers(dest="train_command", metavar="MODEL")
+    tsub.required = True
+    td = tsub.add_parser("detector", help="the YS3AM-lite detector")
+    td.add_argument("--data", required=True, help="DIR[,DIR...]: YOLO-seg folders or COCO JSON")
+    td.add_argument("--epochs", type=_int_in(1, 10000), required=True)
+    td.add_argument("--out", type=Path, required=True, help="checkpoints, train.log, report.json")
+    td.add_argument("--size", type=_int_in(64, 1280), default=320, help="input size (multiple of 32)")
+    td.add_argument("--batch", type=_int_in(1, 512), default=16)
+    td.add_argument("--seed", type=_int_in(0, 2**31 - 1), default=0)
+    td.add_argument("--max-steps", type=_int_in(0, 10**9), default=0, help="stop early (smoke tests)")
+    td.add_argument("--no-resume", action="store_true", help="start over even if --out has a checkpoint")
+
+    ex = sub.add_parser("export", help="export a trained model to ONNX (fp32 and int8) with model cards")
+    xsub = ex.add_subparsers(dest="export_command", metavar="MODEL")
+    xsub.required = True
+    xd = xsub.add_parser("detector")
+    xd.add_argument("--checkpoint", type=Path, required=True)
+    xd.add_argument("--out", type=Path, required=True, help="file stem, e.g. models/ys3am-lite-320")
+    xd.add_argument("--calib", required=True, help="DIR[,DIR...] of training images for int8 calibration")
+    xd.add_argument("--calib-images", type=_int_in(1, 5000), default=200)
+    xd.add_argument("--data-note", default=None, help="training data, for the model card")
 
     data = sub.add_parser("data", help="inspect training/evaluation datasets (YOLO-seg folders, COCO JSON)")
     dsub = data.add_subparsers(dest="data_command", metavar="ACTION")
@@ -142,6 +171,9 @@ def build_parser() -> argparse.ArgumentParser:
     bsim.add_argument("--frames", type=_int_in(1, 10000), default=30)
     bsim.add_argument("--resolution", choices=RESOLUTIONS, default="640x480")
     bsim.add_argument("--seed", type=_int_in(0, 2**31 - 1), default=1000)
+    bdet = bsub.add_parser("detect", help="detector time per frame (ORT, 2 threads)")
+    bdet.add_argument("--model", type=Path, action="append", required=True, help="repeat to compare models")
+    bdet.add_argument("--runs", type=_int_in(1, 10000), default=50)
     bgeo = bsub.add_parser("geometry", help="completion + section model time per spear, one core")
     bgeo.add_argument("--frames", type=_int_in(1, 1000), default=20)
     bgeo.add_argument("--seed", type=_int_in(0, 2**31 - 1), default=2024)
@@ -252,6 +284,58 @@ def cv2_write(path: Path, img) -> None:
         raise UserError(f"{path}: cannot write")
 
 
+def _cmd_train(args) -> int:
+    try:
+        from ys3am_edge.train.detector import TrainConfig, train_detector
+    except ImportError as err:
+        raise UserError(f"train: needs the `train` extra ({err}); pip install torch==2.13.0") from None
+    cfg = TrainConfig(size=args.size, epochs=args.epochs, batch=args.batch, seed=args.seed, max_steps=args.max_steps)
+    if args.size % 32:
+        raise UserError(f"train: --size {args.size} must be a multiple of 32")
+    report = train_detector(args.data, args.out, cfg, resume=not args.no_resume)
+    print(json.dumps(report))
+    return 0
+
+
+def _cmd_export(args) -> int:
+    try:
+        from ys3am_edge.train.export import (
+            ATTRIBUTION,
+            CONTRACT,
+            export_onnx,
+            load_checkpoint,
+            quantize_int8,
+            write_card,
+        )
+    except ImportError as err:
+        raise UserError(f"export: needs the `train` extra ({err}); pip install torch==2.13.0") from None
+    from ys3am_edge.data import read_any
+
+    if not args.checkpoint.exists():
+        raise UserError(f"--checkpoint {args.checkpoint}: no such file")
+    model, cfg = load_checkpoint(args.checkpoint)
+    size = cfg["size"]
+    fp32 = Path(f"{args.out}-fp32.onnx")
+    int8 = Path(f"{args.out}-int8.onnx")
+    export_onnx(model, size, fp32)
+    imgs = [s.image for s in read_any(args.calib).samples]
+    imgs = imgs[:: max(len(imgs) // args.calib_images, 1)][: args.calib_images]
+    quantize_int8(fp32, int8, imgs, size)
+    report = {}
+    rep = args.checkpoint.parent / "report.json"
+    if rep.exists():
+        report = json.loads(rep.read_text())
+    common = {"model": "YS3AM-lite detector", "input_size": size, "classes": ["asparagus_spear"],
+              "contract": CONTRACT, "training": {"config": cfg, "data": args.data_note or "see train.log",
+                                                 "attribution": ATTRIBUTION},
+              "metrics": {"validation_at_training": report}}
+    write_card(fp32, precision="fp32", **common)
+    write_card(int8, precision="int8 static QDQ, per-channel weights, MinMax calibration on "
+               f"{len(imgs)} training images", **common)
+    print(f"wrote {fp32} and {int8} with their model cards")
+    return 0
+
+
 def _cmd_data(args) -> int:
     from ys3am_edge.data import read_any
 
@@ -269,6 +353,19 @@ def _cmd_data(args) -> int:
 
 
 def _cmd_eval(args) -> int:
+    if args.eval_command == "detect":
+        from ys3am_edge.eval.detect import eval_detect
+
+        res = eval_detect(args.data, args.model, args.iou, args.conf)
+        if args.json:
+            print(json.dumps(res))
+        else:
+            print(f"{res['images']} images, {res['instances']} instances: P {res['precision']:.4f} "
+                  f"R {res['recall']:.4f} F1 {res['f1']:.4f} mAP50 {res['map50']:.4f} mAP20 {res['map20']:.4f} "
+                  f"(IoU {res['iou']}, conf {res['conf']})")
+            for row in res["per_conf"]:
+                print(f"  conf {row['conf']:.1f}: P {row['precision']:.4f} R {row['recall']:.4f} F1 {row['f1']:.4f}")
+        return 0
     if args.eval_command == "completion":
         from ys3am_edge.eval import completion
 
@@ -295,6 +392,14 @@ def _cmd_eval(args) -> int:
 def _cmd_bench(args) -> int:
     from ys3am_edge.bench import bench_geometry, bench_sim
 
+    if args.bench_command == "detect":
+        from ys3am_edge.bench import bench_detect
+
+        for m in args.model:
+            r = bench_detect(m, args.runs)
+            print(f"{m}: median {r['median_ms']:.2f} ms, p95 {r['p95_ms']:.2f} ms per frame "
+                  f"(input {r['input']}, 2 threads)")
+        return 0
     if args.bench_command == "geometry":
         r = bench_geometry(args.frames, args.seed)
         print(f"completion + section model, one core, {r['spears']} spears in {args.frames} frames: median "
@@ -318,7 +423,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     handlers = {"config": _cmd_config, "sim": _cmd_sim, "run": _cmd_run, "bench": _cmd_bench,
-                "process": _cmd_process, "eval": _cmd_eval, "data": _cmd_data}
+                "process": _cmd_process, "eval": _cmd_eval, "data": _cmd_data, "train": _cmd_train,
+                "export": _cmd_export}
     try:
         return handlers[args.command](args)
     except UserError as err:

@@ -1,0 +1,91 @@
+"""Export a trained detector to ONNX (opset 17), write its model card, quantize it to int8.
+
+- The train-time branches are folded first (`reparameterize`), so the ONNX graph is plain
+  conv + HardSwish, which ORT fuses in fp32.
+- int8: static QDQ, per-channel weights, activations calibrated on training images
+  (onnxruntime.quantization). In int8 ORT keeps HardSwish as a float HardSigmoid between
+  DequantizeLinear and QuantizeLinear plus an int8 Mul; `bench detect` measures what that costs.
+- The model card (same stem, .json) records sha256, input size and pre/post-processing contract,
+  classes, training data and its attribution, metrics and date; the runtime checks the sha256.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+from pathlib import Path
+
+import cv2
+import torch
+
+from ys3am_edge.perception.postprocess import letterbox
+from ys3am_edge.perception.session import sha256_of
+from ys3am_edge.train.model import ExportHead, YS3AMLite
+
+ATTRIBUTION = ("asparagus-rgb: 'aspargus' dataset v1 (2024-05-27) by Roboflow user 'yeossak' "
+               "(universe.roboflow.com/yeossak/aspargus), CC BY 4.0; simulated frames: ys3am-edge sim")
+
+CONTRACT = {"input": "RGB, letterboxed to size x size (aspect kept, centred, grey 114 padding), "
+                     "NCHW float32 in [0, 1]",
+            "output": "[1, 4 + C, N]: cx, cy, w, h in letterboxed input pixels, then per-class sigmoid "
+                      "scores (the YOLOv8 layout); decode with a confidence threshold and per-class NMS"}
+
+
+def load_checkpoint(path: Path) -> tuple[YS3AMLite, dict]:
+    ck = torch.load(path, weights_only=False)
+    cfg = ck["config"]
+    model = YS3AMLite(cfg["width"])
+    model.load_state_dict(ck["model"])
+    return model.eval(), cfg
+
+
+def write_card(model_path: Path, **fields) -> dict:
+    card = {"file": model_path.name, "sha256": sha256_of(model_path), "bytes": model_path.stat().st_size,
+            "date": dt.date.today().isoformat(), **fields}
+    model_path.with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n")
+    return card
+
+
+def export_onnx(model: YS3AMLite, size: int, out: Path) -> Path:
+    model = model.eval().reparameterize()
+    head = ExportHead(model).eval()
+    x = torch.zeros(1, 3, size, size)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    torch.onnx.export(head, (x,), str(out), input_names=["images"], output_names=["output0"], opset_version=17,
+                      dynamo=False)
+    return out
+
+
+class _Calibration:
+    """onnxruntime CalibrationDataReader over letterboxed training images."""
+
+    def __init__(self, images: list[Path], size: int, input_name: str = "images"):
+        self.images = images
+        self.size = size
+        self.name = input_name
+        self.i = 0
+
+    def get_next(self):
+        while self.i < len(self.images):
+            img = cv2.imread(str(self.images[self.i]), cv2.IMREAD_COLOR)
+            self.i += 1
+            if img is not None:
+                x, _ = letterbox(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), self.size)
+                return {self.name: x}
+        return None
+
+    def rewind(self):
+        self.i = 0
+
+
+def quantize_int8(fp32: Path, out: Path, calib_images: list[Path], size: int) -> Path:
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    pre = out.with_suffix(".pre.onnx")
+    quant_pre_process(str(fp32), str(pre))
+    quantize_static(str(pre), str(out), _Calibration(calib_images, size), quant_format=QuantFormat.QDQ,
+                    per_channel=True, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                    calibrate_method=CalibrationMethod.MinMax)
+    pre.unlink(missing_ok=True)
+    return out

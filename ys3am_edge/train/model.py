@@ -1,0 +1,164 @@
+"""YS3AM-lite detector (PyTorch, extra `train`), after the paper's §2.3.
+
+- Backbone of MobileOne-style re-parameterizable units: a depthwise 3x3 block and a pointwise 1x1
+  block, each with parallel train-time branches (k x k conv+BN, 1x1 conv+BN, identity BN) that
+  `reparameterize()` folds into one convolution with bias before export.
+- HardSwish activations (the paper's CBH-S: conv, BN, HardSwish).
+- Coordinate attention after every down-sampling unit (the paper's CAConv).
+- Cross-scale fusion: the stride-32 and stride-16 maps are upsampled and added into stride 8
+  (top-down, FPN-like), so thin spears keep fine localisation with deep context.
+- Head (our choice): anchor-free at stride 8, one class logit and (l, t, r, b) distances per
+  cell, FCOS-style. `ExportHead` turns it into the YOLOv8 layout [1, 4 + C, N] (cx, cy, w, h in
+  input pixels, sigmoid scores), so the runtime decodes our models and external ones alike.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+class RepConv(nn.Module):
+    """k x k conv + BN, plus 1x1 conv + BN and identity BN branches at train time; one conv after
+    `reparameterize()`."""
+
+    def __init__(self, cin: int, cout: int, k: int = 3, stride: int = 1, groups: int = 1):
+        super().__init__()
+        self.cin, self.cout, self.k, self.stride, self.groups = cin, cout, k, stride, groups
+        self.main = nn.Sequential(nn.Conv2d(cin, cout, k, stride, k // 2, groups=groups, bias=False),
+                                  nn.BatchNorm2d(cout))
+        self.scale = (nn.Sequential(nn.Conv2d(cin, cout, 1, stride, 0, groups=groups, bias=False),
+                                    nn.BatchNorm2d(cout)) if k > 1 else None)
+        self.identity = nn.BatchNorm2d(cout) if cin == cout and stride == 1 else None
+        self.fused: nn.Conv2d | None = None
+
+    def forward(self, x):
+        if self.fused is not None:
+            return self.fused(x)
+        y = self.main(x)
+        if self.scale is not None:
+            y = y + self.scale(x)
+        if self.identity is not None:
+            y = y + self.identity(x)
+        return y
+
+    @staticmethod
+    def _fold(kernel: torch.Tensor, bn: nn.BatchNorm2d) -> tuple[torch.Tensor, torch.Tensor]:
+        std = (bn.running_var + bn.eps).sqrt()
+        t = (bn.weight / std).reshape(-1, 1, 1, 1)
+        return kernel * t, bn.bias - bn.running_mean * bn.weight / std
+
+    @torch.no_grad()
+    def reparameterize(self) -> None:
+        k, b = self._fold(self.main[0].weight, self.main[1])
+        if self.scale is not None:
+            k1, b1 = self._fold(self.scale[0].weight, self.scale[1])
+            p = self.k // 2
+            k = k + F.pad(k1, [p, p, p, p])
+            b = b + b1
+        if self.identity is not None:
+            per_group = self.cin // self.groups
+            ident = torch.zeros(self.cout, per_group, self.k, self.k, device=k.device)
+            for i in range(self.cout):
+                ident[i, i % per_group, self.k // 2, self.k // 2] = 1.0
+            ki, bi = self._fold(ident, self.identity)
+            k, b = k + ki, b + bi
+        conv = nn.Conv2d(self.cin, self.cout, self.k, self.stride, self.k // 2, groups=self.groups, bias=True)
+        conv.weight.copy_(k)
+        conv.bias.copy_(b)
+        self.fused = conv
+        self.main = self.scale = self.identity = None
+
+
+class MobileOneUnit(nn.Module):
+    """Depthwise 3x3 RepConv, HardSwish, pointwise 1x1 RepConv, HardSwish."""
+
+    def __init__(self, cin: int, cout: int, stride: int = 1):
+        super().__init__()
+        self.dw = RepConv(cin, cin, 3, stride, groups=cin)
+        self.pw = RepConv(cin, cout, 1, 1)
+        self.act = nn.Hardswish()
+
+    def forward(self, x):
+        return self.act(self.pw(self.act(self.dw(x))))
+
+
+class CoordAttention(nn.Module):
+    """Coordinate attention: pooled along rows and along columns, a shared 1x1 conv, one gate per
+    direction; it tells the network where along the image a thin vertical object lies."""
+
+    def __init__(self, c: int, reduction: int = 8):
+        super().__init__()
+        mid = max(8, c // reduction)
+        self.conv = nn.Sequential(nn.Conv2d(c, mid, 1, bias=False), nn.BatchNorm2d(mid), nn.Hardswish())
+        self.gate_h = nn.Conv2d(mid, c, 1)
+        self.gate_w = nn.Conv2d(mid, c, 1)
+
+    def forward(self, x):
+        n, c, h, w = x.shape
+        ph = x.mean(dim=3, keepdim=True)  # n c h 1
+        pw = x.mean(dim=2, keepdim=True).transpose(2, 3)  # n c w 1
+        y = self.conv(torch.cat([ph, pw], dim=2))
+        yh, yw = torch.split(y, [h, w], dim=2)
+        return x * torch.sigmoid(self.gate_h(yh)) * torch.sigmoid(self.gate_w(yw.transpose(2, 3)))
+
+
+class CBH(nn.Sequential):
+    def __init__(self, cin, cout, k=1, stride=1):
+        super().__init__(nn.Conv2d(cin, cout, k, stride, k // 2, bias=False), nn.BatchNorm2d(cout), nn.Hardswish())
+
+
+class YS3AMLite(nn.Module):
+    STRIDE = 8
+
+    def __init__(self, width: float = 1.0, num_classes: int = 1):
+        super().__init__()
+        c = [max(8, int(v * width)) for v in (16, 32, 64, 96, 128)]
+        self.stem = CBH(3, c[0], 3, 2)  # /2
+        self.s4 = nn.Sequential(MobileOneUnit(c[0], c[1], 2), CoordAttention(c[1]), MobileOneUnit(c[1], c[1]))
+        self.s8 = nn.Sequential(MobileOneUnit(c[1], c[2], 2), CoordAttention(c[2]), MobileOneUnit(c[2], c[2]))
+        self.s16 = nn.Sequential(MobileOneUnit(c[2], c[3], 2), CoordAttention(c[3]), MobileOneUnit(c[3], c[3]))
+        self.s32 = nn.Sequential(MobileOneUnit(c[3], c[4], 2), CoordAttention(c[4]), MobileOneUnit(c[4], c[4]))
+        self.lat32 = CBH(c[4], c[2])
+        self.lat16 = CBH(c[3], c[2])
+        self.lat8 = CBH(c[2], c[2])
+        self.fuse = nn.Sequential(CBH(c[2], c[2], 3), CBH(c[2], c[2], 3))
+        self.cls = nn.Conv2d(c[2], num_classes, 1)
+        self.box = nn.Conv2d(c[2], 4, 1)
+        nn.init.constant_(self.cls.bias, -4.0)  # start with few positives predicted
+
+    def forward(self, x):
+        f8 = self.s8(self.s4(self.stem(x)))
+        f16 = self.s16(f8)
+        f32 = self.s32(f16)
+        p = self.lat16(f16) + F.interpolate(self.lat32(f32), size=f16.shape[-2:], mode="nearest")
+        p = self.lat8(f8) + F.interpolate(p, size=f8.shape[-2:], mode="nearest")
+        p = self.fuse(p)
+        return self.cls(p), F.softplus(self.box(p)) * self.STRIDE  # logits (N,C,H,W), ltrb px (N,4,H,W)
+
+    def reparameterize(self) -> YS3AMLite:
+        for m in self.modules():
+            if isinstance(m, RepConv):
+                m.reparameterize()
+        return self
+
+
+class ExportHead(nn.Module):
+    """[1, 4 + C, N] output (cx, cy, w, h in input pixels; sigmoid scores): the YOLOv8 layout."""
+
+    def __init__(self, model: YS3AMLite):
+        super().__init__()
+        self.model = model
+
+    def forward(self, x):
+        logits, ltrb = self.model(x)
+        n, c, h, w = logits.shape
+        s = self.model.STRIDE
+        ys = (torch.arange(h, dtype=x.dtype) + 0.5) * s
+        xs = (torch.arange(w, dtype=x.dtype) + 0.5) * s
+        gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+        l, t, r, b = ltrb.unbind(1)
+        x0, y0, x1, y1 = gx - l, gy - t, gx + r, gy + b
+        boxes = torch.stack([(x0 + x1) / 2, (y0 + y1) / 2, x1 - x0, y1 - y0], dim=1)
+        return torch.cat([boxes, torch.sigmoid(logits)], dim=1).reshape(n, 4 + c, h * w)
