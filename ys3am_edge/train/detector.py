@@ -189,7 +189,7 @@ def train_detector(data: str, out: Path, cfg: TrainConfig, resume: bool = True) 
             if step < total:
                 sched.step()
             step += 1
-            losses.append((float(loss), lc, lb))
+            losses.append((float(loss.detach()), lc, lb))
             progress.update()
             if cfg.max_steps and step >= cfg.max_steps:
                 break
