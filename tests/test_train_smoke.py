@@ -44,10 +44,15 @@ def test_train_export_quantize_run_eval(tmp_path, capsys):
     for kind in ("fp32", "int8"):
         card = json.loads((tmp_path / "models" / f"tiny-{kind}.json").read_text())
         assert card["input_size"] == 64 and len(card["sha256"]) == 64
+    seg_run = tmp_path / "segrun"
+    assert main(["train", "segmenter", "--data", str(sim / "yolo"), "--epochs", "1", "--out", str(seg_run),
+                 "--batch", "8", "--max-steps", "2"]) == 0
+    assert main(["export", "segmenter", "--checkpoint", str(seg_run / "best.pt"), "--out",
+                 str(tmp_path / "models" / "tinyseg"), "--calib", str(sim / "yolo"), "--calib-crops", "8"]) == 0
     capsys.readouterr()
     assert main(["eval", "detect", "--data", str(sim / "yolo"), "--model", str(tmp_path / "models" / "tiny-int8.onnx"),
-                 "--json"]) == 0
+                 "--segmenter", str(tmp_path / "models" / "tinyseg-int8.onnx"), "--json"]) == 0
     res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert res["images"] == 6 and res["instances"] > 0
     assert {"precision", "recall", "f1", "map50", "map20", "per_conf"} <= set(res)
-    assert np.isfinite(res["map50"])
+    assert np.isfinite(res["map50"]) and "mask_miou" in res

@@ -95,3 +95,25 @@ def bench_detect(model, runs: int = 50, threads: int = 2) -> dict:
         t.append((time.perf_counter() - t0) * 1e3)
     return {"median_ms": float(np.median(t)), "p95_ms": float(np.percentile(t, 95)),
             "input": list(det.session.input_shape)}
+
+
+def bench_segment(model, boxes: int = 10, runs: int = 50, threads: int = 2) -> dict:
+    """Segmenter time per spear with `boxes` spears batched in one call (crops, run, paste)."""
+    from ys3am_edge.perception.segmenter import Segmenter
+    from ys3am_edge.sim.render import render_frame
+
+    seg = Segmenter.open(model, threads=threads, require_card=False)
+    f = render_frame(5, 0)
+    rng = np.random.default_rng(0)
+    x0 = rng.uniform(0, 560, boxes)
+    y0 = rng.uniform(0, 300, boxes)
+    b = np.stack([x0, y0, x0 + rng.uniform(10, 40, boxes), y0 + rng.uniform(60, 170, boxes)], axis=1)
+    for _ in range(3):
+        seg(f.color, b)
+    t = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        seg(f.color, b)
+        t.append((time.perf_counter() - t0) * 1e3 / boxes)
+    return {"median_ms_per_spear": float(np.median(t)), "p95_ms_per_spear": float(np.percentile(t, 95)),
+            "boxes": boxes}

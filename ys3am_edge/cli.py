@@ -128,6 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
     ed.add_argument("--model", type=Path, default=Path("models/ys3am-lite-320-int8.onnx"))
     ed.add_argument("--iou", type=_float_in(0.05, 0.95), default=0.5, help="IoU for precision/recall")
     ed.add_argument("--conf", type=_float_in(0.0, 1.0), default=0.5, help="confidence for precision/recall")
+    ed.add_argument("--segmenter", type=Path, help="also score masks (mask_miou) with this segmenter")
     ed.add_argument("--json", action="store_true")
     ec = esub.add_parser("completion", help="depth completion: ours vs IP_BASIC vs librealsense hole filling")
     ec.add_argument("--frames", type=_int_in(1, 5000), default=20)
@@ -147,6 +148,15 @@ def build_parser() -> argparse.ArgumentParser:
     td.add_argument("--max-steps", type=_int_in(0, 10**9), default=0, help="stop early (smoke tests)")
     td.add_argument("--no-resume", action="store_true", help="start over even if --out has a checkpoint")
 
+    ts = tsub.add_parser("segmenter", help="the box-prompted segmenter")
+    ts.add_argument("--data", required=True, help="DIR[,DIR...]: YOLO-seg folders or COCO JSON")
+    ts.add_argument("--epochs", type=_int_in(1, 10000), required=True)
+    ts.add_argument("--out", type=Path, required=True)
+    ts.add_argument("--batch", type=_int_in(1, 4096), default=64)
+    ts.add_argument("--seed", type=_int_in(0, 2**31 - 1), default=0)
+    ts.add_argument("--max-steps", type=_int_in(0, 10**9), default=0)
+    ts.add_argument("--no-resume", action="store_true")
+
     ex = sub.add_parser("export", help="export a trained model to ONNX (fp32 and int8) with model cards")
     xsub = ex.add_subparsers(dest="export_command", metavar="MODEL")
     xsub.required = True
@@ -156,6 +166,12 @@ def build_parser() -> argparse.ArgumentParser:
     xd.add_argument("--calib", required=True, help="DIR[,DIR...] of training images for int8 calibration")
     xd.add_argument("--calib-images", type=_int_in(1, 5000), default=200)
     xd.add_argument("--data-note", default=None, help="training data, for the model card")
+    xs = xsub.add_parser("segmenter")
+    xs.add_argument("--checkpoint", type=Path, required=True)
+    xs.add_argument("--out", type=Path, required=True, help="file stem, e.g. models/ys3am-seg-64")
+    xs.add_argument("--calib", required=True, help="DIR[,DIR...] with labelled instances for int8 calibration")
+    xs.add_argument("--calib-crops", type=_int_in(1, 5000), default=256)
+    xs.add_argument("--data-note", default=None)
 
     data = sub.add_parser("data", help="inspect training/evaluation datasets (YOLO-seg folders, COCO JSON)")
     dsub = data.add_subparsers(dest="data_command", metavar="ACTION")
@@ -174,6 +190,9 @@ def build_parser() -> argparse.ArgumentParser:
     bdet = bsub.add_parser("detect", help="detector time per frame (ORT, 2 threads)")
     bdet.add_argument("--model", type=Path, action="append", required=True, help="repeat to compare models")
     bdet.add_argument("--runs", type=_int_in(1, 10000), default=50)
+    bseg = bsub.add_parser("segment", help="segmenter time per spear, boxes batched (ORT, 2 threads)")
+    bseg.add_argument("--model", type=Path, action="append", required=True)
+    bseg.add_argument("--boxes", type=_int_in(1, 100), default=10)
     bgeo = bsub.add_parser("geometry", help="completion + section model time per spear, one core")
     bgeo.add_argument("--frames", type=_int_in(1, 1000), default=20)
     bgeo.add_argument("--seed", type=_int_in(0, 2**31 - 1), default=2024)
@@ -287,8 +306,13 @@ def cv2_write(path: Path, img) -> None:
 def _cmd_train(args) -> int:
     try:
         from ys3am_edge.train.detector import TrainConfig, train_detector
+        from ys3am_edge.train.segmenter import SegConfig, train_segmenter
     except ImportError as err:
         raise UserError(f"train: needs the `train` extra ({err}); pip install torch==2.13.0") from None
+    if args.train_command == "segmenter":
+        scfg = SegConfig(epochs=args.epochs, batch=args.batch, seed=args.seed, max_steps=args.max_steps)
+        print(json.dumps(train_segmenter(args.data, args.out, scfg, resume=not args.no_resume)))
+        return 0
     cfg = TrainConfig(size=args.size, epochs=args.epochs, batch=args.batch, seed=args.seed, max_steps=args.max_steps)
     if args.size % 32:
         raise UserError(f"train: --size {args.size} must be a multiple of 32")
@@ -313,6 +337,24 @@ def _cmd_export(args) -> int:
 
     if not args.checkpoint.exists():
         raise UserError(f"--checkpoint {args.checkpoint}: no such file")
+    if args.export_command == "segmenter":
+        from ys3am_edge.train.export import quantize_segmenter_int8
+        from ys3am_edge.train.segmenter import export_segmenter
+
+        fp32, int8 = Path(f"{args.out}-fp32.onnx"), Path(f"{args.out}-int8.onnx")
+        export_segmenter(args.checkpoint, fp32)
+        n = quantize_segmenter_int8(fp32, int8, args.calib, args.calib_crops)
+        rep = args.checkpoint.parent / "report.json"
+        common = {"model": "box-prompted segmenter", "input_size": 64, "classes": ["asparagus_spear"],
+                  "contract": {"input": "[B, 4, 64, 64]: RGB crop of the box grown by 15 % (at least 3 px), "
+                               "resized, in [0, 1], plus a channel that is 1 inside the box",
+                               "output": "[B, 1, 64, 64] mask probabilities; resize to the crop and paste"},
+                  "training": {"data": args.data_note or "see train.log", "attribution": ATTRIBUTION},
+                  "metrics": {"validation_at_training": json.loads(rep.read_text()) if rep.exists() else {}}}
+        write_card(fp32, precision="fp32", **common)
+        write_card(int8, precision=f"int8 static QDQ, per-channel, MinMax on {n} crops", **common)
+        print(f"wrote {fp32} and {int8} with their model cards")
+        return 0
     model, cfg = load_checkpoint(args.checkpoint)
     size = cfg["size"]
     fp32 = Path(f"{args.out}-fp32.onnx")
@@ -356,7 +398,7 @@ def _cmd_eval(args) -> int:
     if args.eval_command == "detect":
         from ys3am_edge.eval.detect import eval_detect
 
-        res = eval_detect(args.data, args.model, args.iou, args.conf)
+        res = eval_detect(args.data, args.model, args.iou, args.conf, segmenter=args.segmenter)
         if args.json:
             print(json.dumps(res))
         else:
@@ -399,6 +441,14 @@ def _cmd_bench(args) -> int:
             r = bench_detect(m, args.runs)
             print(f"{m}: median {r['median_ms']:.2f} ms, p95 {r['p95_ms']:.2f} ms per frame "
                   f"(input {r['input']}, 2 threads)")
+        return 0
+    if args.bench_command == "segment":
+        from ys3am_edge.bench import bench_segment
+
+        for m in args.model:
+            r = bench_segment(m, args.boxes)
+            print(f"{m}: median {r['median_ms_per_spear']:.3f} ms per spear, p95 {r['p95_ms_per_spear']:.3f} ms "
+                  f"({args.boxes} boxes per call, 2 threads)")
         return 0
     if args.bench_command == "geometry":
         r = bench_geometry(args.frames, args.seed)

@@ -99,12 +99,18 @@ def evaluate_detections(per_image: list[tuple[np.ndarray, np.ndarray, np.ndarray
                          for c in (0.5, 0.6, 0.7, 0.8, 0.9)]}
 
 
-def eval_detect(data: str, model: Path, iou_thr: float = 0.5, conf: float = 0.5, threads: int = 2) -> dict:
+def eval_detect(data: str, model: Path, iou_thr: float = 0.5, conf: float = 0.5, threads: int = 2,
+                segmenter: Path | None = None) -> dict:
+    """Detector metrics; with `segmenter`, also mask mIoU: each ground-truth spear matched (IoU 0.5)
+    by a detection at `conf` is segmented from that detection's box and compared with its polygon."""
     from ys3am_edge.data import read_any
     from ys3am_edge.perception.detector import Detector
+    from ys3am_edge.perception.segmenter import Segmenter
 
     ds = read_any(data)
     det = Detector.open(model, threads=threads, conf=0.01, require_card=False)
+    seg = Segmenter.open(segmenter, threads=threads, require_card=False) if segmenter else None
+    mask_ious: list[float] = []
     per_image = []
     progress = Progress(len(ds.samples), "eval detect", "images")
     for s in ds.samples:
@@ -119,7 +125,21 @@ def eval_detect(data: str, model: Path, iou_thr: float = 0.5, conf: float = 0.5,
         ps = np.array([d.score for d in dets])
         gt = np.array([i.box for i in s.instances], float).reshape(-1, 4) * [w, h, w, h]
         per_image.append((pb, ps, gt))
+        if seg is not None and len(gt):
+            sel = ps >= conf
+            if sel.any():
+                iou = iou_matrix(pb[sel], gt)
+                j = iou.argmax(axis=0)  # best detection for each ground truth
+                ok = iou[j, np.arange(len(gt))] >= 0.5
+                if ok.any():
+                    masks = seg(rgb, pb[sel][j[ok]])
+                    for m, inst in zip(masks, [s.instances[k] for k in np.nonzero(ok)[0]]):
+                        g = np.zeros((h, w), np.uint8)
+                        cv2.fillPoly(g, [np.round(inst.polygon * [w, h]).astype(np.int32)], 1)
+                        g = g.astype(bool)
+                        mask_ious.append(float((m & g).sum() / max((m | g).sum(), 1)))
     res = evaluate_detections(per_image, iou_thr, conf)
-    res["mask_miou"] = None  # needs the segmenter (not built yet)
+    res["mask_miou"] = float(np.mean(mask_ious)) if mask_ious else None
+    res["mask_instances"] = len(mask_ious)
     res["skipped_label_lines"] = len(ds.problems)
     return res

@@ -16,6 +16,7 @@ import json
 from pathlib import Path
 
 import cv2
+import numpy as np
 import torch
 
 from ys3am_edge.perception.postprocess import letterbox
@@ -89,3 +90,42 @@ def quantize_int8(fp32: Path, out: Path, calib_images: list[Path], size: int) ->
                     calibrate_method=CalibrationMethod.MinMax)
     pre.unlink(missing_ok=True)
     return out
+
+
+class _CropCalibration:
+    def __init__(self, crops: np.ndarray, name: str = "crops"):
+        self.crops, self.name, self.i = crops, name, 0
+
+    def get_next(self):
+        if self.i >= len(self.crops):
+            return None
+        self.i += 1
+        return {self.name: self.crops[self.i - 1:self.i]}
+
+    def rewind(self):
+        self.i = 0
+
+
+def quantize_segmenter_int8(fp32: Path, out: Path, calib_data: str, n: int) -> int:
+    """int8 QDQ of the segmenter, calibrated on crops of labelled instances."""
+    import random
+
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    from ys3am_edge.data import read_any
+    from ys3am_edge.train.segmenter import _instances
+
+    crops = []
+    for x, _ in _instances(read_any(calib_data).samples, random.Random(0), 0.05, {}):
+        crops.append(x)
+        if len(crops) >= n:
+            break
+    pre = out.with_suffix(".pre.onnx")
+    # Symbolic shape inference cannot follow the dynamic batch through Resize; ONNX's own does.
+    quant_pre_process(str(fp32), str(pre), skip_symbolic_shape=True)
+    quantize_static(str(pre), str(out), _CropCalibration(np.stack(crops)), quant_format=QuantFormat.QDQ,
+                    per_channel=True, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                    calibrate_method=CalibrationMethod.MinMax)
+    pre.unlink(missing_ok=True)
+    return len(crops)

@@ -1,0 +1,73 @@
+"""Box-prompted segmenter on ONNX Runtime: the paper's SAM stage sized for the edge.
+
+Each box is grown by a margin, cropped, resized to a fixed CROP x CROP and stacked with a fourth
+channel marking the box inside the crop (the prompt); all boxes of a frame go through one batched
+call; each mask is resized back and pasted at full resolution.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ys3am_edge.perception.session import Session, open_session
+
+CROP = 64
+MARGIN = 0.15
+
+
+def crop_boxes(rgb: np.ndarray, boxes: np.ndarray, crop: int = CROP, margin: float = MARGIN
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """(B,4,crop,crop) float32 inputs and the (B,4) integer crop windows [x0, y0, x1, y1]."""
+    h, w = rgb.shape[:2]
+    boxes = np.asarray(boxes, float).reshape(-1, 4)
+    bw = np.maximum(boxes[:, 2] - boxes[:, 0], 1.0)
+    bh = np.maximum(boxes[:, 3] - boxes[:, 1], 1.0)
+    mx, my = np.maximum(margin * bw, 3.0), np.maximum(margin * bh, 3.0)
+    win = np.stack([np.floor(boxes[:, 0] - mx), np.floor(boxes[:, 1] - my), np.ceil(boxes[:, 2] + mx),
+                    np.ceil(boxes[:, 3] + my)], axis=1)
+    win[:, [0, 2]] = win[:, [0, 2]].clip(0, w)
+    win[:, [1, 3]] = win[:, [1, 3]].clip(0, h)
+    win = win.astype(np.int64)
+    x = np.zeros((len(boxes), 4, crop, crop), np.float32)
+    for i, (x0, y0, x1, y1) in enumerate(win):
+        if x1 - x0 < 1 or y1 - y0 < 1:
+            continue
+        patch = cv2.resize(rgb[y0:y1, x0:x1], (crop, crop), interpolation=cv2.INTER_LINEAR)
+        x[i, :3] = patch.transpose(2, 0, 1) * np.float32(1 / 255)
+        sx, sy = crop / (x1 - x0), crop / (y1 - y0)
+        bx0, by0 = int((boxes[i, 0] - x0) * sx), int((boxes[i, 1] - y0) * sy)
+        bx1, by1 = int(np.ceil((boxes[i, 2] - x0) * sx)), int(np.ceil((boxes[i, 3] - y0) * sy))
+        x[i, 3, max(by0, 0):by1, max(bx0, 0):bx1] = 1.0
+    return x, win
+
+
+def paste_masks(probs: np.ndarray, win: np.ndarray, shape: tuple[int, int], thr: float = 0.5) -> np.ndarray:
+    """(B,H,W) bool full-resolution masks from (B,crop,crop) probabilities and their windows."""
+    out = np.zeros((len(probs), *shape), bool)
+    for i, (x0, y0, x1, y1) in enumerate(win):
+        if x1 - x0 < 1 or y1 - y0 < 1:
+            continue
+        m = cv2.resize(probs[i].astype(np.float32), (int(x1 - x0), int(y1 - y0)), interpolation=cv2.INTER_LINEAR)
+        out[i, y0:y1, x0:x1] = m > thr
+    return out
+
+
+class Segmenter:
+    def __init__(self, session: Session):
+        self.session = session
+        self.crop = int(session.input_shape[-1])
+
+    @classmethod
+    def open(cls, model: Path, provider: str = "cpu", threads: int = 2, require_card: bool = True) -> Segmenter:
+        return cls(open_session(model, provider, threads, require_card))
+
+    def __call__(self, rgb: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+        """Boolean masks (B,H,W) for boxes (B,4) xyxy in image pixels, one batched call."""
+        if len(boxes) == 0:
+            return np.zeros((0, *rgb.shape[:2]), bool)
+        x, win = crop_boxes(rgb, boxes, self.crop)
+        probs = self.session.sess.run(None, {self.session.input_name: x})[0][:, 0]
+        return paste_masks(probs, win, rgb.shape[:2])

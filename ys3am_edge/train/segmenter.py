@@ -1,0 +1,194 @@
+"""Box-prompted segmenter (extra `train`): a small U-Net on 64x64 crops with the box as a fourth
+input channel; trained on instance polygons with jittered boxes (as a detector would give them).
+Same checkpoint/resume/log conventions as the detector trainer."""
+
+from __future__ import annotations
+
+import json
+import random
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ys3am_edge.data import read_any, split_by_blocks
+from ys3am_edge.errors import UserError
+from ys3am_edge.perception.segmenter import CROP, crop_boxes
+from ys3am_edge.progress import Progress
+
+
+def _cbh(cin, cout):
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, 1, 1, bias=False), nn.BatchNorm2d(cout), nn.Hardswish(),
+                         nn.Conv2d(cout, cout, 3, 1, 1, bias=False), nn.BatchNorm2d(cout), nn.Hardswish())
+
+
+class BoxSegmenter(nn.Module):
+    def __init__(self, c: int = 16):
+        super().__init__()
+        self.e1, self.e2, self.e3 = _cbh(4, c), _cbh(c, 2 * c), _cbh(2 * c, 4 * c)
+        self.d2, self.d1 = _cbh(6 * c, 2 * c), _cbh(3 * c, c)
+        self.out = nn.Conv2d(c, 1, 1)
+
+    def forward(self, x):
+        a = self.e1(x)
+        b = self.e2(F.max_pool2d(a, 2))
+        c = self.e3(F.max_pool2d(b, 2))
+        d = self.d2(torch.cat([F.interpolate(c, scale_factor=2.0, mode="nearest"), b], 1))
+        e = self.d1(torch.cat([F.interpolate(d, scale_factor=2.0, mode="nearest"), a], 1))
+        return self.out(e)
+
+
+class Probabilities(nn.Module):
+    def __init__(self, m):
+        super().__init__()
+        self.m = m
+
+    def forward(self, x):
+        return torch.sigmoid(self.m(x))
+
+
+@dataclass
+class SegConfig:
+    epochs: int = 5
+    batch: int = 64
+    lr: float = 3e-3
+    seed: int = 0
+    threads: int = 2
+    max_steps: int = 0
+    jitter: float = 0.1
+
+
+def _instances(samples, rng: random.Random, jitter: float, cache: dict):
+    """(crop input, crop mask) pairs for every instance of the samples, boxes jittered."""
+    for s in samples:
+        if not s.instances:
+            continue
+        img = cache.get(s.image)
+        if img is None:
+            bgr = cv2.imread(str(s.image), cv2.IMREAD_COLOR)
+            if bgr is None:
+                continue
+            img = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        h, w = img.shape[:2]
+        for inst in s.instances:
+            poly = np.round(inst.polygon * [w, h]).astype(np.int32)
+            mask = np.zeros((h, w), np.uint8)
+            cv2.fillPoly(mask, [poly], 1)
+            x0, y0, x1, y1 = np.array(inst.box) * [w, h, w, h]
+            bw, bh = x1 - x0, y1 - y0
+            j = [rng.uniform(-jitter, jitter) for _ in range(4)]
+            box = np.array([[x0 + j[0] * bw, y0 + j[1] * bh, x1 + j[2] * bw, y1 + j[3] * bh]])
+            x, win = crop_boxes(img, box)
+            wx0, wy0, wx1, wy1 = win[0]
+            if wx1 - wx0 < 2 or wy1 - wy0 < 2:
+                continue
+            m = cv2.resize(mask[wy0:wy1, wx0:wx1].astype(np.float32), (CROP, CROP), interpolation=cv2.INTER_LINEAR)
+            yield x[0], (m > 0.5).astype(np.float32)[None]
+
+
+def _loss(logits, target):
+    bce = F.binary_cross_entropy_with_logits(logits, target)
+    p = torch.sigmoid(logits)
+    inter = (p * target).sum((1, 2, 3))
+    dice = 1 - (2 * inter + 1) / (p.sum((1, 2, 3)) + target.sum((1, 2, 3)) + 1)
+    return bce + dice.mean()
+
+
+def _batches(samples, cfg: SegConfig, rng, augment: bool):
+    order = list(samples)
+    if augment:
+        rng.shuffle(order)
+    xs, ys = [], []
+    for x, y in _instances(order, rng, cfg.jitter if augment else 0.05, {}):
+        if augment and rng.random() < 0.5:
+            x, y = x[:, :, ::-1].copy(), y[:, :, ::-1].copy()
+        xs.append(x)
+        ys.append(y)
+        if len(xs) == cfg.batch:
+            yield torch.from_numpy(np.stack(xs)), torch.from_numpy(np.stack(ys))
+            xs, ys = [], []
+    if xs:
+        yield torch.from_numpy(np.stack(xs)), torch.from_numpy(np.stack(ys))
+
+
+def train_segmenter(data: str, out: Path, cfg: SegConfig, resume: bool = True) -> dict:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(cfg.threads)
+    rng = random.Random(cfg.seed)
+    ds = read_any(data)
+    if not ds.n_instances:
+        raise UserError(f"--data {data}: no labelled instances")
+    train, val = split_by_blocks(ds.samples, 0.1, seed=cfg.seed)
+    model = BoxSegmenter()
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=1e-4)
+    start, step = 0, 0
+    last = out / "last.pt"
+    if resume and last.exists():
+        ck = torch.load(last, weights_only=False)
+        if ck.get("config") != asdict(cfg):
+            raise UserError(f"{last}: was trained with other settings; use another --out or delete it")
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["opt"])
+        start, step = ck["epoch"] + 1, ck["step"]
+        rng.setstate(ck["rng"])
+    n_inst = sum(len(s.instances) for s in train)
+    progress = Progress(max(cfg.epochs - start, 1) * max(n_inst // cfg.batch, 1), "training segmenter", "steps")
+    with open(out / "train.log", "a") as log:
+        for epoch in range(start, cfg.epochs):
+            model.train()
+            t0, losses = time.time(), []
+            for g in opt.param_groups:
+                g["lr"] = cfg.lr * 0.5 * (1 + np.cos(np.pi * epoch / cfg.epochs))
+            for x, y in _batches(train, cfg, rng, True):
+                loss = _loss(model(x), y)
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                step += 1
+                losses.append(float(loss.detach()))
+                progress.update()
+                if cfg.max_steps and step >= cfg.max_steps:
+                    break
+            log.write(json.dumps({"epoch": epoch, "step": step, "loss": float(np.mean(losses)) if losses else None,
+                                  "seconds": round(time.time() - t0, 1)}) + "\n")
+            log.flush()
+            torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "epoch": epoch, "step": step,
+                        "rng": rng.getstate(), "config": asdict(cfg)}, out / "last.pt.tmp")
+            (out / "last.pt.tmp").replace(last)
+            if cfg.max_steps and step >= cfg.max_steps:
+                break
+    torch.save({"model": model.state_dict(), "config": asdict(cfg)}, out / "best.pt")
+    report = validate(model, val, cfg)
+    (out / "report.json").write_text(json.dumps(report, indent=2))
+    return report
+
+
+@torch.no_grad()
+def validate(model, samples, cfg: SegConfig) -> dict:
+    model.eval()
+    ious = []
+    for x, y in _batches(samples, cfg, random.Random(0), False):
+        p = (torch.sigmoid(model(x)) > 0.5).float()
+        inter = (p * y).sum((1, 2, 3))
+        union = ((p + y) > 0).float().sum((1, 2, 3)).clamp(min=1)
+        ious += (inter / union).tolist()
+    return {"val_instances": len(ious), "crop_miou": float(np.mean(ious)) if ious else float("nan")}
+
+
+def export_segmenter(checkpoint: Path, out: Path) -> Path:
+    ck = torch.load(checkpoint, weights_only=False)
+    m = BoxSegmenter()
+    m.load_state_dict(ck["model"])
+    m.eval()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    torch.onnx.export(Probabilities(m), (torch.zeros(1, 4, CROP, CROP),), str(out), input_names=["crops"],
+                      output_names=["masks"], opset_version=17,
+                      dynamic_axes={"crops": {0: "boxes"}, "masks": {0: "boxes"}}, dynamo=False)
+    return out
