@@ -117,3 +117,34 @@ def bench_segment(model, boxes: int = 10, runs: int = 50, threads: int = 2) -> d
         t.append((time.perf_counter() - t0) * 1e3 / boxes)
     return {"median_ms_per_spear": float(np.median(t)), "p95_ms_per_spear": float(np.percentile(t, 95)),
             "boxes": boxes}
+
+
+def op_time_shares(model, runs: int = 20, threads: int = 2) -> dict:
+    """Share of ORT kernel time per operator type (ORT's own profiler), e.g. what the float
+    HardSigmoid between DequantizeLinear/QuantizeLinear costs in an int8 graph."""
+    import json as _json
+    import os
+    import tempfile
+
+    import onnxruntime as ort
+
+    from ys3am_edge.perception.postprocess import letterbox
+    from ys3am_edge.sim.render import render_frame
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = threads
+    opts.enable_profiling = True
+    opts.profile_file_prefix = os.path.join(tempfile.mkdtemp(), "ys3am")
+    sess = ort.InferenceSession(str(model), opts, providers=["CPUExecutionProvider"])
+    size = sess.get_inputs()[0].shape[-1]
+    x, _ = letterbox(render_frame(5, 0).color, int(size))
+    for _ in range(runs):
+        sess.run(None, {sess.get_inputs()[0].name: x})
+    trace = _json.loads(open(sess.end_profiling()).read())
+    by_op: dict[str, float] = {}
+    for ev in trace:
+        if ev.get("cat") == "Node" and ev.get("name", "").endswith("_kernel_time"):
+            op = ev.get("args", {}).get("op_name", "?")
+            by_op[op] = by_op.get(op, 0.0) + ev.get("dur", 0)
+    total = sum(by_op.values()) or 1.0
+    return {op: round(100.0 * t / total, 2) for op, t in sorted(by_op.items(), key=lambda kv: -kv[1])}

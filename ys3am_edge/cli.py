@@ -190,6 +190,7 @@ def build_parser() -> argparse.ArgumentParser:
     bdet = bsub.add_parser("detect", help="detector time per frame (ORT, 2 threads)")
     bdet.add_argument("--model", type=Path, action="append", required=True, help="repeat to compare models")
     bdet.add_argument("--runs", type=_int_in(1, 10000), default=50)
+    bdet.add_argument("--ops", action="store_true", help="also print the share of time per operator type")
     bseg = bsub.add_parser("segment", help="segmenter time per spear, boxes batched (ORT, 2 threads)")
     bseg.add_argument("--model", type=Path, action="append", required=True)
     bseg.add_argument("--boxes", type=_int_in(1, 100), default=10)
@@ -441,6 +442,11 @@ def _cmd_bench(args) -> int:
             r = bench_detect(m, args.runs)
             print(f"{m}: median {r['median_ms']:.2f} ms, p95 {r['p95_ms']:.2f} ms per frame "
                   f"(input {r['input']}, 2 threads)")
+            if args.ops:
+                from ys3am_edge.bench import op_time_shares
+
+                shares = op_time_shares(m)
+                print("  time by operator (%): " + ", ".join(f"{k} {v}" for k, v in list(shares.items())[:10]))
         return 0
     if args.bench_command == "segment":
         from ys3am_edge.bench import bench_segment

@@ -87,9 +87,33 @@ def quantize_int8(fp32: Path, out: Path, calib_images: list[Path], size: int) ->
     quant_pre_process(str(fp32), str(pre))
     quantize_static(str(pre), str(out), _Calibration(calib_images, size), quant_format=QuantFormat.QDQ,
                     per_channel=True, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-                    calibrate_method=CalibrationMethod.MinMax)
+                    calibrate_method=CalibrationMethod.MinMax, nodes_to_exclude=postprocess_tail(pre))
     pre.unlink(missing_ok=True)
     return out
+
+
+def postprocess_tail(model_path: Path) -> list[str]:
+    """Names of the nodes after the last convolutions (box decoding, sigmoid, concat): they stay
+    float. Quantized, the concatenated output (boxes in pixels next to scores in [0, 1]) would
+    share one uint8 scale and every score would round to 0 or 1.25."""
+    import onnx
+
+    g = onnx.load(str(model_path)).graph
+    consumers: dict[str, list] = {}
+    for n in g.node:
+        for i in n.input:
+            consumers.setdefault(i, []).append(n)
+    memo: dict[str, bool] = {}
+
+    def feeds_conv(node) -> bool:
+        if node.name in memo:
+            return memo[node.name]
+        memo[node.name] = False
+        res = any(c.op_type == "Conv" or feeds_conv(c) for o in node.output for c in consumers.get(o, []))
+        memo[node.name] = res
+        return res
+
+    return [n.name for n in g.node if n.op_type != "Conv" and not feeds_conv(n)]
 
 
 class _CropCalibration:
