@@ -406,6 +406,8 @@ def _cmd_eval(args) -> int:
             print(f"{res['images']} images, {res['instances']} instances: P {res['precision']:.4f} "
                   f"R {res['recall']:.4f} F1 {res['f1']:.4f} mAP50 {res['map50']:.4f} mAP20 {res['map20']:.4f} "
                   f"(IoU {res['iou']}, conf {res['conf']})")
+            if res.get("mask_miou") is not None:
+                print(f"  mask mIoU {res['mask_miou']:.4f} over {res['mask_instances']} matched spears")
             for row in res["per_conf"]:
                 print(f"  conf {row['conf']:.1f}: P {row['precision']:.4f} R {row['recall']:.4f} F1 {row['f1']:.4f}")
         return 0
