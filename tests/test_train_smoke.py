@@ -56,3 +56,18 @@ def test_train_export_quantize_run_eval(tmp_path, capsys):
     assert res["images"] == 6 and res["instances"] > 0
     assert {"precision", "recall", "f1", "map50", "map20", "per_conf"} <= set(res)
     assert np.isfinite(res["map50"]) and "mask_miou" in res
+
+
+def test_resume_refuses_changed_settings(tmp_path):
+    from ys3am_edge.errors import UserError
+    from ys3am_edge.train.detector import TrainConfig, train_detector
+
+    sim = tmp_path / "sim"
+    assert main(["sim", "render", "--count", "3", "--seed", "6", "--out", str(sim), "--workers", "1"]) == 0
+    cfg = TrainConfig(size=64, epochs=1, batch=2, max_steps=1)
+    train_detector(str(sim / "yolo"), tmp_path / "run", cfg)
+    log_lines = (tmp_path / "run" / "train.log").read_text().splitlines()
+    train_detector(str(sim / "yolo"), tmp_path / "run", cfg)  # resumes: the only epoch is done
+    assert (tmp_path / "run" / "train.log").read_text().splitlines() == log_lines
+    with pytest.raises(UserError, match="other settings"):
+        train_detector(str(sim / "yolo"), tmp_path / "run", TrainConfig(size=64, epochs=2, batch=2, max_steps=1))

@@ -23,6 +23,7 @@ from ys3am_edge.data import Dataset, Sample, read_any, split_by_blocks
 from ys3am_edge.errors import UserError
 from ys3am_edge.perception.postprocess import decode, letterbox
 from ys3am_edge.progress import Progress
+from ys3am_edge.train.checkpoint import resume_state, save_atomic
 from ys3am_edge.train.model import ExportHead, YS3AMLite
 
 
@@ -164,10 +165,8 @@ def train_detector(data: str, out: Path, cfg: TrainConfig, resume: bool = True) 
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=max(total, 1), pct_start=0.1)
     start_epoch, step, best = 0, 0, float("inf")
     last = out / "last.pt"
-    if resume and last.exists():
-        ck = torch.load(last, weights_only=False)
-        if ck.get("config") != asdict(cfg):
-            raise UserError(f"{last}: was trained with other settings; use another --out or delete it")
+    ck = resume_state(last, asdict(cfg)) if resume else None
+    if ck is not None:
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["opt"])
         sched.load_state_dict(ck["sched"])
@@ -200,8 +199,7 @@ def train_detector(data: str, out: Path, cfg: TrainConfig, resume: bool = True) 
         log.flush()
         state = {"model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(), "epoch": epoch,
                  "step": step, "best": min(best, rec["loss"]), "rng": rng.getstate(), "config": asdict(cfg)}
-        torch.save(state, out / "last.pt.tmp")
-        Path(out / "last.pt.tmp").replace(last)
+        save_atomic(state, last)
         if rec["loss"] < best:
             best = rec["loss"]
             torch.save({"model": model.state_dict(), "config": asdict(cfg)}, out / "best.pt")

@@ -20,6 +20,7 @@ from ys3am_edge.data import read_any, split_by_blocks
 from ys3am_edge.errors import UserError
 from ys3am_edge.perception.segmenter import CROP, crop_boxes
 from ys3am_edge.progress import Progress
+from ys3am_edge.train.checkpoint import resume_state, save_atomic
 
 
 def _cbh(cin, cout):
@@ -130,10 +131,8 @@ def train_segmenter(data: str, out: Path, cfg: SegConfig, resume: bool = True) -
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=1e-4)
     start, step = 0, 0
     last = out / "last.pt"
-    if resume and last.exists():
-        ck = torch.load(last, weights_only=False)
-        if ck.get("config") != asdict(cfg):
-            raise UserError(f"{last}: was trained with other settings; use another --out or delete it")
+    ck = resume_state(last, asdict(cfg)) if resume else None
+    if ck is not None:
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["opt"])
         start, step = ck["epoch"] + 1, ck["step"]
@@ -159,9 +158,8 @@ def train_segmenter(data: str, out: Path, cfg: SegConfig, resume: bool = True) -
             log.write(json.dumps({"epoch": epoch, "step": step, "loss": float(np.mean(losses)) if losses else None,
                                   "seconds": round(time.time() - t0, 1)}) + "\n")
             log.flush()
-            torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "epoch": epoch, "step": step,
-                        "rng": rng.getstate(), "config": asdict(cfg)}, out / "last.pt.tmp")
-            (out / "last.pt.tmp").replace(last)
+            save_atomic({"model": model.state_dict(), "opt": opt.state_dict(), "epoch": epoch, "step": step,
+                         "rng": rng.getstate(), "config": asdict(cfg)}, last)
             if cfg.max_steps and step >= cfg.max_steps:
                 break
     torch.save({"model": model.state_dict(), "config": asdict(cfg)}, out / "best.pt")
