@@ -21,7 +21,7 @@ real=../shared/datasets/asparagus-rgb/valid
       echo "## $(basename "$(dirname "$data")")/$(basename "$data"), $p"
       echo
       echo '```'
-      $bin eval detect --data "$data" --model models/ys3am-lite-320-$p.onnx --segmenter models/ys3am-seg-64-$p.onnx 2>/dev/null
+      $bin eval detect --data "$data" --model models/ys3am-lite-320-$p.onnx --segmenter models/ys3am-seg-48-$p.onnx 2>/dev/null
       $bin eval detect --data "$data" --model models/ys3am-lite-320-$p.onnx --conf 0.3 2>/dev/null | head -1 | sed 's/^/at conf 0.3: /'
       echo '```'
       echo
@@ -31,7 +31,7 @@ real=../shared/datasets/asparagus-rgb/valid
   echo
   echo '```'
   $bin bench detect --model models/ys3am-lite-320-fp32.onnx --model models/ys3am-lite-320-int8.onnx --ops 2>/dev/null
-  $bin bench segment --model models/ys3am-seg-64-fp32.onnx --model models/ys3am-seg-64-int8.onnx 2>/dev/null
+  $bin bench segment --model models/ys3am-seg-48-fp32.onnx --model models/ys3am-seg-48-int8.onnx 2>/dev/null
   echo '```'
 } > "$out"
 rm -rf "$tmp"

@@ -168,7 +168,7 @@ def build_parser() -> argparse.ArgumentParser:
     xd.add_argument("--data-note", default=None, help="training data, for the model card")
     xs = xsub.add_parser("segmenter")
     xs.add_argument("--checkpoint", type=Path, required=True)
-    xs.add_argument("--out", type=Path, required=True, help="file stem, e.g. models/ys3am-seg-64")
+    xs.add_argument("--out", type=Path, required=True, help="file stem, e.g. models/ys3am-seg-48")
     xs.add_argument("--calib", required=True, help="DIR[,DIR...] with labelled instances for int8 calibration")
     xs.add_argument("--calib-crops", type=_int_in(1, 5000), default=256)
     xs.add_argument("--data-note", default=None)
@@ -339,17 +339,22 @@ def _cmd_export(args) -> int:
     if not args.checkpoint.exists():
         raise UserError(f"--checkpoint {args.checkpoint}: no such file")
     if args.export_command == "segmenter":
+        import torch
+
         from ys3am_edge.train.export import quantize_segmenter_int8
         from ys3am_edge.train.segmenter import export_segmenter
 
         fp32, int8 = Path(f"{args.out}-fp32.onnx"), Path(f"{args.out}-int8.onnx")
+        seg_cfg = torch.load(args.checkpoint, weights_only=False).get("config", {})
+        crop = seg_cfg.get("crop", 64)
         export_segmenter(args.checkpoint, fp32)
-        n = quantize_segmenter_int8(fp32, int8, args.calib, args.calib_crops)
+        n = quantize_segmenter_int8(fp32, int8, args.calib, args.calib_crops, crop)
         rep = args.checkpoint.parent / "report.json"
-        common = {"model": "box-prompted segmenter", "input_size": 64, "classes": ["asparagus_spear"],
-                  "contract": {"input": "[B, 4, 64, 64]: RGB crop of the box grown by 15 % (at least 3 px), "
-                               "resized, in [0, 1], plus a channel that is 1 inside the box",
-                               "output": "[B, 1, 64, 64] mask probabilities; resize to the crop and paste"},
+        common = {"model": "box-prompted segmenter", "input_size": crop, "classes": ["asparagus_spear"],
+                  "contract": {"input": f"[B, 4, {crop}, {crop}]: RGB crop of the box grown by 15 % (at least "
+                               "3 px), resized, in [0, 1], plus a channel that is 1 inside the box",
+                               "output": f"[B, 1, {crop}, {crop}] mask probabilities; resize to the crop and paste"},
+                  "training_config": seg_cfg,
                   "training": {"data": args.data_note or "see train.log", "attribution": ATTRIBUTION},
                   "metrics": {"validation_at_training": json.loads(rep.read_text()) if rep.exists() else {}}}
         write_card(fp32, precision="fp32", **common)

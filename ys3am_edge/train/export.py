@@ -130,7 +130,7 @@ class _CropCalibration:
         self.i = 0
 
 
-def quantize_segmenter_int8(fp32: Path, out: Path, calib_data: str, n: int) -> int:
+def quantize_segmenter_int8(fp32: Path, out: Path, calib_data: str, n: int, crop: int = 64) -> int:
     """int8 QDQ of the segmenter, calibrated on crops of labelled instances."""
     import random
 
@@ -141,7 +141,7 @@ def quantize_segmenter_int8(fp32: Path, out: Path, calib_data: str, n: int) -> i
     from ys3am_edge.train.segmenter import _instances
 
     crops = []
-    for x, _ in _instances(read_any(calib_data).samples, random.Random(0), 0.05, {}):
+    for x, _ in _instances(read_any(calib_data).samples, random.Random(0), 0.05, {}, crop):
         crops.append(x)
         if len(crops) >= n:
             break

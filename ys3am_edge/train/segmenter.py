@@ -62,9 +62,11 @@ class SegConfig:
     threads: int = 2
     max_steps: int = 0
     jitter: float = 0.1
+    crop: int = CROP  # input side in pixels (a multiple of 4)
+    channels: int = 16  # width of the first level (the U-Net doubles it twice)
 
 
-def _instances(samples, rng: random.Random, jitter: float, cache: dict):
+def _instances(samples, rng: random.Random, jitter: float, cache: dict, crop: int = CROP):
     """(crop input, crop mask) pairs for every instance of the samples, boxes jittered."""
     for s in samples:
         if not s.instances:
@@ -84,11 +86,11 @@ def _instances(samples, rng: random.Random, jitter: float, cache: dict):
             bw, bh = x1 - x0, y1 - y0
             j = [rng.uniform(-jitter, jitter) for _ in range(4)]
             box = np.array([[x0 + j[0] * bw, y0 + j[1] * bh, x1 + j[2] * bw, y1 + j[3] * bh]])
-            x, win = crop_boxes(img, box)
+            x, win = crop_boxes(img, box, crop)
             wx0, wy0, wx1, wy1 = win[0]
             if wx1 - wx0 < 2 or wy1 - wy0 < 2:
                 continue
-            m = cv2.resize(mask[wy0:wy1, wx0:wx1].astype(np.float32), (CROP, CROP), interpolation=cv2.INTER_LINEAR)
+            m = cv2.resize(mask[wy0:wy1, wx0:wx1].astype(np.float32), (crop, crop), interpolation=cv2.INTER_LINEAR)
             yield x[0], (m > 0.5).astype(np.float32)[None]
 
 
@@ -105,7 +107,7 @@ def _batches(samples, cfg: SegConfig, rng, augment: bool):
     if augment:
         rng.shuffle(order)
     xs, ys = [], []
-    for x, y in _instances(order, rng, cfg.jitter if augment else 0.05, {}):
+    for x, y in _instances(order, rng, cfg.jitter if augment else 0.05, {}, cfg.crop):
         if augment and rng.random() < 0.5:
             x, y = x[:, :, ::-1].copy(), y[:, :, ::-1].copy()
         xs.append(x)
@@ -127,7 +129,7 @@ def train_segmenter(data: str, out: Path, cfg: SegConfig, resume: bool = True) -
     if not ds.n_instances:
         raise UserError(f"--data {data}: no labelled instances")
     train, val = split_by_blocks(ds.samples, 0.1, seed=cfg.seed)
-    model = BoxSegmenter()
+    model = BoxSegmenter(cfg.channels)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=1e-4)
     start, step = 0, 0
     last = out / "last.pt"
@@ -182,11 +184,13 @@ def validate(model, samples, cfg: SegConfig) -> dict:
 
 def export_segmenter(checkpoint: Path, out: Path) -> Path:
     ck = torch.load(checkpoint, weights_only=False)
-    m = BoxSegmenter()
+    cfg = ck.get("config", {})
+    crop = cfg.get("crop", CROP)
+    m = BoxSegmenter(cfg.get("channels", 16))
     m.load_state_dict(ck["model"])
     m.eval()
     out.parent.mkdir(parents=True, exist_ok=True)
-    torch.onnx.export(Probabilities(m), (torch.zeros(1, 4, CROP, CROP),), str(out), input_names=["crops"],
+    torch.onnx.export(Probabilities(m), (torch.zeros(1, 4, crop, crop),), str(out), input_names=["crops"],
                       output_names=["masks"], opset_version=17,
                       dynamic_axes={"crops": {0: "boxes"}, "masks": {0: "boxes"}}, dynamo=False)
     return out
