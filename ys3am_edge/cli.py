@@ -153,6 +153,8 @@ def build_parser() -> argparse.ArgumentParser:
     ts.add_argument("--epochs", type=_int_in(1, 10000), required=True)
     ts.add_argument("--out", type=Path, required=True)
     ts.add_argument("--batch", type=_int_in(1, 4096), default=64)
+    ts.add_argument("--crop", type=_int_in(16, 256), default=48, help="crop side in pixels (multiple of 4)")
+    ts.add_argument("--channels", type=_int_in(4, 128), default=10, help="width of the U-Net's first level")
     ts.add_argument("--seed", type=_int_in(0, 2**31 - 1), default=0)
     ts.add_argument("--max-steps", type=_int_in(0, 10**9), default=0)
     ts.add_argument("--no-resume", action="store_true")
@@ -311,7 +313,10 @@ def _cmd_train(args) -> int:
     except ImportError as err:
         raise UserError(f"train: needs the `train` extra ({err}); pip install torch==2.13.0") from None
     if args.train_command == "segmenter":
-        scfg = SegConfig(epochs=args.epochs, batch=args.batch, seed=args.seed, max_steps=args.max_steps)
+        if args.crop % 4:
+            raise UserError(f"train segmenter: --crop {args.crop} must be a multiple of 4")
+        scfg = SegConfig(epochs=args.epochs, batch=args.batch, seed=args.seed, max_steps=args.max_steps,
+                         crop=args.crop, channels=args.channels)
         print(json.dumps(train_segmenter(args.data, args.out, scfg, resume=not args.no_resume)))
         return 0
     cfg = TrainConfig(size=args.size, epochs=args.epochs, batch=args.batch, seed=args.seed, max_steps=args.max_steps)

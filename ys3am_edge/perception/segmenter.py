@@ -14,7 +14,7 @@ import numpy as np
 
 from ys3am_edge.perception.session import Session, open_session
 
-CROP = 64
+CROP = 48  # default crop side; a model's own input size wins at run time
 MARGIN = 0.15
 
 

@@ -62,8 +62,8 @@ class SegConfig:
     threads: int = 2
     max_steps: int = 0
     jitter: float = 0.1
-    crop: int = CROP  # input side in pixels (a multiple of 4)
-    channels: int = 16  # width of the first level (the U-Net doubles it twice)
+    crop: int = 48  # input side in pixels (a multiple of 4); 48 measured as good as 64, twice as fast
+    channels: int = 10  # width of the first level (the U-Net doubles it twice)
 
 
 def _instances(samples, rng: random.Random, jitter: float, cache: dict, crop: int = CROP):
@@ -185,7 +185,7 @@ def validate(model, samples, cfg: SegConfig) -> dict:
 def export_segmenter(checkpoint: Path, out: Path) -> Path:
     ck = torch.load(checkpoint, weights_only=False)
     cfg = ck.get("config", {})
-    crop = cfg.get("crop", CROP)
+    crop = cfg.get("crop", 64)  # checkpoints from before crop was configurable used 64
     m = BoxSegmenter(cfg.get("channels", 16))
     m.load_state_dict(ck["model"])
     m.eval()
