@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import datetime as dt
 import json
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import cv2
@@ -57,39 +58,46 @@ def export_onnx(model: YS3AMLite, size: int, out: Path) -> Path:
     return out
 
 
-class _Calibration:
-    """onnxruntime CalibrationDataReader over letterboxed training images."""
+class _Reader:
+    """onnxruntime CalibrationDataReader over the arrays a generator factory yields, one per call."""
 
-    def __init__(self, images: list[Path], size: int, input_name: str = "images"):
-        self.images = images
-        self.size = size
-        self.name = input_name
-        self.i = 0
+    def __init__(self, name: str, inputs: Callable[[], Iterator[np.ndarray]]):
+        self.name, self.inputs = name, inputs
+        self.it = inputs()
 
     def get_next(self):
-        while self.i < len(self.images):
-            img = cv2.imread(str(self.images[self.i]), cv2.IMREAD_COLOR)
-            self.i += 1
-            if img is not None:
-                x, _ = letterbox(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), self.size)
-                return {self.name: x}
-        return None
+        x = next(self.it, None)
+        return None if x is None else {self.name: x}
 
     def rewind(self):
-        self.i = 0
+        self.it = self.inputs()
 
 
-def quantize_int8(fp32: Path, out: Path, calib_images: list[Path], size: int) -> Path:
+def _quantize_static(fp32: Path, out: Path, reader: _Reader, exclude_tail: bool, skip_symbolic: bool) -> Path:
+    """int8 static QDQ, per-channel weights, MinMax calibration, shared by both models."""
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
     pre = out.with_suffix(".pre.onnx")
-    quant_pre_process(str(fp32), str(pre))
-    quantize_static(str(pre), str(out), _Calibration(calib_images, size), quant_format=QuantFormat.QDQ,
-                    per_channel=True, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-                    calibrate_method=CalibrationMethod.MinMax, nodes_to_exclude=postprocess_tail(pre))
+    quant_pre_process(str(fp32), str(pre), skip_symbolic_shape=skip_symbolic)
+    quantize_static(str(pre), str(out), reader, quant_format=QuantFormat.QDQ, per_channel=True,
+                    activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                    calibrate_method=CalibrationMethod.MinMax,
+                    nodes_to_exclude=postprocess_tail(pre) if exclude_tail else None)
     pre.unlink(missing_ok=True)
     return out
+
+
+def quantize_int8(fp32: Path, out: Path, calib_images: list[Path], size: int) -> Path:
+    """The detector, calibrated on letterboxed training images; its decoding tail stays float."""
+
+    def inputs():
+        for path in calib_images:
+            img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            if img is not None:
+                yield letterbox(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), size)[0]
+
+    return _quantize_static(fp32, out, _Reader("images", inputs), exclude_tail=True, skip_symbolic=False)
 
 
 def postprocess_tail(model_path: Path) -> list[str]:
@@ -116,40 +124,18 @@ def postprocess_tail(model_path: Path) -> list[str]:
     return [n.name for n in g.node if n.op_type != "Conv" and not feeds_conv(n)]
 
 
-class _CropCalibration:
-    def __init__(self, crops: np.ndarray, name: str = "crops"):
-        self.crops, self.name, self.i = crops, name, 0
-
-    def get_next(self):
-        if self.i >= len(self.crops):
-            return None
-        self.i += 1
-        return {self.name: self.crops[self.i - 1:self.i]}
-
-    def rewind(self):
-        self.i = 0
-
-
 def quantize_segmenter_int8(fp32: Path, out: Path, calib_data: str, n: int, crop: int = 64) -> int:
-    """int8 QDQ of the segmenter, calibrated on crops of labelled instances."""
+    """The segmenter, calibrated on crops of labelled instances. Returns how many crops."""
     import random
-
-    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
-    from onnxruntime.quantization.shape_inference import quant_pre_process
 
     from ys3am_edge.data import read_any
     from ys3am_edge.train.segmenter import _instances
 
     crops = []
     for x, _ in _instances(read_any(calib_data).samples, random.Random(0), 0.05, {}, crop):
-        crops.append(x)
+        crops.append(x[None])
         if len(crops) >= n:
             break
-    pre = out.with_suffix(".pre.onnx")
     # Symbolic shape inference cannot follow the dynamic batch through Resize; ONNX's own does.
-    quant_pre_process(str(fp32), str(pre), skip_symbolic_shape=True)
-    quantize_static(str(pre), str(out), _CropCalibration(np.stack(crops)), quant_format=QuantFormat.QDQ,
-                    per_channel=True, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-                    calibrate_method=CalibrationMethod.MinMax)
-    pre.unlink(missing_ok=True)
+    _quantize_static(fp32, out, _Reader("crops", lambda: iter(crops)), exclude_tail=False, skip_symbolic=True)
     return len(crops)
