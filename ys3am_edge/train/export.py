@@ -78,12 +78,19 @@ def _quantize_static(fp32: Path, out: Path, reader: _Reader, exclude_tail: bool,
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
+    import contextlib
+    import tempfile
+
+    fp32, out = Path(fp32).resolve(), Path(out).resolve()
     pre = out.with_suffix(".pre.onnx")
-    quant_pre_process(str(fp32), str(pre), skip_symbolic_shape=skip_symbolic)
-    quantize_static(str(pre), str(out), reader, quant_format=QuantFormat.QDQ, per_channel=True,
-                    activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-                    calibrate_method=CalibrationMethod.MinMax,
-                    nodes_to_exclude=postprocess_tail(pre) if exclude_tail else None)
+    # The shape-inference and calibration steps drop scratch files into the working directory;
+    # run them in a temporary one so nothing lands in the caller's checkout.
+    with tempfile.TemporaryDirectory(prefix="ys3am-quant-") as scratch, contextlib.chdir(scratch):
+        quant_pre_process(str(fp32), str(pre), skip_symbolic_shape=skip_symbolic)
+        quantize_static(str(pre), str(out), reader, quant_format=QuantFormat.QDQ, per_channel=True,
+                        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                        calibrate_method=CalibrationMethod.MinMax,
+                        nodes_to_exclude=postprocess_tail(pre) if exclude_tail else None)
     pre.unlink(missing_ok=True)
     return out
 
