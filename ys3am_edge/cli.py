@@ -199,8 +199,15 @@ def build_parser() -> argparse.ArgumentParser:
     bgeo = bsub.add_parser("geometry", help="completion + section model time per spear, one core")
     bgeo.add_argument("--frames", type=_int_in(1, 1000), default=20)
     bgeo.add_argument("--seed", type=_int_in(0, 2**31 - 1), default=2024)
+    bbr = bsub.add_parser("bridge", help="target -> acknowledgement round trip and bus load (virtual CAN bus)")
+    bbr.add_argument("--targets", type=_int_in(10, 100000), default=2000)
+    bbr.add_argument("--load-seconds", type=_float_in(1.0, 600.0), default=5.0)
+    bbr.add_argument("--json", action="store_true")
     bsim.add_argument("--repeats", type=_int_in(1, 20), default=3, help="renders per frame; the fastest is kept")
     bsim.add_argument("--json", action="store_true", help="print the result as JSON")
+    from ys3am_edge import cli_bridge
+
+    cli_bridge.add_parser(sub)
     return parser
 
 
@@ -468,6 +475,20 @@ def _cmd_bench(args) -> int:
             print(f"{m}: median {r['median_ms_per_spear']:.3f} ms per spear, p95 {r['p95_ms_per_spear']:.3f} ms "
                   f"({args.boxes} boxes per call, 2 threads)")
         return 0
+    if args.bench_command == "bridge":
+        from firmware_bridge.tools import bench_bridge
+
+        r = bench_bridge(args.targets, args.load_seconds)
+        if args.json:
+            print(json.dumps(r))
+            return 0
+        print(f"target -> acknowledgement on the virtual CAN bus, {r['acked']}/{r['targets']} acked: "
+              f"p50 {r['rtt_ms_p50']:.3f} ms, p99 {r['rtt_ms_p99']:.3f} ms, max {r['rtt_ms_max']:.2f} ms "
+              f"(goal p99 <= 5 ms)")
+        print(f"bus load at {r['bitrate'] // 1000} kbit/s with {r['load_targets_per_s']:.1f} targets/s + heartbeats: "
+              f"{r['load_frames_per_s']:.0f} frames/s, {r['load_bits_per_s'] / 1000:.1f} kbit/s = "
+              f"{r['bus_load_pct']:.2f} % (worst-case bit stuffing; goal < 10 %)")
+        return 0
     if args.bench_command == "geometry":
         r = bench_geometry(args.frames, args.seed)
         print(f"completion + section model, one core, {r['spears']} spears in {args.frames} frames: median "
@@ -487,12 +508,18 @@ def _cmd_bench(args) -> int:
     return 0
 
 
+def _cmd_bridge(args) -> int:
+    from ys3am_edge import cli_bridge
+
+    return cli_bridge.run(args)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     handlers = {"config": _cmd_config, "sim": _cmd_sim, "run": _cmd_run, "bench": _cmd_bench,
                 "process": _cmd_process, "eval": _cmd_eval, "data": _cmd_data, "train": _cmd_train,
-                "export": _cmd_export}
+                "export": _cmd_export, "bridge": _cmd_bridge}
     try:
         return handlers[args.command](args)
     except UserError as err:

@@ -105,11 +105,55 @@ class RunConfig:
 
 
 @dataclass
+class WorkspaceConfig:
+    """Reachable box of the end-effector in the robot base frame; targets outside are never sent."""
+
+    x_min_m: float = _f(-0.35, "reachable x from", range=(-3.2, 3.2))
+    x_max_m: float = _f(0.35, "reachable x to", range=(-3.2, 3.2))
+    y_min_m: float = _f(-0.35, "reachable y from", range=(-3.2, 3.2))
+    y_max_m: float = _f(0.35, "reachable y to", range=(-3.2, 3.2))
+    z_min_m: float = _f(-0.75, "reachable z from", range=(-3.2, 3.2))
+    z_max_m: float = _f(-0.25, "reachable z to", range=(-3.2, 3.2))
+
+
+@dataclass
+class ControllerSimConfig:
+    """The controller simulator used by the embedded default and `bridge sim-controller`."""
+
+    cycle_time_s: float = _f(3.44, "time per cut (a delta-arm asparagus harvester reports 3.44 s)",
+                             range=(0.001, 60.0))
+    queue_size: int = _f(4, "targets the controller holds before it answers busy", range=(1, 255))
+
+
+@dataclass
+class BridgeConfig:
+    """The link to the end-effector controller (firmware_bridge)."""
+
+    transport: str = _f("can", "how the controller is reached", choices=("can", "serial"))
+    can_interface: str = _f("virtual", "python-can interface: socketcan, pcan, slcan, virtual, udp_multicast ...")
+    can_channel: str = _f("ys3am", "python-can channel (can0, PCAN_USBBUS1, a virtual bus name ...)")
+    can_bitrate: int = _f(500000, "CAN bitrate, bit/s (ignored by virtual and udp_multicast)",
+                          range=(10000, 1000000))
+    can_fd: bool = _f(False, "send CAN FD frames (the messages are classic 8-byte frames either way)")
+    serial_url: str = _f("/dev/ys3am-controller", "pyserial URL of the controller (the udev rule's stable name)")
+    serial_baudrate: int = _f(1000000, "serial baud rate", range=(9600, 12000000))
+    max_target_age_s: float = _f(0.25, "never send a target older than this, from frame capture",
+                                 range=(0.01, 5.0))
+    ack_timeout_s: float = _f(0.05, "wait this long for the controller's answer to one try", range=(0.001, 5.0))
+    retries: int = _f(2, "tries after the first before giving up on a target", range=(0, 10))
+    heartbeat_hz: float = _f(10.0, "host heartbeat rate", range=(1.0, 100.0))
+    link_timeout_s: float = _f(0.35, "link is down after this long without controller status", range=(0.05, 10.0))
+    workspace: WorkspaceConfig = _f(None, "reachable workspace", factory=WorkspaceConfig)
+    simulator: ControllerSimConfig = _f(None, "controller simulator", factory=ControllerSimConfig)
+
+
+@dataclass
 class Config:
     sim: SimConfig = _f(None, "simulator", factory=SimConfig)
     harvest: HarvestConfig = _f(None, "harvest", factory=HarvestConfig)
     geometry: GeometryConfig = _f(None, "stem geometry", factory=GeometryConfig)
     run: RunConfig = _f(None, "main job", factory=RunConfig)
+    bridge: BridgeConfig = _f(None, "end-effector link", factory=BridgeConfig)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -75,11 +75,11 @@ class _Reader:
 
 def _quantize_static(fp32: Path, out: Path, reader: _Reader, exclude_tail: bool, skip_symbolic: bool) -> Path:
     """int8 static QDQ, per-channel weights, MinMax calibration, shared by both models."""
-    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
-    from onnxruntime.quantization.shape_inference import quant_pre_process
-
     import contextlib
     import tempfile
+
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
 
     fp32, out = Path(fp32).resolve(), Path(out).resolve()
     pre = out.with_suffix(".pre.onnx")

@@ -1,0 +1,337 @@
+"""The runtime side of the link: sends cut targets and keeps the controller connection honest.
+
+Rules it enforces (each one has a test):
+- a target is put on the bus only if it is younger than `max_target_age_s` (from frame capture,
+  `time.monotonic()` seconds) and inside the configured reachable workspace, checked again before
+  every retry; the frames say how long the target stays valid (`valid_for`);
+- one target at a time: send, wait `ack_timeout_s` for the reply to that target_id, retry at most
+  `retries` times on silence or a `malformed` answer, then give up and say so;
+- heartbeat to the controller at `heartbeat_hz`; the link is down until the controller's status
+  (its heartbeat) is seen and again whenever it is silent for `link_timeout_s`; nothing is sent
+  while it is down;
+- an e-stop (controller status or a reply with reason estop) latches: no target goes out until
+  `resume()` is called, whatever the controller reports meanwhile;
+- replies for another target_id (late, duplicated or reordered) and frames with a repeated alive
+  counter are ignored and counted; CRC failures are counted; error frames (bus errors, bus-off) and
+  send failures are reported as events, never swallowed.
+Every frame in and out passes the link's taps (`link.add_tap`), which is how the field log sees them.
+"""
+
+from __future__ import annotations
+
+import random
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from firmware_bridge.protocol import (
+    CAN_ERR_BUSOFF,
+    CTRL_STATUS,
+    TARGET_REPLY,
+    AliveCounters,
+    ControllerStatus,
+    CounterCheck,
+    HostHeartbeat,
+    ProtocolError,
+    StopResume,
+    TargetReply,
+    WireFrame,
+    WireTarget,
+    decode,
+    describe_error_frame,
+    encode_message,
+    encode_target,
+)
+from firmware_bridge.transport import Link, LinkError
+
+
+@dataclass(frozen=True)
+class Workspace:
+    """Axis-aligned reachable box in the robot base frame, metres."""
+
+    x_min: float = -0.35
+    x_max: float = 0.35
+    y_min: float = -0.35
+    y_max: float = 0.35
+    z_min: float = -0.75
+    z_max: float = -0.25
+
+    def contains(self, p: tuple[float, float, float]) -> bool:
+        x, y, z = p
+        return (self.x_min <= x <= self.x_max and self.y_min <= y <= self.y_max
+                and self.z_min <= z <= self.z_max)
+
+    def validate(self) -> None:
+        for lo, hi, axis in ((self.x_min, self.x_max, "x"), (self.y_min, self.y_max, "y"),
+                             (self.z_min, self.z_max, "z")):
+            if not lo < hi:
+                raise ValueError(f"workspace {axis}_min {lo} must be below {axis}_max {hi}")
+            if not (-3.2 <= lo and hi <= 3.2):
+                raise ValueError(f"workspace {axis} range [{lo}, {hi}] m does not fit the wire (+-3.2 m)")
+
+
+@dataclass(frozen=True)
+class ClientSettings:
+    max_target_age_s: float = 0.25
+    ack_timeout_s: float = 0.05
+    retries: int = 2
+    heartbeat_hz: float = 10.0
+    link_timeout_s: float = 0.35
+    workspace: Workspace = field(default_factory=Workspace)
+
+
+@dataclass(frozen=True)
+class TargetOutcome:
+    """What became of one target.
+
+    status: 'acked' (controller queued it), 'rejected' (controller said no: `reason` is its reason),
+    'not_sent' (held back here: stale, out_of_reach, link_down, estop, invalid, bus_error), or
+    'gave_up' (sent `attempts` times, then no_answer, stale, link_down, estop or bus_error).
+    `reason` is a code for counting; `detail` is for people."""
+
+    status: str
+    reason: str
+    wire_id: int
+    attempts: int
+    round_trip_s: float | None = None
+    detail: str = ""
+
+    @property
+    def acked(self) -> bool:
+        return self.status == "acked"
+
+
+class _Pending:
+    def __init__(self, wire_id: int):
+        self.wire_id = wire_id
+        self.reply: TargetReply | None = None
+
+
+class ControllerClient:
+    """Use as a context manager; `send_target` blocks for at most (1 + retries) * ack_timeout_s."""
+
+    def __init__(self, link: Link, settings: ClientSettings | None = None,
+                 on_event: Callable[[str, str], None] | None = None):
+        self.link = link
+        self.settings = settings or ClientSettings()
+        self.settings.workspace.validate()
+        self._on_event = on_event
+        self.counters: Counter = Counter()
+        self.events: deque = deque(maxlen=1000)
+        self.status: ControllerStatus | None = None
+        self._link_up = False
+        self._estop = False
+        self._last_status = -1e9
+        self._started = time.monotonic()
+        self._tx_counters = AliveCounters()
+        self._rx_check = CounterCheck()
+        # Start at a random id so a restarted runtime does not reuse ids the controller still remembers.
+        self._next_wire_id = random.randint(1, 0xFFFF)
+        self._pending: _Pending | None = None
+        self._cond = threading.Condition()
+        self._target_lock = threading.Lock()
+        self._running = False
+        self._thread: threading.Thread | None = None
+        self.host_state = "ok"
+
+    # --- life cycle ------------------------------------------------------------------------
+    def start(self) -> ControllerClient:
+        self._running = True
+        self._thread = threading.Thread(target=self._loop, name="ys3am-bridge-client", daemon=True)
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        self._running = False
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        self.link.close()
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.close()
+
+    @property
+    def link_up(self) -> bool:
+        return self._link_up
+
+    @property
+    def estop_latched(self) -> bool:
+        return self._estop
+
+    def wait_link_up(self, timeout: float) -> bool:
+        with self._cond:
+            return self._cond.wait_for(lambda: self._link_up, timeout)
+
+    # --- commands --------------------------------------------------------------------------
+    def stop(self, reason: int = 0) -> None:
+        """Tell the controller to abort motion and clear its queue (also sent on shutdown)."""
+        self._send(encode_message(StopResume("stop", reason), self._tx_counters.take(0x080)))
+
+    def resume(self) -> None:
+        """The operator's explicit resume: clears the e-stop latch and asks the controller to resume."""
+        with self._cond:
+            self._estop = False
+        self._event("resume", "e-stop latch cleared by resume()")
+        self._send(encode_message(StopResume("resume"), self._tx_counters.take(0x080)))
+
+    def send_target(self, target) -> TargetOutcome:
+        """`target`: a ys3am_edge.types.CutTarget (robot frame), or anything with the same fields."""
+        s = self.settings
+        with self._target_lock:
+            wire_id = self._next_wire_id
+            self._next_wire_id = wire_id % 0xFFFF + 1
+            attempts = 0
+            while True:
+                held = self._hold_back_reason(target)
+                if held is not None:
+                    status = "not_sent" if attempts == 0 else "gave_up"
+                    return self._outcome(status, held, wire_id, attempts)
+                if attempts > s.retries:
+                    return self._outcome("gave_up", "no_answer", wire_id, attempts,
+                                         detail=f"no acceptance after {attempts} attempts")
+                age = time.monotonic() - target.capture_time
+                wt = WireTarget(wire_id, tuple(target.position_m), tuple(target.approach), target.radius_m,
+                                target.length_m, target.confidence, max(0.0, s.max_target_age_s - age))
+                try:
+                    frames = encode_target(wt, self._tx_counters)
+                except ProtocolError as err:
+                    return self._outcome("not_sent", "invalid", wire_id, attempts, detail=str(err))
+                pending = _Pending(wire_id)
+                with self._cond:
+                    self._pending = pending
+                attempts += 1
+                t0 = time.monotonic()
+                try:
+                    for f in frames:
+                        self.link.send(f)
+                except LinkError as err:
+                    self._event("bus_error", str(err))
+                    return self._outcome("not_sent" if attempts == 1 else "gave_up", "bus_error", wire_id, attempts,
+                                         detail=str(err))
+                with self._cond:
+                    self._cond.wait_for(lambda p=pending: p.reply is not None or self._estop, s.ack_timeout_s)
+                    self._pending = None
+                reply = pending.reply
+                if reply is None:
+                    self.counters["ack_timeouts"] += 1
+                    continue
+                rtt = time.monotonic() - t0
+                if reply.accepted:
+                    return self._outcome("acked", "none", wire_id, attempts, rtt)
+                if reply.reason == "malformed":
+                    continue
+                return self._outcome("rejected", reply.reason, wire_id, attempts, rtt)
+
+    def _hold_back_reason(self, target) -> str | None:
+        if self._estop:
+            return "estop"
+        if not self._link_up:
+            return "link_down"
+        if time.monotonic() - target.capture_time > self.settings.max_target_age_s:
+            return "stale"
+        if not self.settings.workspace.contains(tuple(target.position_m)):
+            return "out_of_reach"
+        return None
+
+    def _outcome(self, status: str, reason: str, wire_id: int, attempts: int, rtt: float | None = None,
+                 detail: str = "") -> TargetOutcome:
+        self.counters[f"targets_{status}"] += 1
+        if status != "acked":
+            self.counters[f"targets_{status}_{reason}"] += 1
+        return TargetOutcome(status, reason, wire_id, attempts, rtt, detail or reason)
+
+    # --- background: heartbeat out, everything in ------------------------------------------
+    def _send(self, frame: WireFrame) -> bool:
+        try:
+            self.link.send(frame)
+            return True
+        except LinkError as err:
+            self._event("bus_error", str(err))
+            return False
+
+    def _event(self, kind: str, detail: str) -> None:
+        self.counters[f"event_{kind}"] += 1
+        self.events.append((time.monotonic(), kind, detail))
+        if self._on_event is not None:
+            self._on_event(kind, detail)
+
+    def _loop(self) -> None:
+        period = 1.0 / self.settings.heartbeat_hz
+        next_beat = time.monotonic()
+        while self._running:
+            now = time.monotonic()
+            if now >= next_beat:
+                uptime = int(now - self._started)
+                self._send(encode_message(HostHeartbeat(self.host_state, uptime), self._tx_counters.take(0x130)))
+                next_beat = max(next_beat + period, now)
+            if self._link_up and now - self._last_status > self.settings.link_timeout_s:
+                self._set_link(False, f"no controller status for {now - self._last_status:.2f} s")
+            try:
+                frame = self.link.recv(min(0.01, max(0.0, next_beat - time.monotonic())))
+            except LinkError as err:
+                self._event("bus_error", str(err))
+                time.sleep(0.05)
+                continue
+            if frame is not None:
+                self._handle(frame)
+
+    def _set_link(self, up: bool, why: str) -> None:
+        with self._cond:
+            if self._link_up == up:
+                return
+            self._link_up = up
+            if not up:
+                self._rx_check.reset()
+            self._cond.notify_all()
+        self._event("link_up" if up else "link_down", why)
+
+    def _latch_estop(self, why: str) -> None:
+        with self._cond:
+            if self._estop:
+                return
+            self._estop = True
+            self._cond.notify_all()
+        self._event("estop", why)
+
+    def _handle(self, frame: WireFrame) -> None:
+        if frame.is_error:
+            if frame.arbitration_id & CAN_ERR_BUSOFF:
+                self.counters["bus_off"] += 1
+                self._event("bus_off", describe_error_frame(frame))
+                self._set_link(False, "bus-off")
+            else:
+                self.counters["bus_errors"] += 1
+                self._event("bus_error", describe_error_frame(frame))
+            return
+        if frame.arbitration_id not in (CTRL_STATUS, TARGET_REPLY):
+            return  # our own traffic echoed, or another node's
+        try:
+            d = decode(frame)
+        except ProtocolError as err:
+            self.counters[f"rx_{err.kind}"] += 1
+            return
+        if self._rx_check.classify(frame.arbitration_id, d.counter) == "duplicate":
+            self.counters["rx_duplicates"] += 1
+            return
+        if isinstance(d.message, ControllerStatus):
+            self.status = d.message
+            self._last_status = time.monotonic()
+            if d.message.state == "estop":
+                self._latch_estop("controller reports e-stop")
+            self._set_link(True, f"controller status {d.message.state}")
+        elif isinstance(d.message, TargetReply):
+            reply = d.message
+            if reply.reason == "estop":
+                self._latch_estop(f"target {reply.target_id} rejected: e-stop")
+            with self._cond:
+                p = self._pending
+                if p is not None and p.reply is None and reply.target_id == p.wire_id:
+                    p.reply = reply
+                    self._cond.notify_all()
+                    return
+            self.counters["rx_unexpected_replies"] += 1

@@ -1,0 +1,1 @@
+"""The harvest loop and what it wires together (camera, models, geometry, the controller link)."""
