@@ -28,8 +28,9 @@ def frame_bits(frame: WireFrame, fd: bool = False) -> int:
     return 47 + 8 * n + (33 + 8 * n) // 4
 
 
-def monitor(link: Link, duration_s: float | None = None, count: int | None = None, out=sys.stdout) -> int:
+def monitor(link: Link, duration_s: float | None = None, count: int | None = None, out=None) -> int:
     """Print every frame seen until `duration_s` or `count`; returns the number of frames."""
+    out = out or sys.stdout
     seen = 0
     t0 = time.monotonic()
     end = None if duration_s is None else t0 + duration_s
@@ -58,8 +59,9 @@ class TestTarget:
 
 
 def send_one(link: Link, settings: ClientSettings, target: TestTarget, link_wait_s: float = 2.0,
-             out=sys.stdout) -> int:
+             out=None) -> int:
     """Exit status 0 when the controller accepted the target, 1 otherwise (the reason is printed)."""
+    out = out or sys.stdout
     with ControllerClient(link, settings) as client:
         if not client.wait_link_up(link_wait_s):
             out.write(f"no controller status on {link.name} within {link_wait_s:g} s: link down, nothing sent\n")
@@ -75,8 +77,9 @@ def send_one(link: Link, settings: ClientSettings, target: TestTarget, link_wait
 
 
 def run_sim_controller(link: Link, settings: SimulatorSettings, faults: Faults, duration_s: float | None,
-                       out=sys.stdout) -> dict:
+                       out=None) -> dict:
     """Run the simulator in the foreground, printing one status line per second."""
+    out = out or sys.stdout
     sim = ControllerSimulator(link, settings, faults)
     sim.start()
     t0 = time.monotonic()

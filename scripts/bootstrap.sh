@@ -2,8 +2,8 @@
 # Set up ys3am-edge in ./.venv on a fresh Debian/Ubuntu machine that has only Python 3.10+, then
 #   bootstrap.sh run  [ARGS]   run the main job (`ys3am-edge run ARGS`; embedded default: simulated)
 #   bootstrap.sh test [ARGS]   run the test suite (`pytest ARGS`)
-# System packages (python3-venv, libusb-1.0-0 for pyrealsense2) are installed with apt when run as
-# root; otherwise the exact command is printed.
+# System packages (python3-venv, libusb-1.0-0 for pyrealsense2; for tests also gcc, iproute2) are
+# installed with apt when run as root; otherwise the exact command is printed.
 set -euo pipefail
 mode=${1:-run}
 [ $# -gt 0 ] && shift
@@ -20,6 +20,12 @@ pyver=$("$PY" -c 'import sys; print(f"{sys.version_info[0]}.{sys.version_info[1]
 need=()
 "$PY" -c 'import ensurepip' 2>/dev/null || need+=("python${pyver}-venv")
 if ! { ldconfig -p 2>/dev/null || true; } | grep -q 'libusb-1.0.so.0'; then need+=(libusb-1.0-0); fi
+# The tests also build the firmware's generated C (gcc) and run a two-process CAN test inside a
+# private network namespace (iproute2's `ip` brings its loopback up); without them those tests skip.
+if [ "$mode" = test ]; then
+  command -v gcc >/dev/null || need+=(gcc libc6-dev)
+  command -v ip >/dev/null || need+=(iproute2)
+fi
 if [ ${#need[@]} -gt 0 ]; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
     echo "ys3am-edge setup: installing ${need[*]} with apt-get" >&2
@@ -27,7 +33,8 @@ if [ ${#need[@]} -gt 0 ]; then
     DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need[@]}" >/dev/null
   else
     echo "ys3am-edge setup: missing system packages; run:  sudo apt-get install -y ${need[*]}" >&2
-    # Without venv support nothing can be set up; libusb is needed only by the RealSense camera.
+    # Without venv support nothing can be set up; libusb is needed only by the RealSense camera,
+    # gcc and ip only by the tests that skip (saying why) without them.
     "$PY" -c 'import ensurepip' 2>/dev/null || exit 1
   fi
 fi

@@ -6,6 +6,16 @@ from ys3am_edge.sim.render import RenderSettings, render_frame
 SEED = 4242
 
 
+def pytest_collection_modifyitems(config, items):
+    """Tests marked longfuzz run only when asked for (`pytest -m longfuzz`, as .ci/run does)."""
+    if "longfuzz" in (config.option.markexpr or ""):
+        return
+    skip = pytest.mark.skip(reason="long fuzz run: select it with -m longfuzz")
+    for item in items:
+        if "longfuzz" in item.keywords:
+            item.add_marker(skip)
+
+
 @pytest.fixture(scope="session")
 def frames():
     """Six frames, two per weather, rendered once for the whole session."""
