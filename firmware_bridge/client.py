@@ -45,6 +45,7 @@ from firmware_bridge.protocol import (
     encode_target,
 )
 from firmware_bridge.transport import Link, LinkError
+from firmware_bridge.worker import LinkWorker
 
 
 @dataclass(frozen=True)
@@ -109,12 +110,14 @@ class _Pending:
         self.reply: TargetReply | None = None
 
 
-class ControllerClient:
+class ControllerClient(LinkWorker):
     """Use as a context manager; `send_target` blocks for at most (1 + retries) * ack_timeout_s."""
+
+    thread_name = "ys3am-bridge-client"
 
     def __init__(self, link: Link, settings: ClientSettings | None = None,
                  on_event: Callable[[str, str], None] | None = None):
-        self.link = link
+        super().__init__(link)
         self.settings = settings or ClientSettings()
         self.settings.workspace.validate()
         self._on_event = on_event
@@ -132,28 +135,7 @@ class ControllerClient:
         self._pending: _Pending | None = None
         self._cond = threading.Condition()
         self._target_lock = threading.Lock()
-        self._running = False
-        self._thread: threading.Thread | None = None
         self.host_state = "ok"
-
-    # --- life cycle ------------------------------------------------------------------------
-    def start(self) -> ControllerClient:
-        self._running = True
-        self._thread = threading.Thread(target=self._loop, name="ys3am-bridge-client", daemon=True)
-        self._thread.start()
-        return self
-
-    def close(self) -> None:
-        self._running = False
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-        self.link.close()
-
-    def __enter__(self):
-        return self.start()
-
-    def __exit__(self, *exc):
-        self.close()
 
     @property
     def link_up(self) -> bool:
@@ -260,7 +242,7 @@ class ControllerClient:
         if self._on_event is not None:
             self._on_event(kind, detail)
 
-    def _loop(self) -> None:
+    def _work(self) -> None:
         period = 1.0 / self.settings.heartbeat_hz
         next_beat = time.monotonic()
         while self._running:

@@ -41,6 +41,7 @@ from firmware_bridge.protocol import (
     encode_message,
 )
 from firmware_bridge.transport import Link, LinkError
+from firmware_bridge.worker import LinkWorker
 
 HOST_LOST = 1
 
@@ -97,11 +98,16 @@ class SimulatorSettings:
     seed: int = 0
 
 
-class ControllerSimulator:
+class ControllerSimulator(LinkWorker):
     """Run it in a thread (`start`/`close`, or a `with` block) or in the foreground (`run`)."""
 
+    thread_name = "ys3am-controller-sim"
+
+    def _work(self) -> None:
+        self.run()
+
     def __init__(self, link: Link, settings: SimulatorSettings | None = None, faults: Faults | None = None):
-        self.link = link
+        super().__init__(link)
         self.settings = settings or SimulatorSettings()
         self.faults = faults or Faults()
         self.counters: Counter = Counter()
@@ -121,8 +127,6 @@ class ControllerSimulator:
         self._inbox: deque[tuple[float, WireFrame]] = deque()
         self._held: tuple[float, WireFrame] | None = None
         self._lock = threading.Lock()
-        self._running = False
-        self._thread: threading.Thread | None = None
 
     def set_fault(self, name: str, value: object) -> None:
         if name not in FAULT_NAMES:
@@ -137,25 +141,6 @@ class ControllerSimulator:
     @property
     def state(self) -> str:
         return self._state
-
-    # --- life cycle ----------------------------------------------------------------------
-    def start(self) -> ControllerSimulator:
-        self._running = True
-        self._thread = threading.Thread(target=self.run, name="ys3am-controller-sim", daemon=True)
-        self._thread.start()
-        return self
-
-    def close(self) -> None:
-        self._running = False
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-        self.link.close()
-
-    def __enter__(self):
-        return self.start()
-
-    def __exit__(self, *exc):
-        self.close()
 
     def run(self, duration_s: float | None = None) -> None:
         self._running = True

@@ -105,7 +105,7 @@ def bench_bridge(targets: int = 1000, load_seconds: float = 5.0, rate_hz: float 
     both heartbeats and the controller's status on every change, from the bits of every frame seen
     on the bus."""
     ls = LinkSettings(interface="virtual", channel=channel)
-    sim_settings = SimulatorSettings(cycle_time_s=0.001, queue_size=255)
+    sim_settings = SimulatorSettings(cycle_time_s=1e-5, queue_size=255)  # the arm never the bottleneck
     bits: list[tuple[float, int]] = []
     with ControllerSimulator(open_link(ls), sim_settings) as sim, ControllerClient(open_link(ls)) as client:
         client.link.add_tap(lambda d, f: bits.append((f.timestamp, frame_bits(f))))

@@ -69,7 +69,7 @@ def _frames(seed: int, n: int) -> tuple[list[WireFrame], list[WireTarget]]:
     rng = random.Random(seed)
     counters = AliveCounters()
     frames, targets = [], []
-    for i in range(n):
+    for _ in range(n):
         t = WireTarget(rng.randrange(0x10000), tuple(rng.uniform(-3.2, 3.2) for _ in range(3)),
                        (rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(-1, -0.1)), rng.uniform(0, 0.025),
                        rng.uniform(0, 0.6), rng.random(), rng.uniform(0, 1))

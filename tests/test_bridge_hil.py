@@ -19,7 +19,7 @@ from hypothesis import strategies as st
 from firmware_bridge.client import ClientSettings, ControllerClient, Workspace
 from firmware_bridge.protocol import CUT_TARGET, ProtocolError, TargetAssembler, decode
 from firmware_bridge.ptycable import PtyCable
-from firmware_bridge.simulator import ControllerSimulator, Faults, SimulatorSettings
+from firmware_bridge.simulator import ControllerSimulator, SimulatorSettings
 from firmware_bridge.transport import LinkSettings, open_link
 
 

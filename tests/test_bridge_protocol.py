@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from firmware_bridge.integrity import CobsError, cobs_decode, cobs_encode, crc8_sae_j1850, crc16_ccitt_false
@@ -113,7 +113,7 @@ def test_target_round_trip_within_wire_resolution(t, start):
     assert abs(got.valid_for_s - min(t.valid_for_s, 65.535)) <= 0.0005 + 1e-12
 
 
-def _frames(seed=1):
+def _frames():
     t = WireTarget(42, (0.1, -0.05, -0.5), (0.0, 0.0, -1.0), 0.006, 0.2, 0.9, 0.2)
     return encode_target(t, AliveCounters())
 
