@@ -25,7 +25,8 @@ ROOT = Path(__file__).resolve().parents[1]
     ("[sim.depth]\nbaseline_m = 5.0\n", "sim.depth.baseline_m"),
     ("[harvest]\ncut_height_m = -1\n", "harvest.cut_height_m"),
     ("[sim]\naugment = ['gamma', 'snow']\n", "sim.augment"),
-    ("[camera]\nfps = 30\n", "camera"),
+    ("[kamera]\nfps = 30\n", "kamera"),
+    ("[camera]\nfps = 31\n", "camera.fps = 31"),
     ("sim = 3\n", "sim"),
     ("[sim\n", "not valid TOML"),
 ])

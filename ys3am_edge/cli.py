@@ -80,8 +80,12 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
 
-    run = sub.add_parser("run", help="the main job; with no config, the embedded default (simulated camera)")
+    run = sub.add_parser("run", help="the main job; with no config, the embedded default (simulated camera, "
+                         "shipped models, controller simulator on a virtual CAN bus)")
     run.add_argument("--config", type=Path, help="TOML config file")
+    run.add_argument("--duration", type=_float_in(0.0, 1e7), metavar="S",
+                     help="stop after S seconds (default: config run.duration_s; 0 = until stopped)")
+    run.add_argument("--summary-json", type=Path, metavar="PATH", help="write the run summary here")
     run.add_argument("--out", type=Path, help="output folder (default: config run.output_dir)")
 
     cfg = sub.add_parser("config", help="check or show the configuration")
@@ -252,29 +256,13 @@ def _cmd_sim(args) -> int:
 
 
 def _cmd_run(args) -> int:
-    """Main job. For now (issue 2) the embedded default renders a small simulated set and a contact
-    sheet; the full perception loop replaces this in the runtime issue."""
-    from ys3am_edge.sim.batch import render_dataset
-    from ys3am_edge.sim.dataset import LabelPolicy
-    from ys3am_edge.sim.preview import render_preview
-    from ys3am_edge.sim.render import RenderSettings
+    """Main job: the harvest loop (embedded default: everything simulated)."""
+    from ys3am_edge.runtime.main import run
 
     cfg = load_config(args.config)
-    out = Path(args.out or cfg.run.output_dir)
-    settings = RenderSettings(weather=cfg.sim.weather, resolution=cfg.sim.resolution,
-                              cut_height_m=cfg.harvest.cut_height_m, augment=tuple(cfg.sim.augment),
-                              augment_prob=cfg.sim.augment_prob, depth=cfg.sim.depth)
-    policy = LabelPolicy(cfg.sim.min_visible_fraction, cfg.sim.min_visible_pixels)
-    summary = render_dataset(out / "sim", cfg.sim.seed, cfg.run.demo_frames, settings, policy, cfg.run.workers,
-                             overwrite=True, label="simulated frames")
-    sheet = render_preview(out / "contact-sheet.png", cfg.sim.seed, replace(settings, weather="mixed"))
-    sim_dir = Path(summary["out"]).resolve()
-    print(f"simulated frames: {summary['frames']} frames, {summary['spears']} spears "
-          f"({summary['labelled']} labelled) in {summary['seconds']} s -> {sim_dir}")
-    print(f"  per-frame truth: {sim_dir / 'frames'}/NNNNNN.json")
-    print(f"  YOLO-seg: {sim_dir / 'yolo'}   COCO: {sim_dir / 'coco.json'}")
-    print(f"contact sheet: {sheet.resolve()}")
-    return 0
+    if args.out is not None:
+        cfg = replace(cfg, run=replace(cfg.run, output_dir=str(args.out)))
+    return run(cfg, args.duration, args.summary_json)
 
 
 def _cmd_process(args) -> int:

@@ -79,6 +79,14 @@ class HarvestConfig:
 
     cut_height_m: float = _f(0.02, "cut point height above the soil along the stem (negative: below)",
                              range=(-0.05, 0.15))
+    min_length_m: float = _f(0.14, "harvest spears at least this long (paper: 14-21 cm for processing, "
+                             "25-28 cm for the domestic market)", range=(0.0, 1.0))
+    max_cut_uncertainty_m: float = _f(0.02, "skip spears whose cut point is less certain than this",
+                                      range=(0.001, 0.5))
+    min_confidence: float = _f(0.4, "skip spears the detector is less sure of", range=(0.0, 1.0))
+    resend_radius_m: float = _f(0.02, "a spear within this of one already accepted by the controller is "
+                                "the same spear: not sent again", range=(0.0, 0.5))
+    resend_after_s: float = _f(10.0, "...unless that acceptance is older than this", range=(0.0, 3600.0))
 
 
 @dataclass
@@ -102,6 +110,68 @@ class RunConfig:
     output_dir: str = _f("ys3am-output", "where the main job writes its outputs")
     demo_frames: int = _f(24, "frames the embedded-default demo renders", range=(1, 10000))
     workers: int = _f(0, "worker processes for rendering (0: one per core)", range=(0, 64))
+    duration_s: float = _f(0.0, "stop after this many seconds (0: run until stopped)", range=(0.0, 1e7))
+    status_interval_s: float = _f(1.0, "live status line / systemd STATUS= every this many seconds",
+                                  range=(0.1, 3600.0))
+    log_dir: str = _f("", "field log folder ('' = OUTPUT_DIR/fieldlog)")
+    log_images_every: int = _f(30, "write color + depth of every Nth frame to the field log (0: never)",
+                               range=(0, 100000))
+    log_max_mb: float = _f(2000.0, "stop writing images to the field log when it holds this many MB",
+                           range=(1.0, 1e7))
+    metrics_port: int = _f(0, "serve Prometheus metrics on 127.0.0.1:PORT (0: off)", range=(0, 65535))
+
+
+@dataclass
+class CameraConfig:
+    """Where frames come from."""
+
+    source: str = _f("sim", "sim (the simulator, embedded default), realsense (a live D435i) or recording "
+                     "(a .bag/.db3 file)", choices=("sim", "realsense", "recording"))
+    resolution: str = _f("640x480", "color and depth stream size (depth is aligned to color)", choices=RESOLUTIONS)
+    fps: int = _f(30, "frame rate of both streams", choices=(6, 15, 30, 60, 90))
+    serial: str = _f("", "serial number of the D435i to use ('' = the first one found)")
+    recording_path: str = _f("", "the .bag or .db3 file the recording source plays")
+    filters: list = _f(None, "librealsense post-processing on depth before alignment", factory=list,
+                       choices=("spatial", "temporal", "hole_filling"))
+    use_imu: bool = _f(True, "read the D435i accelerometer for the gravity direction")
+    frame_timeout_s: float = _f(1.0, "a read waits this long for a frame before it counts a timeout",
+                                range=(0.05, 30.0))
+    reconnect_backoff_s: float = _f(0.25, "first wait before reopening a failed camera (doubles each time)",
+                                    range=(0.0, 60.0))
+    reconnect_backoff_max_s: float = _f(8.0, "longest wait between reopen attempts", range=(0.0, 600.0))
+    hardware_reset_after: int = _f(3, "hardware-reset the camera after this many failures in a row (0: never)",
+                                   range=(0, 1000))
+    sim_pool_frames: int = _f(32, "frames the simulated camera renders at start and then serves in a loop",
+                              range=(1, 10000))
+
+
+@dataclass
+class ModelsConfig:
+    """The ONNX models (each with its model card beside it)."""
+
+    detector: str = _f("models/ys3am-lite-320-int8.onnx", "detector model (relative paths: from the "
+                       "package's install folder first, then the working directory)")
+    segmenter: str = _f("models/ys3am-seg-48-int8.onnx", "box-prompted segmenter model")
+    provider: str = _f("cpu", "ONNX Runtime execution provider", choices=("cpu", "cuda", "tensorrt", "openvino"))
+    threads: int = _f(2, "intra-op threads per session", range=(1, 64))
+    confidence: float = _f(0.3, "detections below this score are dropped", range=(0.01, 0.99))
+    iou: float = _f(0.5, "non-maximum suppression IoU", range=(0.05, 0.95))
+    max_spears: int = _f(20, "at most this many detections (highest scores) go on to segmentation",
+                         range=(1, 200))
+
+
+@dataclass
+class HandEyeConfig:
+    """camera_color_optical_frame -> robot base frame (hand-eye calibration): p_robot = R p_cam + t.
+    R from roll, pitch, yaw about the robot's x, y, z axes (applied in that order, extrinsic)."""
+
+    tx_m: float = _f(0.0, "camera origin in the robot frame, x", range=(-5.0, 5.0))
+    ty_m: float = _f(0.0, "camera origin in the robot frame, y", range=(-5.0, 5.0))
+    tz_m: float = _f(0.0, "camera origin in the robot frame, z", range=(-5.0, 5.0))
+    roll_deg: float = _f(180.0, "rotation about robot x (180: camera looking down, robot z up)",
+                         range=(-360.0, 360.0))
+    pitch_deg: float = _f(0.0, "rotation about robot y", range=(-360.0, 360.0))
+    yaw_deg: float = _f(0.0, "rotation about robot z", range=(-360.0, 360.0))
 
 
 @dataclass
@@ -143,6 +213,8 @@ class BridgeConfig:
     retries: int = _f(2, "tries after the first before giving up on a target", range=(0, 10))
     heartbeat_hz: float = _f(10.0, "host heartbeat rate", range=(1.0, 100.0))
     link_timeout_s: float = _f(0.35, "link is down after this long without controller status", range=(0.05, 10.0))
+    simulate_controller: bool = _f(True, "run the controller simulator in this process on the configured bus "
+                                   "(the embedded default; false on the harvester)")
     workspace: WorkspaceConfig = _f(None, "reachable workspace", factory=WorkspaceConfig)
     simulator: ControllerSimConfig = _f(None, "controller simulator", factory=ControllerSimConfig)
 
@@ -153,6 +225,9 @@ class Config:
     harvest: HarvestConfig = _f(None, "harvest", factory=HarvestConfig)
     geometry: GeometryConfig = _f(None, "stem geometry", factory=GeometryConfig)
     run: RunConfig = _f(None, "main job", factory=RunConfig)
+    camera: CameraConfig = _f(None, "camera", factory=CameraConfig)
+    models: ModelsConfig = _f(None, "models", factory=ModelsConfig)
+    hand_eye: HandEyeConfig = _f(None, "camera to robot transform", factory=HandEyeConfig)
     bridge: BridgeConfig = _f(None, "end-effector link", factory=BridgeConfig)
 
 

@@ -115,6 +115,7 @@ class Frame:
     intrinsics: Intrinsics
     timestamp: float  # seconds, capture time on the host monotonic clock
     sequence: int  # frame number from the source, strictly increasing
+    gravity: tuple[float, float, float] | None = None  # unit vector in the camera frame (D435i IMU), if known
 
     def __post_init__(self) -> None:
         h, w = self.intrinsics.height, self.intrinsics.width

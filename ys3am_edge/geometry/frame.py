@@ -28,7 +28,7 @@ class FrameGeometry:
                 "timing_ms": {k: round(v, 3) for k, v in self.timing_ms.items()}}
 
 
-def soil_points(depth_m: np.ndarray, masks_any: np.ndarray, intr: Intrinsics, stride: int = 3,
+def soil_points(depth_m: np.ndarray, masks_any: np.ndarray, intr: Intrinsics, stride: int = 6,
                 max_distance_m: float = 2.0) -> np.ndarray:
     """3D points of valid depth away from every spear mask (dilated 7 px), on a pixel grid."""
     away = cv2.dilate(masks_any.astype(np.uint8), np.ones((15, 15), np.uint8)) == 0
@@ -48,9 +48,10 @@ def near_spears(points: np.ndarray, labels: np.ndarray, depth_m: np.ndarray, int
         return points
     pick = np.linspace(0, len(u) - 1, min(len(u), 200)).astype(int)
     anchors = deproject(u[pick], v[pick], depth_m[v[pick], u[pick]], intr)
-    near = np.zeros(len(points), bool)
-    for a in anchors[:: max(len(anchors) // 40, 1)]:
-        near |= np.einsum("ij,ij->i", points - a, points - a) < radius_m * radius_m
+    a = anchors[:: max(len(anchors) // 40, 1)]
+    # squared distances to every anchor in one matrix product: |p|^2 + |a|^2 - 2 p.a
+    d2 = np.einsum("ij,ij->i", points, points)[:, None] + np.einsum("ij,ij->i", a, a)[None, :] - 2.0 * (points @ a.T)
+    near = (d2 < radius_m * radius_m).any(axis=1)
     return points[near] if near.sum() >= 200 else points
 
 

@@ -38,9 +38,10 @@ def fit_soil_plane(points: np.ndarray, rng: np.random.Generator | None = None, i
     ok = norm > 1e-9
     n, p0 = n[ok] / norm[ok, None], p0[ok]
     d = -np.einsum("ij,ij->i", n, p0)
-    # Score all hypotheses at once on a subsample.
-    sub = pts[rng.choice(len(pts), min(len(pts), 3000), replace=False)]
-    dist = np.abs(sub @ n.T + d[None, :])
+    # Score all hypotheses at once on a subsample (800 points tell the best of 200 planes apart; float32
+    # halves the cost of the 800 x 200 distance table, the refit below is float64 on every point).
+    sub = pts[rng.choice(len(pts), min(len(pts), 800), replace=False)].astype(np.float32)
+    dist = np.abs(sub @ n.T.astype(np.float32) + d[None, :].astype(np.float32))
     best = int(np.argmax((dist < inlier_m).sum(axis=0)))
     plane = np.array([*n[best], d[best]])
     for _ in range(3):  # refine on the inliers of the full set

@@ -84,6 +84,9 @@ def open_session(model: Path, provider: str = "cpu", threads: int = 2, require_c
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = threads
     opts.inter_op_num_threads = 1
+    # No busy-waiting after a run: the loop runs two sessions back to back and numpy in between;
+    # spinning ORT threads would steal the cores they need (measured: detector 15 -> 6 ms in the loop).
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
     try:
         chain = [PROVIDERS[provider]] + (["CPUExecutionProvider"] if provider != "cpu" else [])
         sess = ort.InferenceSession(str(model), opts, providers=chain)

@@ -1,0 +1,90 @@
+"""The simulated D435i (the embedded default): renders a pool of frames at start, then serves them
+at the configured rate, like a camera would. Rendering (~150 ms a frame) is slower than the camera,
+so the pool is rendered once, on all cores, with a progress bar."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import time
+
+import numpy as np
+
+from ys3am_edge.camera.base import FrameSource
+from ys3am_edge.progress import Progress
+from ys3am_edge.types import Frame
+
+_SETTINGS = None
+
+
+def _init(settings) -> None:
+    global _SETTINGS
+    import cv2
+
+    cv2.setNumThreads(1)
+    _SETTINGS = settings
+
+
+def _render(args):
+    from ys3am_edge.sim.render import render_frame
+
+    seed, index = args
+    f = render_frame(seed, index, _SETTINGS)
+    g = f.pose.rotation.T @ np.array([0.0, 0.0, -1.0])  # world z is up
+    return f.color, f.depth, f.intrinsics, tuple(float(x) for x in g), f.truth
+
+
+def render_pool(cfg, count: int, workers: int = 0) -> list[tuple]:
+    from ys3am_edge.sim.render import RenderSettings
+
+    settings = RenderSettings(weather=cfg.sim.weather, resolution=cfg.camera.resolution,
+                              cut_height_m=cfg.harvest.cut_height_m, augment=tuple(cfg.sim.augment),
+                              augment_prob=cfg.sim.augment_prob, depth=cfg.sim.depth)
+    jobs = [(cfg.sim.seed, i) for i in range(count)]
+    workers = max(1, min(workers or os.cpu_count() or 1, count))
+    progress = Progress(count, "simulated camera: rendering frames", "frames")
+    out = []
+    if workers == 1:
+        _init(settings)
+        for j in jobs:
+            out.append(_render(j))
+            progress.update()
+    else:
+        ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+        with ctx.Pool(workers, initializer=_init, initargs=(settings,)) as pool:
+            for r in pool.imap(_render, jobs):
+                out.append(r)
+                progress.update()
+    return out
+
+
+class SimulatedSource(FrameSource):
+    name = "sim"
+    realtime = True
+
+    def __init__(self, cfg, pool: list[tuple] | None = None, **kw):
+        super().__init__(**kw)
+        self.fps = cfg.camera.fps
+        self.pool = pool if pool is not None else render_pool(cfg, cfg.camera.sim_pool_frames, cfg.run.workers)
+        self.truth = [p[4] for p in self.pool]
+        self._t0 = None
+        self._next = 0
+
+    def _open(self) -> None:
+        self._t0 = time.monotonic()
+        self._next = 0
+
+    def _read_raw(self, timeout: float) -> Frame | None:
+        due = self._t0 + self._next / self.fps
+        wait = due - time.monotonic()
+        if wait > timeout:
+            time.sleep(timeout)
+            raise TimeoutError("camera slower than the timeout")
+        if wait > 0:
+            time.sleep(wait)
+        # a real camera does not wait for a slow reader: frames due meanwhile are gone
+        now = time.monotonic()
+        seq = max(self._next, int((now - self._t0) * self.fps))
+        self._next = seq + 1
+        color, depth, intr, gravity, _ = self.pool[seq % len(self.pool)]
+        return Frame(color, depth, intr, now, seq, gravity)

@@ -1,0 +1,1 @@
+"""What to cut: the camera-to-robot transform, and which spears become targets, in what order."""

@@ -1,0 +1,195 @@
+"""The harvest loop: newest frame -> detect -> segment -> complete depth + model spears -> choose
+targets -> robot frame -> controller -> field log, timed per stage.
+
+One iteration is `step()`. It never raises for bad data: an error inside one spear's model rejects
+that spear (geometry does this), an error in a whole stage skips the frame with the reason counted
+in `errors` and logged. The loop only wires the stages, times them and decides what to do on failure.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter, deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ys3am_edge.camera.base import EndOfStream, LatestFrame
+from ys3am_edge.geometry.frame import model_frame
+from ys3am_edge.types import Frame
+
+STAGES = ("detect", "segment", "geometry", "select", "send")
+
+
+@dataclass
+class StepResult:
+    sequence: int
+    latency_ms: float
+    stage_ms: dict
+    detections: int
+    stems_ok: int
+    targets: int
+    outcomes: list = field(default_factory=list)
+    error: str | None = None
+
+
+class RateKeeper:
+    """Reports how far behind the camera the loop runs (openpilot's ratekeeper idea): `lag_ms` is
+    the age of the frame when its processing finished, smoothed."""
+
+    def __init__(self):
+        self.lag_ms = 0.0
+
+    def done(self, capture_time: float) -> float:
+        lag = (time.monotonic() - capture_time) * 1000.0
+        self.lag_ms = lag if self.lag_ms == 0.0 else 0.9 * self.lag_ms + 0.1 * lag
+        return lag
+
+
+class HarvestLoop:
+    def __init__(self, frames, perception, geometry_params, selector, client=None, fieldlog=None,
+                 max_targets_per_frame: int = 2, log=None):
+        self.frames = frames  # a LatestFrame (live, sim) or a FrameSource (recordings: every frame)
+        self.perception = perception
+        self.params = geometry_params
+        self.selector = selector
+        self.client = client
+        self.fieldlog = fieldlog
+        self.max_targets_per_frame = max_targets_per_frame
+        self.log = log or (lambda msg: None)
+        self.errors: Counter = Counter()
+        # the last 100 000 frames (an hour at 30 fps) for the percentiles: bounded on a day-long run
+        self.latency_ms: deque = deque(maxlen=100_000)
+        self.stage_ms: dict[str, deque] = {s: deque(maxlen=100_000) for s in STAGES}
+        self.frames_done = 0
+        self.stems_ok = 0
+        self.targets_sent = 0
+        self.targets_acked = 0
+        self.targets_rejected = 0
+        self.targets_held = 0
+        self.rate = RateKeeper()
+        self.last_step_end = time.monotonic()
+
+    @property
+    def frames_skipped(self) -> int:
+        return self.frames.skipped if isinstance(self.frames, LatestFrame) else 0
+
+    def _next_frame(self, timeout: float) -> Frame | None:
+        if isinstance(self.frames, LatestFrame):
+            return self.frames.take(timeout)
+        return self.frames.read()
+
+    def step(self, timeout: float = 0.5) -> StepResult | None:
+        """One iteration; None when no frame came (the loop still advanced). EndOfStream at the end
+        of a recording."""
+        try:
+            frame = self._next_frame(timeout)
+        except EndOfStream:
+            raise
+        except Exception as err:  # noqa: BLE001 - a broken source must not take the service down
+            self._error(f"source:{type(err).__name__}", str(err))
+            self.last_step_end = time.monotonic()
+            return None
+        self.last_step_end = time.monotonic()
+        if frame is None:
+            return None
+        result = self.process(frame)
+        self.last_step_end = time.monotonic()
+        return result
+
+    def _error(self, reason: str, detail: str, sequence: int | None = None) -> None:
+        self.errors[reason] += 1
+        self.log(f"frame {sequence}: {reason}: {detail}" if sequence is not None else f"{reason}: {detail}")
+        if self.fieldlog is not None:
+            self.fieldlog.record("event", kind="error", reason=reason, detail=detail, sequence=sequence)
+
+    def process(self, frame: Frame) -> StepResult:
+        stage_ms: dict[str, float] = {}
+        rgb = frame.color
+        res = StepResult(frame.sequence, 0.0, stage_ms, 0, 0, 0)
+
+        def timed(name, fn, *a):
+            t0 = time.perf_counter()
+            try:
+                return fn(*a)
+            finally:
+                stage_ms[name] = (time.perf_counter() - t0) * 1000.0
+
+        try:
+            dets = timed("detect", self.perception.detect, rgb)
+            res.detections = len(dets)
+            labels = timed("segment", self.perception.segment, rgb, dets)
+            geo = timed("geometry", model_frame, labels, frame.depth_m(), frame.intrinsics, self.params)
+            scores = {k + 1: d.score for k, d in enumerate(dets)}
+            choice = timed("select", self.selector.choose, geo.stems, scores, frame.timestamp, frame.sequence)
+        except Exception as err:  # noqa: BLE001 - a whole stage failed: skip this frame, say why
+            stage = next((s for s in STAGES if s not in stage_ms), "?")
+            failed = [s for s in STAGES if s in stage_ms][-1] if stage_ms else stage
+            res.error = f"stage:{failed}:{type(err).__name__}"
+            self._error(res.error, str(err), frame.sequence)
+            self._finish(frame, res)
+            return res
+        res.stems_ok = sum(s.ok for s in geo.stems)
+        self.stems_ok += res.stems_ok
+        t0 = time.perf_counter()
+        for target in choice.targets[: self.max_targets_per_frame]:
+            outcome = self._send(target)
+            res.outcomes.append((target, outcome))
+            if outcome is not None and outcome.reason == "busy":
+                break  # the controller's queue is full: the rest waits for a later frame
+        stage_ms["send"] = (time.perf_counter() - t0) * 1000.0
+        res.targets = len(res.outcomes)
+        self._finish(frame, res)
+        if self.fieldlog is not None:
+            self.fieldlog.record(
+                "frame", sequence=frame.sequence, capture_t=round(frame.timestamp, 6),
+                latency_ms=round(res.latency_ms, 3), stage_ms={k: round(v, 3) for k, v in stage_ms.items()},
+                detections=[{"box": [round(x, 1) for x in d.box_xyxy], "score": round(d.score, 3)} for d in dets],
+                stems=[s.to_json() for s in geo.stems], skipped=choice.skipped,
+                soil_plane=None if geo.soil_plane is None else [float(x) for x in geo.soil_plane])
+            self.fieldlog.image(frame.sequence, frame.color, frame.depth)
+        return res
+
+    def _send(self, target):
+        if self.client is None:
+            return None
+        outcome = self.client.send_target(target)
+        if outcome.attempts > 0:
+            self.targets_sent += 1
+        if outcome.acked:
+            self.targets_acked += 1
+            self.selector.accepted(target)
+        elif outcome.status == "rejected":
+            self.targets_rejected += 1
+        elif outcome.status == "not_sent":
+            self.targets_held += 1
+        if self.fieldlog is not None:
+            self.fieldlog.record("target", target_id=target.target_id, wire_id=outcome.wire_id,
+                                 frame=target.frame_sequence, position_m=[round(x, 5) for x in target.position_m],
+                                 approach=[round(x, 4) for x in target.approach], radius_m=round(target.radius_m, 5),
+                                 length_m=round(target.length_m, 4), confidence=round(target.confidence, 3),
+                                 status=outcome.status, reason=outcome.reason, attempts=outcome.attempts,
+                                 rtt_ms=None if outcome.round_trip_s is None else round(outcome.round_trip_s * 1e3, 3))
+        return outcome
+
+    def _finish(self, frame: Frame, res: StepResult) -> None:
+        res.latency_ms = self.rate.done(frame.timestamp)
+        self.latency_ms.append(res.latency_ms)
+        for k, v in res.stage_ms.items():
+            self.stage_ms[k].append(v)
+        self.frames_done += 1
+
+    def summary(self, elapsed_s: float) -> dict:
+        def pct(values, q):
+            return round(float(np.percentile(values, q)), 3) if values else None
+
+        lat = self.latency_ms
+        return {
+            "frames": self.frames_done, "frames_skipped": self.frames_skipped,
+            "fps": round(self.frames_done / elapsed_s, 3) if elapsed_s > 0 else 0.0,
+            "latency_ms": {"p50": pct(lat, 50), "p95": pct(lat, 95), "p99": pct(lat, 99)},
+            "stage_ms": {k: {"p50": pct(v, 50), "p95": pct(v, 95)} for k, v in self.stage_ms.items()},
+            "stems": self.stems_ok, "targets_sent": self.targets_sent, "targets_acked": self.targets_acked,
+            "targets_rejected": self.targets_rejected, "targets_held_back": self.targets_held,
+            "errors": dict(self.errors),
+        }

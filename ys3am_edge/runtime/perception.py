@@ -1,0 +1,57 @@
+"""Detector + segmenter as one stage pair: RGB -> detections -> an instance-label image.
+
+Used by the harvest loop and by `ys3am-edge process` without `--labels`, so both run the same code.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ys3am_edge.errors import UserError
+from ys3am_edge.perception.detector import Detector
+from ys3am_edge.perception.segmenter import Segmenter
+from ys3am_edge.types import Detection
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+def resolve_model(path: str) -> Path:
+    """A configured model path: absolute as is; relative, from the checkout/install root, then the
+    working directory."""
+    p = Path(path)
+    if p.is_absolute():
+        return p
+    for base in (REPO_ROOT, Path.cwd()):
+        if (base / p).exists():
+            return base / p
+    raise UserError(f"model {path}: no such file (looked in {REPO_ROOT} and {Path.cwd()})")
+
+
+class Perception:
+    def __init__(self, detector: Detector, segmenter: Segmenter, max_spears: int = 20):
+        self.detector = detector
+        self.segmenter = segmenter
+        self.max_spears = max_spears
+
+    @classmethod
+    def from_config(cls, m) -> Perception:
+        det = Detector.open(resolve_model(m.detector), m.provider, m.threads, True, m.confidence, m.iou)
+        seg = Segmenter.open(resolve_model(m.segmenter), m.provider, m.threads, True)
+        return cls(det, seg, m.max_spears)
+
+    def detect(self, rgb: np.ndarray) -> list[Detection]:
+        dets = sorted(self.detector(rgb), key=lambda d: -d.score)
+        return dets[: self.max_spears]
+
+    def segment(self, rgb: np.ndarray, dets: list[Detection]) -> np.ndarray:
+        """uint16 instance labels (k = detection k-1, 1-based); where masks overlap the more confident
+        detection keeps the pixel."""
+        labels = np.zeros(rgb.shape[:2], np.uint16)
+        if not dets:
+            return labels
+        masks = self.segmenter(rgb, np.array([d.box_xyxy for d in dets], np.float32))
+        for k in range(len(dets) - 1, -1, -1):  # least confident first, so the most confident wins
+            labels[masks[k]] = k + 1
+        return labels
