@@ -2,7 +2,8 @@
 # Set up ys3am-edge in ./.venv on a fresh Debian/Ubuntu machine that has only Python 3.10+, then
 #   bootstrap.sh run  [ARGS]   run the main job (`ys3am-edge run ARGS`; embedded default: simulated)
 #   bootstrap.sh test [ARGS]   run the test suite (`pytest ARGS`)
-# System packages (python3-venv, libusb-1.0-0 for pyrealsense2; for tests also gcc, iproute2) are
+#   bootstrap.sh setup         only set up (systemd/install.sh uses this)
+# System packages (python3-venv, libusb-1.0-0 for pyrealsense2; for tests also gcc, iproute2, systemd) are
 # installed with apt when run as root; otherwise the exact command is printed.
 set -euo pipefail
 mode=${1:-run}
@@ -20,11 +21,13 @@ pyver=$("$PY" -c 'import sys; print(f"{sys.version_info[0]}.{sys.version_info[1]
 need=()
 "$PY" -c 'import ensurepip' 2>/dev/null || need+=("python${pyver}-venv")
 if ! { ldconfig -p 2>/dev/null || true; } | grep -q 'libusb-1.0.so.0'; then need+=(libusb-1.0-0); fi
-# The tests also build the firmware's generated C (gcc) and run a two-process CAN test inside a
-# private network namespace (iproute2's `ip` brings its loopback up); without them those tests skip.
+# The tests also build the firmware's generated C (gcc), run a two-process CAN test inside a private
+# network namespace (iproute2's `ip` brings its loopback up) and check the unit file (systemd-analyze);
+# without them those tests skip, saying why.
 if [ "$mode" = test ]; then
   command -v gcc >/dev/null || need+=(gcc libc6-dev)
   command -v ip >/dev/null || need+=(iproute2)
+  command -v systemd-analyze >/dev/null || need+=(systemd)  # the unit file checks
 fi
 if [ ${#need[@]} -gt 0 ]; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
@@ -53,5 +56,6 @@ extra=""
 case "$mode" in
   run)  exec .venv/bin/ys3am-edge run "$@" ;;
   test) exec .venv/bin/python -m pytest -q "$@" ;;
-  *)    echo "usage: bash scripts/bootstrap.sh run|test [ARGS]" >&2; exit 2 ;;
+  setup) echo "ys3am-edge set up in $(pwd)/.venv" ;;
+  *)    echo "usage: bash scripts/bootstrap.sh run|test|setup [ARGS]" >&2; exit 2 ;;
 esac

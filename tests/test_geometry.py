@@ -136,9 +136,18 @@ def test_process_command_prints_the_json_contract(tmp_path, frames):
     assert cv2.imread(str(tmp_path / "over.png")).shape == (480, 640, 3)
 
 
+def test_process_without_labels_uses_the_shipped_models(tmp_path, frames):
+    _write_capture(tmp_path, frames[1])
+    p = _run(tmp_path, "--color", "c.png", "--depth", "d.png", "--intrinsics", "i.json", "--json")
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    assert len(out["stems"]) >= 1 and any(s["status"] == "ok" for s in out["stems"])
+    assert out["soil_plane"] is not None
+
+
 @pytest.mark.parametrize("change, needle", [
     ("missing_depth", "no such file"), ("depth_8bit", "16-bit"), ("size", "intrinsics say"),
-    ("nan_intrinsics", "fx"), ("no_labels", "--labels"), ("garbage_png", "not a readable image"),
+    ("nan_intrinsics", "fx"), ("missing_labels", "--labels"), ("garbage_png", "not a readable image"),
 ])
 def test_process_bad_files_one_line_status_2(tmp_path, frames, change, needle):
     _write_capture(tmp_path, frames[0])
@@ -153,8 +162,8 @@ def test_process_bad_files_one_line_status_2(tmp_path, frames, change, needle):
         d = json.loads((tmp_path / "i.json").read_text())
         d["fx"] = -1.0
         (tmp_path / "i.json").write_text(json.dumps(d))
-    elif change == "no_labels":
-        args = args[:-2]
+    elif change == "missing_labels":
+        (tmp_path / "l.png").unlink()
     elif change == "garbage_png":
         (tmp_path / "c.png").write_bytes(b"not a png")
     p = _run(tmp_path, *args)

@@ -88,6 +88,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--summary-json", type=Path, metavar="PATH", help="write the run summary here")
     run.add_argument("--out", type=Path, help="output folder (default: config run.output_dir)")
 
+    doc = sub.add_parser("doctor", help="check camera, controller link, models, disk and config; one line each")
+    doc.add_argument("--config", type=Path, help="TOML config file (default: the embedded default)")
+
     cfg = sub.add_parser("config", help="check or show the configuration")
     csub = cfg.add_subparsers(dest="config_command", metavar="ACTION")
     csub.required = True
@@ -109,12 +112,18 @@ def build_parser() -> argparse.ArgumentParser:
     preview = ssub.add_parser("preview", help="contact sheet of 12 frames (color, depth, truth overlay)")
     preview.add_argument("--out", type=_png_path, required=True, help="PNG file to write")
     _add_sim_options(preview)
+    rec = ssub.add_parser("record", help="a RealSense recording (.db3) of simulated frames, for replay tests")
+    rec.add_argument("--count", type=_int_in(1, 100_000), required=True, help="number of frames")
+    rec.add_argument("--out", type=Path, required=True, help="the .db3 (or .bag) file to write")
+    rec.add_argument("--workers", type=_int_in(0, 64), help="processes (0: one per core; default config)")
+    _add_sim_options(rec)
 
     proc = sub.add_parser("process", help="one RGB-D capture to stem models and cut points")
     proc.add_argument("--color", type=Path, required=True, help="color PNG/JPEG")
     proc.add_argument("--depth", type=Path, required=True, help="16-bit depth PNG aligned to color")
     proc.add_argument("--intrinsics", type=Path, required=True, help="intrinsics JSON (RealSense fields)")
-    proc.add_argument("--labels", type=Path, help="instance-label PNG (0 background, k = spear k)")
+    proc.add_argument("--labels", type=Path, help="instance-label PNG (0 background, k = spear k); without it "
+                      "the configured detector and segmenter find the spears")
     proc.add_argument("--json", action="store_true", help="print one JSON object")
     proc.add_argument("--overlay", type=_png_path, help="write the sections drawn on the image to this PNG")
     proc.add_argument("--config", type=Path, help="TOML config file")
@@ -244,6 +253,19 @@ def _cmd_sim(args) -> int:
     cfg = load_config(args.config)
     settings = _sim_settings(args, cfg)
     seed = cfg.sim.seed if args.seed is None else args.seed
+    if args.sim_command == "record":
+        from ys3am_edge.camera.record import record_frames
+        from ys3am_edge.camera.simulated import render_pool
+        from ys3am_edge.types import Frame
+
+        cfg = replace(cfg, sim=replace(cfg.sim, seed=seed, weather=settings.weather),
+                      camera=replace(cfg.camera, resolution=settings.resolution),
+                      run=replace(cfg.run, workers=cfg.run.workers if args.workers is None else args.workers))
+        pool = render_pool(cfg, args.count, cfg.run.workers)
+        n = record_frames((Frame(c, d, i, 0.0, k, g) for k, (c, d, i, g, _) in enumerate(pool)), args.out,
+                          cfg.camera.fps)
+        print(f"{args.out}: {n} frames recorded (play it with camera.source = 'recording')")
+        return 0
     if args.sim_command == "render":
         policy = LabelPolicy(cfg.sim.min_visible_fraction, cfg.sim.min_visible_pixels)
         workers = cfg.run.workers if args.workers is None else args.workers
@@ -270,10 +292,12 @@ def _cmd_process(args) -> int:
     from ys3am_edge.geometry.stem import params_from_config
 
     cfg = load_config(args.config)
-    if args.labels is None:
-        raise UserError("process: --labels is required until the detection and segmentation models ship "
-                        "(issue 4); give an instance-label PNG")
     color, depth, intr, labels = load_capture(args.color, args.depth, args.intrinsics, args.labels)
+    if labels is None:
+        from ys3am_edge.runtime.perception import Perception
+
+        perception = Perception.from_config(cfg.models)
+        labels = perception.segment(color, perception.detect(color))
     geo = process_capture(color, depth, intr, labels, params_from_config(cfg))
     if args.overlay:
         args.overlay.parent.mkdir(parents=True, exist_ok=True)
@@ -496,6 +520,12 @@ def _cmd_bench(args) -> int:
     return 0
 
 
+def _cmd_doctor(args) -> int:
+    from ys3am_edge.runtime.doctor import run_doctor
+
+    return run_doctor(args.config, sys.stdout)
+
+
 def _cmd_bridge(args) -> int:
     from ys3am_edge import cli_bridge
 
@@ -507,7 +537,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     handlers = {"config": _cmd_config, "sim": _cmd_sim, "run": _cmd_run, "bench": _cmd_bench,
                 "process": _cmd_process, "eval": _cmd_eval, "data": _cmd_data, "train": _cmd_train,
-                "export": _cmd_export, "bridge": _cmd_bridge}
+                "export": _cmd_export, "bridge": _cmd_bridge,
+                "doctor": _cmd_doctor}
     try:
         return handlers[args.command](args)
     except UserError as err:

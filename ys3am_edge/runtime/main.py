@@ -67,6 +67,11 @@ def run(cfg: Config, duration_s: float | None = None, summary_json: Path | None 
     sim = client = frames = metrics = None
     t_start = time.monotonic()
     try:
+        # The source first: the simulator renders its pool in forked worker processes, which must
+        # happen before this process has any threads (ONNX Runtime's, the bridge's) to copy.
+        notifier.status("starting camera")
+        source = open_source(cfg)
+        source._log = lambda m: (_log(m), flog.record("event", kind="camera", detail=m))
         notifier.status("loading models")
         perception = Perception.from_config(cfg.models)
         cards = {"detector": perception.detector.session.card, "segmenter": perception.segmenter.session.card}
@@ -84,9 +89,6 @@ def run(cfg: Config, duration_s: float | None = None, summary_json: Path | None 
         client.link.add_tap(lambda d, f: flog.record("bus", dir=d, id=f.arbitration_id, data=f.data.hex(),
                                                      error=f.is_error))
         client.start()
-        notifier.status("starting camera")
-        source = open_source(cfg)
-        source._log = lambda m: (_log(m), flog.record("event", kind="camera", detail=m))
         frames = LatestFrame(source) if source.realtime else source
         selector = TargetSelector(SelectionRules.from_config(cfg.harvest), hand_eye, ws)
         loop = HarvestLoop(frames, perception, params_from_config(cfg), selector, client, flog, log=_log)

@@ -1,0 +1,183 @@
+"""The harvest loop with the shipped models, real ONNX Runtime sessions, the controller simulator on a
+virtual CAN bus, a recording made by the test through real librealsense, and faults."""
+
+from __future__ import annotations
+
+import time
+import uuid
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from firmware_bridge.client import ClientSettings, ControllerClient
+from firmware_bridge.protocol import CUT_TARGET
+from firmware_bridge.simulator import ControllerSimulator, SimulatorSettings
+from firmware_bridge.transport import LinkSettings, open_link
+from ys3am_edge.camera.base import EndOfStream, FrameSource
+from ys3am_edge.config import Config
+from ys3am_edge.fieldlog import FieldLog, read_records
+from ys3am_edge.geometry.stem import params_from_config
+from ys3am_edge.harvest.handeye import HandEye
+from ys3am_edge.harvest.select import SelectionRules, TargetSelector
+from ys3am_edge.runtime.bridge import workspace
+from ys3am_edge.runtime.loop import HarvestLoop
+from ys3am_edge.runtime.perception import Perception
+from ys3am_edge.types import Frame
+
+CFG = Config()
+
+
+@pytest.fixture(scope="module")
+def perception():
+    return Perception.from_config(CFG.models)
+
+
+@pytest.fixture(scope="module")
+def sim_frames(frames):
+    return [Frame(f.color, f.depth, f.intrinsics, 0.0, k) for k, f in enumerate(frames)]
+
+
+class ListSource(FrameSource):
+    """Frames from a list, each stamped with the time it is read; then the end."""
+
+    name = "list"
+    realtime = False
+
+    def __init__(self, frames):
+        super().__init__(frame_timeout_s=0.1)
+        self.frames = list(frames)
+
+    def _open(self):
+        pass
+
+    def _read_raw(self, timeout):
+        if not self.frames:
+            raise EndOfStream
+        f = self.frames.pop(0)
+        return Frame(f.color, f.depth, f.intrinsics, time.monotonic(), f.sequence)
+
+
+@pytest.fixture
+def bus():
+    ls = LinkSettings(channel=f"loop-{uuid.uuid4().hex}")
+    sim = ControllerSimulator(open_link(ls), SimulatorSettings(cycle_time_s=0.01, queue_size=64)).start()
+    client = ControllerClient(open_link(ls), ClientSettings()).start()
+    assert client.wait_link_up(2.0)
+    yield sim, client
+    client.close()
+    sim.close()
+
+
+def make_loop(source, perception, client, fieldlog=None, max_targets=4):
+    selector = TargetSelector(replace(SelectionRules.from_config(CFG.harvest), min_length_m=0.0),
+                              HandEye.from_config(CFG.hand_eye), workspace(CFG.bridge))
+    return HarvestLoop(source, perception, params_from_config(CFG), selector, client, fieldlog,
+                       max_targets_per_frame=max_targets)
+
+
+def run_to_end(loop):
+    results = []
+    while True:
+        try:
+            r = loop.step()
+        except EndOfStream:
+            return results
+        if r is not None:
+            results.append(r)
+
+
+def test_loop_detects_models_and_sends_targets_that_are_acknowledged(perception, sim_frames, bus, tmp_path):
+    sim, client = bus
+    log = FieldLog(tmp_path, images_every=2)
+    loop = make_loop(ListSource(sim_frames), perception, client, log)
+    results = run_to_end(loop)
+    log.close()
+    assert len(results) == len(sim_frames) and all(r.error is None for r in results)
+    assert sum(r.detections for r in results) >= len(sim_frames)  # the shipped detector finds spears
+    assert loop.stems_ok > 0 and loop.targets_acked > 0
+    assert sim.counters["accepted"] == loop.targets_acked
+    s = loop.summary(1.0)
+    assert set(s) >= {"frames", "frames_skipped", "fps", "latency_ms", "stage_ms", "stems", "targets_sent",
+                      "targets_acked", "targets_rejected", "errors"}
+    assert s["stage_ms"]["detect"]["p50"] > 0 and s["latency_ms"]["p95"] >= s["latency_ms"]["p50"]
+    # the field log has every frame, every target and the images of every 2nd frame
+    recs = read_records(log.dir)
+    assert sum(r["topic"] == "frame" for r in recs) == len(sim_frames)
+    assert sum(r["topic"] == "target" for r in recs) == loop.targets_sent
+    assert len(list((log.dir / "images").glob("*.color.jpg"))) == len(sim_frames) // 2
+
+
+def test_targets_in_the_robot_frame_are_inside_the_workspace(perception, sim_frames, bus):
+    sim, client = bus
+    loop = make_loop(ListSource(sim_frames), perception, client)
+    run_to_end(loop)
+    ws = workspace(CFG.bridge)
+    assert sim.accepted and all(ws.contains(tuple(round(c, 3) for c in t.position_m)) for t in sim.accepted)
+
+
+def test_the_same_spear_is_not_sent_twice(perception, sim_frames, bus):
+    sim, client = bus
+    dry = run_to_end(make_loop(ListSource(sim_frames), perception, None))
+    frame = sim_frames[next(k for k, r in enumerate(dry) if r.targets > 0)]
+    loop = make_loop(ListSource([frame, replace(frame, sequence=1), replace(frame, sequence=2)]), perception, client)
+    results = run_to_end(loop)
+    assert results[0].targets > 0
+    assert results[1].targets == 0 and results[2].targets == 0  # already accepted: remembered
+
+
+def test_link_down_mid_run_holds_targets_back_and_never_queues_them(perception, sim_frames, bus):
+    sim, client = bus
+    on_bus = []
+    client.link.add_tap(lambda d, f: on_bus.append(f) if d == "tx" and f.arbitration_id == CUT_TARGET else None)
+    sim.set_fault("silent", True)
+    assert _wait(lambda: not client.link_up)
+    loop = make_loop(ListSource(sim_frames[:3]), perception, client)
+    run_to_end(loop)
+    assert loop.targets_held > 0 and loop.targets_sent == 0 and on_bus == []
+    sim.set_fault("silent", False)
+    assert _wait(lambda: client.link_up)
+    # after recovery only new frames produce targets: the held ones were not kept for later
+    loop2 = make_loop(ListSource(sim_frames[3:4]), perception, client)
+    results = run_to_end(loop2)
+    assert all(t.frame_sequence == 3 for t, _ in results[0].outcomes)
+
+
+def test_a_failing_stage_skips_the_frame_with_a_reason(sim_frames, bus):
+    sim, client = bus
+
+    class Broken:
+        def detect(self, rgb):
+            raise RuntimeError("onnxruntime session died")
+
+        def segment(self, rgb, dets):
+            return np.zeros(rgb.shape[:2], np.uint16)
+
+    loop = make_loop(ListSource(sim_frames[:2]), Broken(), client)
+    results = run_to_end(loop)
+    assert [r.error for r in results] == ["stage:detect:RuntimeError"] * 2
+    assert loop.errors == {"stage:detect:RuntimeError": 2}
+
+
+def test_a_recording_made_here_plays_through_the_same_loop(perception, sim_frames, bus, tmp_path):
+    """Replay regression: frames -> software_device -> rs.recorder -> .db3 -> RecordingSource -> loop
+    gives the same spears and cut points as the frames themselves."""
+    pytest.importorskip("pyrealsense2", reason="pyrealsense2 needs libusb-1.0-0")
+    from ys3am_edge.camera.realsense import RecordingSource
+    from ys3am_edge.camera.record import record_frames
+
+    sim, client = bus
+    path = tmp_path / "field.db3"
+    record_frames(sim_frames[:3], path)
+    replayed = run_to_end(make_loop(RecordingSource(CFG.camera, str(path)), perception, None))
+    direct = run_to_end(make_loop(ListSource(sim_frames[:3]), perception, None))
+    assert len(replayed) == len(direct) == 3
+    for a, b in zip(replayed, direct):
+        assert (a.detections, a.stems_ok) == (b.detections, b.stems_ok)
+
+
+def _wait(cond, timeout=2.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end and not cond():
+        time.sleep(0.01)
+    return cond()

@@ -1,0 +1,204 @@
+"""Frame sources: the base class's failure handling, newest-frame hand-over, and real librealsense
+(software_device -> rs.recorder -> .db3 -> RecordingSource)."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from ys3am_edge.camera.base import EndOfStream, FrameSource, LatestFrame
+from ys3am_edge.config import Config
+from ys3am_edge.types import Frame, Intrinsics
+
+INTR = Intrinsics(64, 48, 50.0, 50.0, 32.0, 24.0)
+
+
+def small_frame(seq: int, depth_value: int = 500) -> Frame:
+    return Frame(np.full((48, 64, 3), seq % 255, np.uint8), np.full((48, 64), depth_value, np.uint16), INTR,
+                 time.monotonic(), seq)
+
+
+class Scripted(FrameSource):
+    """A backend that does what its script says, one step per read: frame, timeout, raise, zeros,
+    open_fails (the next open raises)."""
+
+    name = "scripted"
+
+    def __init__(self, script, **kw):
+        super().__init__(frame_timeout_s=0.01, backoff_initial_s=0.0, backoff_max_s=0.0, **kw)
+        self.script = list(script)
+        self.opens = 0
+        self.resets = 0
+        self.seq = 0
+        self.fail_open = 0
+
+    def _open(self):
+        self.opens += 1
+        if self.fail_open:
+            self.fail_open -= 1
+            raise OSError("device not found")
+
+    def _read_raw(self, timeout):
+        step = self.script.pop(0) if self.script else "end"
+        self.seq += 1
+        if step == "frame":
+            return small_frame(self.seq)
+        if step == "timeout":
+            raise TimeoutError()
+        if step == "raise":
+            raise RuntimeError("USB transfer failed")
+        if step == "zeros":
+            return small_frame(self.seq, 0)
+        if step == "open_fails":
+            self.fail_open = 2
+            raise RuntimeError("device lost")
+        raise EndOfStream
+
+    def _hardware_reset(self):
+        self.resets += 1
+        return True
+
+
+def drain(src: FrameSource, n: int) -> list:
+    out = []
+    for _ in range(n):
+        try:
+            out.append(src.read())
+        except EndOfStream:
+            break
+    return out
+
+
+def test_failures_are_counted_and_the_source_recovers():
+    src = Scripted(["frame", "timeout", "frame", "raise", "frame", "zeros", "frame"])
+    got = drain(src, 20)
+    frames = [f for f in got if f is not None]
+    assert len(frames) == 4  # every good frame came through, nothing raised
+    s = src.stats
+    assert (s.frames, s.timeouts, s.invalid_frames) == (4, 1, 1)
+    assert s.errors == 3 and s.reconnects >= 2  # a single timeout retries in place; the others reopen
+    assert src.opens == 1 + s.reconnects
+
+
+def test_a_lost_device_is_reopened_with_backoff_and_reset_after_repeated_failures():
+    src = Scripted(["frame", "open_fails", "frame", "frame"], reset_after=3)
+    src.backoff_initial_s, src.backoff_max_s = 0.001, 0.004
+    got = drain(src, 30)
+    assert sum(f is not None for f in got) == 3
+    assert src.stats.errors == 3  # the read failure and two failed opens
+    assert src.resets == 1 and src.stats.hardware_resets == 1
+    assert "open failed" in src.stats.last_error or src.stats.last_error.startswith("read failed")
+
+
+def test_a_source_that_stops_entirely_keeps_returning_none():
+    src = Scripted(["frame"] + ["timeout"] * 6)
+    src.script.extend(["timeout"] * 0)
+    got = drain(src, 7)
+    assert got[0] is not None and all(f is None for f in got[1:])
+    assert src.stats.timeouts == 6
+
+
+class Fast(FrameSource):
+    name = "fast"
+
+    def __init__(self):
+        super().__init__(frame_timeout_s=0.1)
+        self.seq = 0
+
+    def _open(self):
+        pass
+
+    def _read_raw(self, timeout):
+        time.sleep(0.002)
+        self.seq += 1
+        return small_frame(self.seq)
+
+
+def test_latest_frame_hands_over_only_the_newest_and_counts_the_rest():
+    lf = LatestFrame(Fast())
+    try:
+        seqs = []
+        for _ in range(5):
+            time.sleep(0.03)  # the "loop" is slower than the camera
+            f = lf.take(1.0)
+            seqs.append(f.sequence)
+        assert seqs == sorted(seqs) and len(set(seqs)) == 5
+        assert lf.skipped >= 20  # frames produced while the loop was busy were dropped, not queued
+        assert lf.source.seq - lf.skipped - 5 <= 2
+    finally:
+        lf.close()
+
+
+def test_latest_frame_reports_end_of_stream():
+    lf = LatestFrame(Scripted(["frame"]))
+    assert lf.take(1.0) is not None
+    with pytest.raises(EndOfStream):
+        lf.take(1.0)
+    lf.close()
+
+
+# --- real librealsense ----------------------------------------------------------------------------
+rs = pytest.importorskip("pyrealsense2", reason="pyrealsense2 needs libusb-1.0-0 (bootstrap.sh installs it)")
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory, frames):
+    from ys3am_edge.camera.record import record_frames
+
+    path = tmp_path_factory.mktemp("rec") / "sim.db3"
+    originals = [Frame(f.color, f.depth, f.intrinsics, 0.0, k) for k, f in enumerate(frames[:4])]
+    assert record_frames(originals, path) == 4
+    return path, originals
+
+
+def test_recording_plays_back_every_frame_exactly(recording):
+    from ys3am_edge.camera.realsense import RecordingSource
+
+    path, originals = recording
+    src = RecordingSource(Config().camera, str(path))
+    got = [f for f in drain(src, 50) if f is not None]
+    assert len(got) == len(originals)
+    for a, b in zip(originals, got):
+        assert np.array_equal(a.depth, b.depth) and np.array_equal(a.color, b.color)
+        ia, ib = a.intrinsics, b.intrinsics
+        assert (ia.width, ia.height) == (ib.width, ib.height)
+        assert np.allclose([ia.fx, ia.fy, ia.ppx, ia.ppy, ia.depth_scale], [ib.fx, ib.fy, ib.ppx, ib.ppy,
+                                                                            ib.depth_scale], rtol=1e-6)
+    assert [f.sequence for f in got] == [1, 2, 3, 4]
+
+
+def test_recording_with_filters_runs_librealsense_processing(recording):
+    from ys3am_edge.camera.realsense import RecordingSource
+
+    path, originals = recording
+    cam = replace(Config().camera, filters=["spatial", "hole_filling"])
+    got = [f for f in drain(RecordingSource(cam, str(path)), 50) if f is not None]
+    assert len(got) == 4
+    # hole filling leaves fewer invalid pixels than the camera delivered
+    assert (got[0].depth == 0).sum() < (originals[0].depth == 0).sum()
+
+
+def test_missing_or_broken_recording_is_a_one_line_error(tmp_path):
+    from ys3am_edge.camera.realsense import RecordingSource
+    from ys3am_edge.errors import UserError
+
+    with pytest.raises(UserError, match="no such file"):
+        RecordingSource(Config().camera, str(tmp_path / "nope.db3"))
+    bad = tmp_path / "bad.db3"
+    bad.write_bytes(b"not a recording" * 100)
+    src = RecordingSource(Config().camera, str(bad))
+    with pytest.raises(UserError, match="cannot play it"):
+        src.read()
+
+
+def test_live_source_without_a_camera_keeps_retrying():
+    from ys3am_edge.camera.realsense import RealSenseSource
+
+    if len(rs.context().query_devices()):
+        pytest.skip("a RealSense camera is connected")
+    src = RealSenseSource(Config().camera, frame_timeout_s=0.05, backoff_initial_s=0.01, backoff_max_s=0.02)
+    assert [src.read() for _ in range(3)] == [None, None, None]
+    assert src.stats.errors >= 2 and "no RealSense device" in src.stats.last_error

@@ -1,0 +1,215 @@
+"""The main job as systemd runs it: READY/WATCHDOG/STATUS on a fake NOTIFY_SOCKET, SIGTERM within 2 s,
+the summary JSON, one-line errors for a bad config or a corrupt model, doctor, metrics, and the unit
+files checked with systemd-analyze."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+import uuid
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+CLI = [sys.executable, "-m", "ys3am_edge.cli"]
+
+
+def small_config(tmp_path: Path, extra: str = "") -> Path:
+    """The embedded default with a small simulated pool and its own virtual bus and output folder."""
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f"""
+[camera]
+sim_pool_frames = 3
+[run]
+output_dir = "{tmp_path / 'out'}"
+status_interval_s = 0.2
+[bridge]
+can_channel = "svc-{uuid.uuid4().hex}"
+[bridge.simulator]
+cycle_time_s = 0.05
+{extra}
+""")
+    return cfg
+
+
+def test_run_writes_the_summary_json(tmp_path):
+    summary = tmp_path / "s.json"
+    r = subprocess.run([*CLI, "run", "--config", str(small_config(tmp_path)), "--duration", "4", "--summary-json",
+                        str(summary)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    s = json.loads(summary.read_text())
+    for key in ("frames", "frames_skipped", "fps", "latency_ms", "stage_ms", "stems", "targets_sent",
+                "targets_acked", "targets_rejected", "errors"):
+        assert key in s
+    assert s["frames"] > 5 and s["fps"] > 1 and s["latency_ms"]["p99"] >= s["latency_ms"]["p50"] > 0
+    assert set(s["stage_ms"]) == {"detect", "segment", "geometry", "select", "send"}
+    assert s["targets_acked"] > 0 and s["stopped_by"] == "duration"
+    assert "summary:" in r.stdout
+    assert Path(s["fieldlog"], "run.json").exists()
+
+
+@pytest.mark.parametrize("text, needle", [("[camera]\nsource = 'webcam'\n", "camera.source"),
+                                          ("[hand_eye]\nroll_deg = 'x'\n", "hand_eye.roll_deg"),
+                                          ("[bridge.workspace]\nx_min_m = 1.0\nx_max_m = 0.5\n", "x_min")])
+def test_bad_config_is_one_line_and_exit_2(tmp_path, text, needle):
+    f = tmp_path / "bad.toml"
+    f.write_text(text)
+    r = subprocess.run([*CLI, "run", "--config", str(f), "--duration", "1"], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2 and needle in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "Traceback" not in r.stderr
+
+
+def test_corrupt_model_is_one_line_and_exit_2(tmp_path):
+    models = tmp_path / "models"
+    models.mkdir()
+    for name in ("ys3am-lite-320-int8.onnx", "ys3am-lite-320-int8.json"):
+        shutil.copy(REPO / "models" / name, models / name)
+    data = bytearray((models / "ys3am-lite-320-int8.onnx").read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    (models / "ys3am-lite-320-int8.onnx").write_bytes(bytes(data))
+    cfg = small_config(tmp_path, f'[models]\ndetector = "{models / "ys3am-lite-320-int8.onnx"}"\n')
+    r = subprocess.run([*CLI, "run", "--config", str(cfg), "--duration", "1"], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    last = r.stderr.strip().splitlines()[-1]
+    assert "ys3am-lite-320-int8.onnx" in last and "sha256" in last
+
+
+def test_notify_ready_watchdog_status_and_sigterm_within_2_s(tmp_path):
+    sock_path = str(tmp_path / "notify.sock")
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(sock_path)
+    sock.settimeout(0.2)
+    port = _free_port()
+    env = {**os.environ, "NOTIFY_SOCKET": sock_path, "WATCHDOG_USEC": "2000000"}
+    cfg = small_config(tmp_path, "")
+    cfg.write_text(cfg.read_text().replace("status_interval_s = 0.2",
+                                           f"status_interval_s = 0.2\nmetrics_port = {port}"))
+    p = subprocess.Popen([*CLI, "run", "--config", str(cfg), "--summary-json", str(tmp_path / "s.json")], env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    got: list[str] = []
+    t_ready = None
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            try:
+                msg = sock.recv(4096).decode()
+            except TimeoutError:
+                if p.poll() is not None:
+                    break
+                continue
+            got.append(msg)
+            if "READY=1" in msg and t_ready is None:
+                t_ready = time.monotonic()
+            if t_ready and sum("WATCHDOG=1" in m for m in got) >= 2 and any(m.startswith("STATUS=") and "fps" in m
+                                                                           for m in got):
+                break
+        assert t_ready is not None, (got, p.stderr.read() if p.poll() is not None else "")
+        metrics = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=2).read().decode()
+        assert "ys3am_frames_total" in metrics and "ys3am_link_up 1" in metrics
+        t0 = time.monotonic()
+        p.send_signal(signal.SIGTERM)
+        rc = p.wait(timeout=10)
+        stop_s = time.monotonic() - t0
+        while True:  # what it said while stopping
+            try:
+                got.append(sock.recv(4096).decode())
+            except TimeoutError:
+                break
+    finally:
+        if p.poll() is None:
+            p.kill()
+        sock.close()
+    assert rc == 0 and stop_s < 2.0, (rc, stop_s)
+    assert any("STOPPING=1" in m for m in got)
+    s = json.loads((tmp_path / "s.json").read_text())
+    assert s["stopped_by"] == "SIGTERM"
+    # models are loaded before READY: nothing but status lines precede it
+    first_ready = next(i for i, m in enumerate(got) if "READY=1" in m)
+    assert all(m.startswith("STATUS=") for m in got[:first_ready])
+    assert not any("WATCHDOG=1" in m for m in got[:first_ready])
+
+
+def _free_port() -> int:
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def test_doctor_passes_on_the_embedded_default_and_fails_on_a_missing_device(tmp_path):
+    r = subprocess.run([*CLI, "doctor"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "6/6 checks passed" in r.stdout, r.stdout
+    cfg = tmp_path / "h.toml"
+    cfg.write_text('[camera]\nsource = "recording"\nrecording_path = "/nonexistent.db3"\n'
+                   '[bridge]\ntransport = "serial"\nserial_url = "/dev/ys3am-nonexistent"\n')
+    r = subprocess.run([*CLI, "doctor", "--config", str(cfg)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1
+    lines = r.stdout.splitlines()
+    assert any(ln.startswith("[FAIL] camera") for ln in lines)
+    assert any(ln.startswith("[FAIL] controller link") and "/dev/ys3am-nonexistent" in ln for ln in lines)
+    assert "4/6 checks passed" in r.stdout
+
+
+def test_harvester_config_is_valid():
+    from ys3am_edge.config import load_config
+
+    cfg = load_config(REPO / "systemd" / "harvester.toml")
+    assert cfg.camera.source == "realsense" and not cfg.bridge.simulate_controller
+
+
+SYSTEMD = shutil.which("systemd-analyze")
+
+
+def _unit_for_here(tmp_path: Path) -> Path:
+    text = (REPO / "systemd" / "ys3am-edge.service").read_text()
+    exe = Path(sys.executable).parent / "ys3am-edge"
+    unit = tmp_path / "ys3am-edge.service"
+    unit.write_text(text.replace("/opt/ys3am-edge/.venv/bin/ys3am-edge", str(exe))
+                    .replace("/opt/ys3am-edge", str(REPO)))
+    return unit
+
+
+@pytest.mark.skipif(SYSTEMD is None, reason="systemd-analyze not installed (apt install systemd)")
+def test_unit_verifies(tmp_path):
+    unit = _unit_for_here(tmp_path)
+    r = subprocess.run([SYSTEMD, "verify", str(unit)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+
+
+@pytest.mark.skipif(SYSTEMD is None, reason="systemd-analyze not installed (apt install systemd)")
+def test_unit_security_exposure_is_low(tmp_path):
+    unit = _unit_for_here(tmp_path)
+    r = subprocess.run([SYSTEMD, "security", "--offline=yes", str(unit)], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0, r.stderr
+    line = next(ln for ln in r.stdout.splitlines() if "Overall exposure level" in ln)
+    exposure = float(line.split(":")[1].split()[0])
+    assert exposure <= 2.5, line
+    for directive in ("NoNewPrivileges=", "ProtectSystem=", "PrivateTmp=", "RestrictAddressFamilies=~AF_PACKET"):
+        row = next(ln for ln in r.stdout.splitlines() if ln.lstrip("✓✗ ").startswith(directive))
+        assert row.lstrip().startswith("✓"), row
+
+
+def test_install_script_places_every_file(tmp_path):
+    root = tmp_path / "root"
+    r = subprocess.run(["bash", str(REPO / "systemd" / "install.sh"), "--root", str(root), "--prefix",
+                        "/opt/ys3am-edge"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    for f in ("etc/systemd/system/ys3am-edge.service", "etc/udev/rules.d/99-ys3am-edge.rules",
+              "etc/systemd/network/80-ys3am-can.network", "etc/ys3am-edge/ys3am-edge.toml",
+              "opt/ys3am-edge/ys3am_edge/cli.py", "opt/ys3am-edge/models/ys3am-lite-320-int8.onnx"):
+        assert (root / f).exists(), f
+    assert not (root / "opt/ys3am-edge/.venv").exists()
+    unit = (root / "etc/systemd/system/ys3am-edge.service").read_text()
+    assert "ExecStart=/opt/ys3am-edge/.venv/bin/ys3am-edge run --config /etc/ys3am-edge/ys3am-edge.toml" in unit
