@@ -148,3 +148,71 @@ def op_time_shares(model, runs: int = 20, threads: int = 2) -> dict:
             by_op[op] = by_op.get(op, 0.0) + ev.get("dur", 0)
     total = sum(by_op.values()) or 1.0
     return {op: round(100.0 * t / total, 2) for op, t in sorted(by_op.items(), key=lambda kv: -kv[1])}
+
+
+def bench_loop(frames: int = 60, max_spears: int = 10, seed: int = 3000, live_seconds: float = 0.0) -> dict:
+    """The harvest loop's latency from frame capture to targets sent, per stage: 640x480 simulated
+    frames, the shipped int8 models (2 ORT threads each), at most `max_spears` detections per frame,
+    the controller simulator on a virtual CAN bus in the same process (as in the embedded default).
+
+    `processing`: each frame is handed to the loop the moment the previous one is done, so latency is
+    the loop's own time. With `live_seconds`, also the real loop against the simulated camera at
+    30 fps for that long (newest-frame hand-over: latency then includes the wait for the loop)."""
+    import uuid
+    from dataclasses import replace
+
+    from firmware_bridge.client import ControllerClient
+    from firmware_bridge.simulator import ControllerSimulator
+    from firmware_bridge.transport import open_link
+    from ys3am_edge.camera.simulated import render_pool
+    from ys3am_edge.config import Config
+    from ys3am_edge.geometry.stem import params_from_config
+    from ys3am_edge.harvest.handeye import HandEye
+    from ys3am_edge.harvest.select import SelectionRules, TargetSelector
+    from ys3am_edge.runtime.bridge import client_settings, link_settings, simulator_settings, workspace
+    from ys3am_edge.runtime.loop import HarvestLoop
+    from ys3am_edge.runtime.perception import Perception
+    from ys3am_edge.types import Frame
+
+    cfg = Config()
+    cfg = replace(cfg, sim=replace(cfg.sim, seed=seed), models=replace(cfg.models, max_spears=max_spears),
+                  bridge=replace(cfg.bridge, can_channel=f"bench-{uuid.uuid4().hex}",
+                                 simulator=replace(cfg.bridge.simulator, cycle_time_s=0.05, queue_size=64)))
+    pool = render_pool(cfg, frames)
+    perception = Perception.from_config(cfg.models)
+    ls = link_settings(cfg.bridge)
+    sim = ControllerSimulator(open_link(ls), simulator_settings(cfg.bridge)).start()
+    client = ControllerClient(open_link(ls), client_settings(cfg.bridge)).start()
+    client.wait_link_up(2.0)
+
+    def new_loop(source):
+        selector = TargetSelector(SelectionRules.from_config(cfg.harvest), HandEye.from_config(cfg.hand_eye),
+                                  workspace(cfg.bridge))
+        return HarvestLoop(source, perception, params_from_config(cfg), selector, client)
+
+    loop = new_loop(None)
+    dets = []
+    truth_spears = []
+    try:
+        for k, (color, depth, intr, g, truth) in enumerate(pool):
+            r = loop.process(Frame(color, depth, intr, time.monotonic(), k, g))
+            dets.append(r.detections)
+            truth_spears.append(len(truth["spears"]))
+        out = {"frames": frames, "max_spears": max_spears, "processing": loop.summary(1.0),
+               "detections_per_frame": {"mean": float(np.mean(dets)), "max": int(np.max(dets))},
+               "spears_in_view_mean": float(np.mean(truth_spears))}
+        if live_seconds:
+            from ys3am_edge.camera.base import LatestFrame
+            from ys3am_edge.camera.simulated import SimulatedSource
+
+            frames_src = LatestFrame(SimulatedSource(cfg, pool=pool))
+            live = new_loop(frames_src)
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < live_seconds:
+                live.step()
+            out["live_30fps"] = live.summary(time.monotonic() - t0)
+            frames_src.close()
+    finally:
+        client.close()
+        sim.close()
+    return out

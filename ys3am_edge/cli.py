@@ -212,6 +212,13 @@ def build_parser() -> argparse.ArgumentParser:
     bgeo = bsub.add_parser("geometry", help="completion + section model time per spear, one core")
     bgeo.add_argument("--frames", type=_int_in(1, 1000), default=20)
     bgeo.add_argument("--seed", type=_int_in(0, 2**31 - 1), default=2024)
+    blp = bsub.add_parser("loop", help="harvest loop latency, capture -> targets sent, per stage (640x480, int8)")
+    blp.add_argument("--frames", type=_int_in(1, 10000), default=60)
+    blp.add_argument("--max-spears", type=_int_in(1, 200), default=10)
+    blp.add_argument("--seed", type=_int_in(0, 2**31 - 1), default=3000)
+    blp.add_argument("--live-seconds", type=_float_in(0.0, 3600.0), default=20.0,
+                     help="also run the real loop against the 30 fps simulated camera this long (0: skip)")
+    blp.add_argument("--json", action="store_true")
     bbr = bsub.add_parser("bridge", help="target -> acknowledgement round trip and bus load (virtual CAN bus)")
     bbr.add_argument("--targets", type=_int_in(10, 100000), default=2000)
     bbr.add_argument("--load-seconds", type=_float_in(1.0, 600.0), default=5.0)
@@ -486,6 +493,28 @@ def _cmd_bench(args) -> int:
             r = bench_segment(m, args.boxes)
             print(f"{m}: median {r['median_ms_per_spear']:.3f} ms per spear, p95 {r['p95_ms_per_spear']:.3f} ms "
                   f"({args.boxes} boxes per call, 2 threads)")
+        return 0
+    if args.bench_command == "loop":
+        from ys3am_edge.bench import bench_loop
+
+        r = bench_loop(args.frames, args.max_spears, args.seed, args.live_seconds)
+        if args.json:
+            print(json.dumps(r))
+            return 0
+        for key, title in (("processing", "each frame handed over when the previous is done"),
+                           ("live_30fps", f"live against the 30 fps simulated camera for {args.live_seconds:g} s")):
+            if key not in r:
+                continue
+            s = r[key]
+            lat = s["latency_ms"]
+            print(f"{title}: {s['frames']} frames" + (f" ({s['frames_skipped']} skipped, {s['fps']} fps)"
+                                                      if key == "live_30fps" else ""))
+            print(f"  latency capture -> targets sent: p50 {lat['p50']} ms, p95 {lat['p95']} ms, p99 {lat['p99']} ms "
+                  f"(goal p95 <= 33 ms)")
+            print("  stages p50/p95 ms: " + ", ".join(f"{k} {v['p50']}/{v['p95']}" for k, v in s["stage_ms"].items()))
+        d = r["detections_per_frame"]
+        print(f"detections per frame: mean {d['mean']:.1f}, max {d['max']} (cap {r['max_spears']}); spears in view "
+              f"(truth) mean {r['spears_in_view_mean']:.1f}")
         return 0
     if args.bench_command == "bridge":
         from firmware_bridge.tools import bench_bridge

@@ -108,7 +108,6 @@ class RunConfig:
     """The main job (`ys3am-edge run`)."""
 
     output_dir: str = _f("ys3am-output", "where the main job writes its outputs")
-    demo_frames: int = _f(24, "frames the embedded-default demo renders", range=(1, 10000))
     workers: int = _f(0, "worker processes for rendering (0: one per core)", range=(0, 64))
     duration_s: float = _f(0.0, "stop after this many seconds (0: run until stopped)", range=(0.0, 1e7))
     status_interval_s: float = _f(1.0, "live status line / systemd STATUS= every this many seconds",
@@ -153,7 +152,9 @@ class ModelsConfig:
                        "package's install folder first, then the working directory)")
     segmenter: str = _f("models/ys3am-seg-48-int8.onnx", "box-prompted segmenter model")
     provider: str = _f("cpu", "ONNX Runtime execution provider", choices=("cpu", "cuda", "tensorrt", "openvino"))
-    threads: int = _f(2, "intra-op threads per session", range=(1, 64))
+    detector_threads: int = _f(1, "intra-op threads of the detector session (int8 at 320 px: 1 thread is "
+                               "faster than 2 on a 2-core CPU, measured by `bench loop`)", range=(1, 64))
+    segmenter_threads: int = _f(2, "intra-op threads of the segmenter session (one batch of crops)", range=(1, 64))
     confidence: float = _f(0.3, "detections below this score are dropped", range=(0.01, 0.99))
     iou: float = _f(0.5, "non-maximum suppression IoU", range=(0.05, 0.95))
     max_spears: int = _f(20, "at most this many detections (highest scores) go on to segmentation",

@@ -37,8 +37,9 @@ class Perception:
 
     @classmethod
     def from_config(cls, m) -> Perception:
-        det = Detector.open(resolve_model(m.detector), m.provider, m.threads, True, m.confidence, m.iou)
-        seg = Segmenter.open(resolve_model(m.segmenter), m.provider, m.threads, True)
+        det = Detector.open(resolve_model(m.detector), m.provider, m.detector_threads, True, m.confidence,
+                            m.iou)
+        seg = Segmenter.open(resolve_model(m.segmenter), m.provider, m.segmenter_threads, True)
         return cls(det, seg, m.max_spears)
 
     def detect(self, rgb: np.ndarray) -> list[Detection]:
