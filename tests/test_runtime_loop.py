@@ -181,3 +181,44 @@ def _wait(cond, timeout=2.0):
     while time.monotonic() < end and not cond():
         time.sleep(0.01)
     return cond()
+
+
+def test_a_flaky_camera_does_not_stop_the_loop(perception, sim_frames):
+    """Timeouts, exceptions and all-zero depth from the camera: the loop keeps stepping (returning
+    None for the bad moments) and processes every good frame."""
+    from ys3am_edge.camera.base import LatestFrame
+
+    class Flaky(FrameSource):
+        name = "flaky"
+
+        def __init__(self):
+            super().__init__(frame_timeout_s=0.02, backoff_initial_s=0.0, backoff_max_s=0.0)
+            self.n = 0
+
+        def _open(self):
+            pass
+
+        def _read_raw(self, timeout):
+            self.n += 1
+            time.sleep(0.005)
+            kind = self.n % 4
+            f = sim_frames[self.n % len(sim_frames)]
+            if kind == 1:
+                raise TimeoutError()
+            if kind == 2:
+                raise RuntimeError("USB error")
+            if kind == 3:
+                return Frame(f.color, np.zeros_like(f.depth), f.intrinsics, time.monotonic(), self.n)
+            return Frame(f.color, f.depth, f.intrinsics, time.monotonic(), self.n)
+
+    frames = LatestFrame(Flaky())
+    loop = make_loop(frames, perception, None)
+    t0 = time.monotonic()
+    done = 0
+    while time.monotonic() - t0 < 1.5:
+        r = loop.step(timeout=0.05)
+        done += r is not None
+    frames.close()
+    st = frames.source.stats
+    assert done >= 3 and st.timeouts >= 3 and st.invalid_frames >= 3 and st.errors >= 9 and st.reconnects >= 3
+    assert loop.errors == {}  # the camera's trouble is the source's to count, not a stage error
