@@ -160,6 +160,8 @@ def build_parser() -> argparse.ArgumentParser:
     td.add_argument("--seed", type=_int_in(0, 2**31 - 1), default=0)
     td.add_argument("--max-steps", type=_int_in(0, 10**9), default=0, help="stop early (smoke tests)")
     td.add_argument("--no-resume", action="store_true", help="start over even if --out has a checkpoint")
+    td.add_argument("--lr", type=_float_in(1e-6, 1.0), default=2e-3, help="peak learning rate (one-cycle)")
+    td.add_argument("--init", type=Path, help="start from this checkpoint's weights (fine-tune), new schedule")
 
     ts = tsub.add_parser("segmenter", help="the box-prompted segmenter")
     ts.add_argument("--data", required=True, help="DIR[,DIR...]: YOLO-seg folders or COCO JSON")
@@ -345,7 +347,8 @@ def _cmd_train(args) -> int:
                          crop=args.crop, channels=args.channels)
         print(json.dumps(train_segmenter(args.data, args.out, scfg, resume=not args.no_resume)))
         return 0
-    cfg = TrainConfig(size=args.size, epochs=args.epochs, batch=args.batch, seed=args.seed, max_steps=args.max_steps)
+    cfg = TrainConfig(size=args.size, epochs=args.epochs, batch=args.batch, seed=args.seed, max_steps=args.max_steps,
+                      lr=args.lr, init=str(args.init) if args.init else "")
     if args.size % 32:
         raise UserError(f"train: --size {args.size} must be a multiple of 32")
     report = train_detector(args.data, args.out, cfg, resume=not args.no_resume)

@@ -8,6 +8,7 @@ import multiprocessing as mp
 import os
 import time
 
+import cv2
 import numpy as np
 
 from ys3am_edge.camera.base import FrameSource
@@ -19,14 +20,12 @@ _SETTINGS = None
 
 def _init(settings) -> None:
     global _SETTINGS
-    import cv2
-
     cv2.setNumThreads(1)
     _SETTINGS = settings
 
 
 def _render(args):
-    from ys3am_edge.sim.render import render_frame
+    from ys3am_edge.sim.render import render_frame  # imported by render_pool before any fork
 
     seed, index = args
     f = render_frame(seed, index, _SETTINGS)
@@ -35,7 +34,9 @@ def _render(args):
 
 
 def render_pool(cfg, count: int, workers: int = 0) -> list[tuple]:
-    from ys3am_edge.sim.render import RenderSettings
+    """Frames 0..count-1 of the configured seed as (color, depth, intrinsics, gravity, truth) tuples.
+    Worker processes are forked: call this before the process starts threads (see runtime.main)."""
+    from ys3am_edge.sim.render import RenderSettings, render_frame  # noqa: F401 - loaded before the fork
 
     settings = RenderSettings(weather=cfg.sim.weather, resolution=cfg.camera.resolution,
                               cut_height_m=cfg.harvest.cut_height_m, augment=tuple(cfg.sim.augment),

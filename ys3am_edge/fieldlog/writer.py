@@ -25,6 +25,7 @@ import time
 from datetime import datetime, timezone
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 ROLL_BYTES = 64 * 1024 * 1024
@@ -86,8 +87,6 @@ class FieldLog:
             return False
 
     def _run(self) -> None:
-        import cv2
-
         while True:
             kind, item = self._q.get()
             if kind == "stop":

@@ -60,18 +60,20 @@ def run(cfg: Config, duration_s: float | None = None, summary_json: Path | None 
     hand_eye = HandEye.from_config(cfg.hand_eye)
     ws = workspace(cfg.bridge)
     root = Path(cfg.run.log_dir or Path(cfg.run.output_dir) / "fieldlog")
+    # The source first: the simulator renders its pool in forked worker processes, which must happen
+    # before this process has any other thread (the field log's, ONNX Runtime's, the bridge's): a
+    # thread holding a lock (an import, a queue) at the fork leaves the child deadlocked.
+    notifier.status("starting camera")
+    source = open_source(cfg)
     try:
         flog = FieldLog(root, cfg.run.log_images_every, cfg.run.log_max_mb)
     except OSError as err:
+        source.close()
         raise UserError(f"field log {root}: cannot create ({err})") from None
+    source._log = lambda m: (_log(m), flog.record("event", kind="camera", detail=m))
     sim = client = frames = metrics = None
     t_start = time.monotonic()
     try:
-        # The source first: the simulator renders its pool in forked worker processes, which must
-        # happen before this process has any threads (ONNX Runtime's, the bridge's) to copy.
-        notifier.status("starting camera")
-        source = open_source(cfg)
-        source._log = lambda m: (_log(m), flog.record("event", kind="camera", detail=m))
         notifier.status("loading models")
         perception = Perception.from_config(cfg.models)
         cards = {"detector": perception.detector.session.card, "segmenter": perception.segmenter.session.card}

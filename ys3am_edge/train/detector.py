@@ -38,6 +38,7 @@ class TrainConfig:
     val_fraction: float = 0.1
     threads: int = 2
     max_steps: int = 0  # stop after this many steps in total (0: no limit); for smoke tests
+    init: str = ""  # a checkpoint (best.pt / last.pt) whose weights start this run (fine-tuning)
 
 
 def _load(sample: Sample, size: int, rng: random.Random, augment: bool):
@@ -159,6 +160,11 @@ def train_detector(data: str, out: Path, cfg: TrainConfig, resume: bool = True) 
         raise UserError(f"--data {data}: no images")
     train, val = split_by_blocks(ds.samples, cfg.val_fraction, seed=cfg.seed)
     model = YS3AMLite(cfg.width)
+    if cfg.init:
+        try:
+            model.load_state_dict(torch.load(cfg.init, map_location="cpu", weights_only=False)["model"])
+        except (OSError, KeyError, RuntimeError) as err:
+            raise UserError(f"--init {cfg.init}: not a detector checkpoint of this width ({err})") from None
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=1e-4)
     steps_per_epoch = math.ceil(len(train) / cfg.batch)
     total = cfg.epochs * steps_per_epoch
