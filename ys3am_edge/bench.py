@@ -49,13 +49,14 @@ def bench_geometry(frames: int = 20, seed: int = 2024) -> dict:
     core; each spear modelled three times, the fastest kept. Frames are rendered first, untimed."""
     import cv2
 
+    from ys3am_edge.geometry.completion import complete_depth
     from ys3am_edge.geometry.frame import near_spears, soil_points
     from ys3am_edge.geometry.soil import fit_soil_plane
     from ys3am_edge.geometry.stem import model_stem_pixels
     from ys3am_edge.sim.render import RenderSettings, render_frame
 
     cv2.setNumThreads(1)
-    per, soil = [], []
+    per, soil, comp = [], [], []
     for i in range(frames):
         f = render_frame(seed, i, RenderSettings(weather=("sunny", "cloudy")[i % 2]))
         depth = f.depth.astype(np.float32) * np.float32(0.001)
@@ -74,9 +75,22 @@ def bench_geometry(frames: int = 20, seed: int = 2024) -> dict:
                 model_stem_pixels(k, us[sel], vs[sel], depth, f.intrinsics, plane, soil_points=local)
                 best = min(best, (time.perf_counter() - t0) * 1e3)
             per.append(best)
+            u, v = us[sel], vs[sel]
+            if len(u):  # the completion alone, on the same ROI the model uses
+                x0, x1 = max(int(u.min()) - 6, 0), min(int(u.max()) + 7, depth.shape[1])
+                y0, y1 = max(int(v.min()) - 6, 0), min(int(v.max()) + 7, depth.shape[0])
+                roi = np.zeros((y1 - y0, x1 - x0), bool)
+                roi[v - y0, u - x0] = True
+                best_c = np.inf
+                for _ in range(3):
+                    t0 = time.perf_counter()
+                    complete_depth(depth[y0:y1, x0:x1], roi)
+                    best_c = min(best_c, (time.perf_counter() - t0) * 1e3)
+                comp.append(best_c)
     per = np.array(per)
     return {"spears": len(per), "median_ms": float(np.median(per)), "p95_ms": float(np.percentile(per, 95)),
-            "soil_plane_median_ms": float(np.median(soil))}
+            "completion_median_ms": float(np.median(comp)), "completion_p95_ms": float(np.percentile(comp, 95)),
+            "soil_plane_median_ms": float(np.median(soil)), "soil_plane_p95_ms": float(np.percentile(soil, 95))}
 
 
 def bench_detect(model, runs: int = 50, threads: int = 2) -> dict:

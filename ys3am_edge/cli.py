@@ -214,6 +214,7 @@ def build_parser() -> argparse.ArgumentParser:
     bgeo = bsub.add_parser("geometry", help="completion + section model time per spear, one core")
     bgeo.add_argument("--frames", type=_int_in(1, 1000), default=20)
     bgeo.add_argument("--seed", type=_int_in(0, 2**31 - 1), default=2024)
+    bgeo.add_argument("--out", type=Path, help="also write the speed table (Markdown) here")
     blp = bsub.add_parser("loop", help="harvest loop latency, capture -> targets sent, per stage (640x480, int8)")
     blp.add_argument("--frames", type=_int_in(1, 10000), default=60)
     blp.add_argument("--max-spears", type=_int_in(1, 200), default=10)
@@ -537,7 +538,25 @@ def _cmd_bench(args) -> int:
         r = bench_geometry(args.frames, args.seed)
         print(f"completion + section model, one core, {r['spears']} spears in {args.frames} frames: median "
               f"{r['median_ms']:.2f} ms per spear, p95 {r['p95_ms']:.2f} ms (goal <= 1 ms median); "
+              f"of which completion {r['completion_median_ms']:.2f} ms; "
               f"soil plane {r['soil_plane_median_ms']:.2f} ms per frame")
+        if args.out:
+            gap = r["median_ms"] - 1.0
+            mark = "met" if gap <= 0 else f"NOT met (gap +{gap:.2f} ms)"
+            table = (f"# Geometry speed\n\nProduced by `ys3am-edge bench geometry --frames {args.frames} --seed "
+                     f"{args.seed} --out {args.out}` (true masks, simulated D435i depth, one core, each spear "
+                     f"timed three times and the fastest kept; {r['spears']} spears).\n\n"
+                     "| step | median ms | p95 ms | goal |\n|---|---|---|---|\n"
+                     f"| completion + section model, per spear | {r['median_ms']:.2f} | {r['p95_ms']:.2f} | "
+                     f"<= 1 ms median: {mark} |\n"
+                     f"| of which depth completion, per spear | {r['completion_median_ms']:.2f} | "
+                     f"{r['completion_p95_ms']:.2f} | |\n"
+                     f"| soil plane (points, near-spear selection, RANSAC + refit), per frame | "
+                     f"{r['soil_plane_median_ms']:.2f} | {r['soil_plane_p95_ms']:.2f} | |\n\n"
+                     "In the running loop (several threads, both models on the same two cores) the geometry "
+                     "stage per frame is measured by `ys3am-edge bench loop`.\n")
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            args.out.write_text(table)
         return 0
     result = bench_sim(args.frames, args.resolution, args.seed, args.repeats)
     if args.json:

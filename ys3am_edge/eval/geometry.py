@@ -11,6 +11,8 @@ import numpy as np
 
 from ys3am_edge.geometry.frame import model_frame
 from ys3am_edge.geometry.paper import model_stem_paper
+from ys3am_edge.geometry.radius import METHODS as ARC_METHODS
+from ys3am_edge.geometry.radius import arc_radii
 from ys3am_edge.geometry.stem import GeometryParams, model_stem
 from ys3am_edge.progress import Progress
 from ys3am_edge.sim.render import RenderSettings, render_frame
@@ -61,12 +63,14 @@ def run_benchmark(frames: int = 60, seed: int = 2024, min_visible: float = 0.5, 
     weathers = {"sunny": 0, "cloudy": 0}
     rejected: dict[str, dict[str, int]] = {"ours": {}, "paper": {}}
     per_stem: list[float] = []
+    radius_rows: list[dict] = []  # per section: true radius and each estimator's
     tip_hidden = 0
     progress = Progress(frames, "geometry benchmark", "frames")
     for i in range(frames):
         weather = ("sunny", "cloudy")[i % 2]
         f = render_frame(seed, i, RenderSettings(weather=weather, cut_height_m=params.cut_height_m))
         depth = f.depth.astype(np.float32) * np.float32(f.intrinsics.depth_scale)
+        depth_clean = np.where(np.isfinite(f.depth_true), f.depth_true, 0.0).astype(np.float32)
         geo = model_frame(f.labels, depth, f.intrinsics, params)
         if geo.stems:
             per_stem.append(geo.timing_ms["per_stem"])
@@ -81,6 +85,16 @@ def run_benchmark(frames: int = 60, seed: int = 2024, min_visible: float = 0.5, 
             k = sp["id"]
             mask = f.labels == k
             weathers[weather] += 1
+            if ours[k].ok:
+                est = arc_radii(ours[k], mask, depth, f.intrinsics)
+                est_clean = arc_radii(ours[k], mask, depth_clean, f.intrinsics)
+                cen = np.array([x.center_m for x in ours[k].sections])
+                r_true = _true_radius_at(cen, np.array(sp["axis_m"]), np.array(sp["radius_m"]))
+                for i, sec in enumerate(ours[k].sections):
+                    row = {"true": r_true[i], "mask_width": sec.radius_m, **{m: est[m][i] for m in ARC_METHODS},
+                           **{f"{m}_noise_free": est_clean[m][i] for m in ARC_METHODS}}
+                    if all(np.isfinite(v) for v in row.values()):
+                        radius_rows.append(row)
             for variant in VARIANTS:
                 n = None if variant == "adaptive" else int(variant[2:])
                 st_o = ours[k] if n is None else model_stem(k, mask, depth, f.intrinsics, plane, params, pts, n)
@@ -99,7 +113,21 @@ def run_benchmark(frames: int = 60, seed: int = 2024, min_visible: float = 0.5, 
             "summary": {m: {v: _summary(results[m][v]) for v in VARIANTS} for m in results},
             "base_hidden": {m: _summary([r for r in results[m]["adaptive"] if not r["base_seen_true"]])
                             for m in results},
-            "model_ms_per_spear_median": float(np.median(per_stem)) if per_stem else float("nan")}
+            "model_ms_per_spear_median": float(np.median(per_stem)) if per_stem else float("nan"),
+            "radius_methods": _radius_summary(radius_rows)}
+
+
+def _radius_summary(rows: list[dict]) -> dict:
+    """Mean absolute and signed relative error of each radius estimator on the same sections."""
+    if not rows:
+        return {}
+    t = np.array([r["true"] for r in rows])
+    out = {"sections": len(rows)}
+    for m in ("mask_width", *ARC_METHODS, *(f"{m}_noise_free" for m in ARC_METHODS)):
+        e = (np.array([r[m] for r in rows]) - t) / t
+        out[m] = {"mean_abs_pct": float(np.mean(np.abs(e)) * 100), "median_abs_pct": float(np.median(np.abs(e)) * 100),
+                  "bias_pct": float(np.median(e) * 100), "p90_abs_pct": float(np.percentile(np.abs(e), 90) * 100)}
+    return out
 
 
 GOALS = {"length_rmse_mm": 5.0, "bottom_depth_rmse_mm": 5.0, "top_depth_rmse_mm": 10.0,
@@ -136,6 +164,24 @@ def report_markdown(res: dict) -> str:
         cells = [f"{x.get(k, nan):.2f}" for k in ("max_rmse_mean_mm", "length_rmse_mm", "width_error_mean_pct")
                  for x in (o, p)]
         lines.append(f"| {v} | " + " | ".join(cells) + " |")
+    rm = res.get("radius_methods") or {}
+    if rm:
+        lines += ["", f"Section radius estimators on the same {rm['sections']} sections of our adaptive models "
+                  "(raw depth points of each section, seen across its axis; error relative to the true radius). "
+                  "The model uses the mask width with depth:", "",
+                  "| estimator | mean abs error % | median abs error % | median signed error % | p90 abs error % |",
+                  "|---|---|---|---|---|"]
+        names = {"mask_width": "mask width with depth (used)", "three_point": "three-point circle (paper eq. 10-13)",
+                 "taubin": "least-squares circle (Taubin)", "geometric": "geometric least-squares circle"}
+        names.update({f"{m}_noise_free": f"{names[m]}, on noise-free depth" for m in ARC_METHODS})
+        for m, label in names.items():
+            r = rm[m]
+            lines.append(f"| {label} | {r['mean_abs_pct']:.1f} | {r['median_abs_pct']:.1f} | {r['bias_pct']:+.1f} "
+                         f"| {r['p90_abs_pct']:.1f} |")
+        lines += ["", "On noise-free depth the arc fits get near the radius on most sections (sections cut by an "
+                  "occluder or the mask's end give the outliers in the mean); on the D435i's depth (noise ~1 mm "
+                  "at 0.5 m against an arc sagitta of a few mm over a 5-8 mm radius) they fail by orders of "
+                  "magnitude. The section radius therefore comes from the mask width with depth."]
     lines += ["", f"Completion + model, median per spear: {res['model_ms_per_spear_median']:.2f} ms "
               "(inside the benchmark; see `ys3am-edge bench geometry` for the isolated figure)."]
     return "\n".join(lines) + "\n"

@@ -114,7 +114,7 @@ class FieldLog:
                 self.dropped += 1
                 self._last_error = str(err)
 
-    def close(self, timeout: float = 1.5) -> None:
+    def close(self, timeout: float = 1.0) -> None:
         """Flush what is queued (up to `timeout` s) and close."""
         try:
             self._q.put(("stop", None), timeout=timeout)

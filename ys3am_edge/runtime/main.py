@@ -108,7 +108,7 @@ def run(cfg: Config, duration_s: float | None = None, summary_json: Path | None 
             if duration_s and time.monotonic() - t_start >= duration_s:
                 break
             try:
-                loop.step(timeout=min(0.5, cfg.camera.frame_timeout_s))
+                loop.step(timeout=min(0.2, cfg.camera.frame_timeout_s))  # wakes for SIGTERM within 0.2 s
             except EndOfStream:
                 ended = True
                 _log("recording ended")
@@ -157,7 +157,7 @@ def _close_quickly(frames) -> None:
     """Close the source without waiting long for a capture thread stuck in the driver (daemon)."""
     t = threading.Thread(target=frames.close, daemon=True)
     t.start()
-    t.join(0.5)
+    t.join(0.3)
 
 
 class _StatusLine:
