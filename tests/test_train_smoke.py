@@ -12,9 +12,11 @@ from ys3am_edge.cli import main  # noqa: E402
 from ys3am_edge.train.model import ExportHead, RepConv, YS3AMLite  # noqa: E402
 
 
-def test_reparameterized_model_computes_the_same():
+@pytest.mark.parametrize("act", ["hardswish", "relu6"])
+def test_reparameterized_model_computes_the_same(act):
     torch.manual_seed(0)
-    m = YS3AMLite(width=0.5)
+    m = YS3AMLite(width=0.5, act=act)
+    assert any(isinstance(mod, torch.nn.ReLU6 if act == "relu6" else torch.nn.Hardswish) for mod in m.modules())
     for mod in m.modules():  # non-trivial BN statistics, so folding is really exercised
         if isinstance(mod, torch.nn.BatchNorm2d):
             mod.running_mean.uniform_(-0.5, 0.5)

@@ -162,6 +162,8 @@ def build_parser() -> argparse.ArgumentParser:
     td.add_argument("--no-resume", action="store_true", help="start over even if --out has a checkpoint")
     td.add_argument("--lr", type=_float_in(1e-6, 1.0), default=2e-3, help="peak learning rate (one-cycle)")
     td.add_argument("--init", type=Path, help="start from this checkpoint's weights (fine-tune), new schedule")
+    td.add_argument("--act", choices=("hardswish", "relu6"), default="hardswish",
+                    help="activation: the paper's HardSwish, or ReLU6 (int8-friendly)")
 
     ts = tsub.add_parser("segmenter", help="the box-prompted segmenter")
     ts.add_argument("--data", required=True, help="DIR[,DIR...]: YOLO-seg folders or COCO JSON")
@@ -183,6 +185,8 @@ def build_parser() -> argparse.ArgumentParser:
     xd.add_argument("--calib", required=True, help="DIR[,DIR...] of training images for int8 calibration")
     xd.add_argument("--calib-images", type=_int_in(1, 5000), default=200)
     xd.add_argument("--data-note", default=None, help="training data, for the model card")
+    xd.add_argument("--size", type=_int_in(64, 1280), help="export at this input size instead of the training "
+                    "size (the network is fully convolutional; multiple of 32)")
     xs = xsub.add_parser("segmenter")
     xs.add_argument("--checkpoint", type=Path, required=True)
     xs.add_argument("--out", type=Path, required=True, help="file stem, e.g. models/ys3am-seg-48")
@@ -349,7 +353,7 @@ def _cmd_train(args) -> int:
         print(json.dumps(train_segmenter(args.data, args.out, scfg, resume=not args.no_resume)))
         return 0
     cfg = TrainConfig(size=args.size, epochs=args.epochs, batch=args.batch, seed=args.seed, max_steps=args.max_steps,
-                      lr=args.lr, init=str(args.init) if args.init else "")
+                      lr=args.lr, init=str(args.init) if args.init else "", act=args.act)
     if args.size % 32:
         raise UserError(f"train: --size {args.size} must be a multiple of 32")
     report = train_detector(args.data, args.out, cfg, resume=not args.no_resume)
@@ -397,7 +401,9 @@ def _cmd_export(args) -> int:
         print(f"wrote {fp32} and {int8} with their model cards")
         return 0
     model, cfg = load_checkpoint(args.checkpoint)
-    size = cfg["size"]
+    size = args.size or cfg["size"]
+    if size % 32:
+        raise UserError(f"export: --size {size} must be a multiple of 32")
     fp32 = Path(f"{args.out}-fp32.onnx")
     int8 = Path(f"{args.out}-int8.onnx")
     export_onnx(model, size, fp32)
@@ -408,7 +414,8 @@ def _cmd_export(args) -> int:
     rep = args.checkpoint.parent / "report.json"
     if rep.exists():
         report = json.loads(rep.read_text())
-    common = {"model": "YS3AM-lite detector", "input_size": size, "classes": ["asparagus_spear"],
+    common = {"model": f"YS3AM-lite detector ({cfg.get('act', 'hardswish')})", "input_size": size,
+              "classes": ["asparagus_spear"],
               "contract": CONTRACT, "training": {"config": cfg, "data": args.data_note or "see train.log",
                                                  "attribution": ATTRIBUTION},
               "metrics": {"validation_at_training": report}}

@@ -39,6 +39,7 @@ class TrainConfig:
     threads: int = 2
     max_steps: int = 0  # stop after this many steps in total (0: no limit); for smoke tests
     init: str = ""  # a checkpoint (best.pt / last.pt) whose weights start this run (fine-tuning)
+    act: str = "hardswish"  # or "relu6", the int8-friendly variant
 
 
 def _load(sample: Sample, size: int, rng: random.Random, augment: bool):
@@ -159,7 +160,7 @@ def train_detector(data: str, out: Path, cfg: TrainConfig, resume: bool = True) 
     if not ds.samples:
         raise UserError(f"--data {data}: no images")
     train, val = split_by_blocks(ds.samples, cfg.val_fraction, seed=cfg.seed)
-    model = YS3AMLite(cfg.width)
+    model = YS3AMLite(cfg.width, act=cfg.act)
     if cfg.init:
         try:
             model.load_state_dict(torch.load(cfg.init, map_location="cpu", weights_only=False)["model"])

@@ -36,7 +36,7 @@ CONTRACT = {"input": "RGB, letterboxed to size x size (aspect kept, centred, gre
 def load_checkpoint(path: Path) -> tuple[YS3AMLite, dict]:
     ck = torch.load(path, weights_only=False)
     cfg = ck["config"]
-    model = YS3AMLite(cfg["width"])
+    model = YS3AMLite(cfg["width"], act=cfg.get("act", "hardswish"))
     model.load_state_dict(ck["model"])
     return model.eval(), cfg
 

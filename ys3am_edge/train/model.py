@@ -18,6 +18,19 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+ACTIVATIONS = ("hardswish", "relu6")
+
+
+def make_act(name: str) -> nn.Module:
+    """HardSwish (the paper's CBH-S) or ReLU6, the int8-friendly alternative: ONNX Runtime fuses
+    Relu/Clip into a quantized convolution, whereas HardSwish becomes a float HardSigmoid between
+    DequantizeLinear and QuantizeLinear and a Mul (see docs/detection-notes.md for the cost)."""
+    if name == "hardswish":
+        return nn.Hardswish()
+    if name == "relu6":
+        return nn.ReLU6()
+    raise ValueError(f"activation {name!r}: expected one of {', '.join(ACTIVATIONS)}")
+
 
 class RepConv(nn.Module):
     """k x k conv + BN, plus 1x1 conv + BN and identity BN branches at train time; one conv after
@@ -74,11 +87,11 @@ class RepConv(nn.Module):
 class MobileOneUnit(nn.Module):
     """Depthwise 3x3 RepConv, HardSwish, pointwise 1x1 RepConv, HardSwish."""
 
-    def __init__(self, cin: int, cout: int, stride: int = 1):
+    def __init__(self, cin: int, cout: int, stride: int = 1, act: str = "hardswish"):
         super().__init__()
         self.dw = RepConv(cin, cin, 3, stride, groups=cin)
         self.pw = RepConv(cin, cout, 1, 1)
-        self.act = nn.Hardswish()
+        self.act = make_act(act)
 
     def forward(self, x):
         return self.act(self.pw(self.act(self.dw(x))))
@@ -88,10 +101,10 @@ class CoordAttention(nn.Module):
     """Coordinate attention: pooled along rows and along columns, a shared 1x1 conv, one gate per
     direction; it tells the network where along the image a thin vertical object lies."""
 
-    def __init__(self, c: int, reduction: int = 8):
+    def __init__(self, c: int, reduction: int = 8, act: str = "hardswish"):
         super().__init__()
         mid = max(8, c // reduction)
-        self.conv = nn.Sequential(nn.Conv2d(c, mid, 1, bias=False), nn.BatchNorm2d(mid), nn.Hardswish())
+        self.conv = nn.Sequential(nn.Conv2d(c, mid, 1, bias=False), nn.BatchNorm2d(mid), make_act(act))
         self.gate_h = nn.Conv2d(mid, c, 1)
         self.gate_w = nn.Conv2d(mid, c, 1)
 
@@ -105,25 +118,33 @@ class CoordAttention(nn.Module):
 
 
 class CBH(nn.Sequential):
-    def __init__(self, cin, cout, k=1, stride=1):
-        super().__init__(nn.Conv2d(cin, cout, k, stride, k // 2, bias=False), nn.BatchNorm2d(cout), nn.Hardswish())
+    def __init__(self, cin, cout, k=1, stride=1, act: str = "hardswish"):
+        super().__init__(nn.Conv2d(cin, cout, k, stride, k // 2, bias=False), nn.BatchNorm2d(cout), make_act(act))
 
 
 class YS3AMLite(nn.Module):
     STRIDE = 8
 
-    def __init__(self, width: float = 1.0, num_classes: int = 1):
+    def __init__(self, width: float = 1.0, num_classes: int = 1, act: str = "hardswish"):
         super().__init__()
+        self.act_name = act
         c = [max(8, int(v * width)) for v in (16, 32, 64, 96, 128)]
-        self.stem = CBH(3, c[0], 3, 2)  # /2
-        self.s4 = nn.Sequential(MobileOneUnit(c[0], c[1], 2), CoordAttention(c[1]), MobileOneUnit(c[1], c[1]))
-        self.s8 = nn.Sequential(MobileOneUnit(c[1], c[2], 2), CoordAttention(c[2]), MobileOneUnit(c[2], c[2]))
-        self.s16 = nn.Sequential(MobileOneUnit(c[2], c[3], 2), CoordAttention(c[3]), MobileOneUnit(c[3], c[3]))
-        self.s32 = nn.Sequential(MobileOneUnit(c[3], c[4], 2), CoordAttention(c[4]), MobileOneUnit(c[4], c[4]))
-        self.lat32 = CBH(c[4], c[2])
-        self.lat16 = CBH(c[3], c[2])
-        self.lat8 = CBH(c[2], c[2])
-        self.fuse = nn.Sequential(CBH(c[2], c[2], 3), CBH(c[2], c[2], 3))
+
+        def mo(a, b, stride=1):
+            return MobileOneUnit(a, b, stride, act)
+
+        def ca(ch):
+            return CoordAttention(ch, act=act)
+
+        self.stem = CBH(3, c[0], 3, 2, act)  # /2
+        self.s4 = nn.Sequential(mo(c[0], c[1], 2), ca(c[1]), mo(c[1], c[1]))
+        self.s8 = nn.Sequential(mo(c[1], c[2], 2), ca(c[2]), mo(c[2], c[2]))
+        self.s16 = nn.Sequential(mo(c[2], c[3], 2), ca(c[3]), mo(c[3], c[3]))
+        self.s32 = nn.Sequential(mo(c[3], c[4], 2), ca(c[4]), mo(c[4], c[4]))
+        self.lat32 = CBH(c[4], c[2], act=act)
+        self.lat16 = CBH(c[3], c[2], act=act)
+        self.lat8 = CBH(c[2], c[2], act=act)
+        self.fuse = nn.Sequential(CBH(c[2], c[2], 3, act=act), CBH(c[2], c[2], 3, act=act))
         self.cls = nn.Conv2d(c[2], num_classes, 1)
         self.box = nn.Conv2d(c[2], 4, 1)
         nn.init.constant_(self.cls.bias, -4.0)  # start with few positives predicted
