@@ -181,6 +181,25 @@ def test_recording_with_filters_runs_librealsense_processing(recording):
     assert (got[0].depth == 0).sum() < (originals[0].depth == 0).sum()
 
 
+def test_unaligned_depth_is_aligned_to_color_by_librealsense(frames, tmp_path):
+    from ys3am_edge.camera.realsense import RecordingSource
+    from ys3am_edge.camera.record import record_frames
+
+    f = frames[0]
+    it = f.intrinsics
+    depth_intr = replace(it, fx=it.fx * 0.9, fy=it.fy * 0.9, ppx=it.ppx + 4.0)  # another imager's geometry
+    path = tmp_path / "unaligned.db3"
+    record_frames([Frame(f.color, f.depth, it, 0.0, k) for k in range(3)], path, depth_intrinsics=depth_intr)
+    got = [g for g in drain(RecordingSource(Config().camera, str(path)), 20) if g is not None]
+    assert len(got) >= 2
+    g = got[-1]
+    assert g.depth.shape == f.depth.shape and np.array_equal(g.color, f.color)
+    assert not np.array_equal(g.depth, f.depth)  # it was reprojected...
+    valid = (g.depth > 0) & (f.depth > 0)
+    assert valid.mean() > 0.3  # ...into the color image, where most of it lands on valid depth
+    assert abs(np.median(g.depth[g.depth > 0].astype(float)) - np.median(f.depth[f.depth > 0].astype(float))) < 50
+
+
 def test_missing_or_broken_recording_is_a_one_line_error(tmp_path):
     from ys3am_edge.camera.realsense import RecordingSource
     from ys3am_edge.errors import UserError

@@ -20,8 +20,11 @@ def _rs_intrinsics(rs, it: Intrinsics):
     return i
 
 
-def record_frames(frames, path: Path, fps: int = 30) -> int:
-    """Record an iterable of Frames (same intrinsics) to `path`; returns the number written."""
+def record_frames(frames, path: Path, fps: int = 30, depth_intrinsics: Intrinsics | None = None) -> int:
+    """Record an iterable of Frames (same intrinsics) to `path`; returns the number written.
+    `depth_intrinsics` registers the depth stream with other intrinsics than color (as a D435i's
+    unaligned depth is), so playback must align it. (A one-frame recording plays back empty:
+    librealsense's syncer waits for a second frame before it releases the first pair.)"""
     import pyrealsense2 as rs
 
     path = Path(path)
@@ -36,11 +39,12 @@ def record_frames(frames, path: Path, fps: int = 30) -> int:
     dev = rs.software_device()
     depth_sensor, color_sensor = dev.add_sensor("Depth"), dev.add_sensor("Color")
     streams = []
-    for sensor, kind, uid, bpp, fmt in ((depth_sensor, rs.stream.depth, 0, 2, rs.format.z16),
-                                        (color_sensor, rs.stream.color, 1, 3, rs.format.rgb8)):
+    for sensor, kind, uid, bpp, fmt, si in ((depth_sensor, rs.stream.depth, 0, 2, rs.format.z16,
+                                             depth_intrinsics or intr),
+                                            (color_sensor, rs.stream.color, 1, 3, rs.format.rgb8, intr)):
         vs = rs.video_stream()
-        vs.type, vs.index, vs.uid, vs.width, vs.height, vs.fps, vs.bpp = kind, 0, uid, intr.width, intr.height, fps, bpp
-        vs.fmt, vs.intrinsics = fmt, _rs_intrinsics(rs, intr)
+        vs.type, vs.index, vs.uid, vs.width, vs.height, vs.fps, vs.bpp = kind, 0, uid, si.width, si.height, fps, bpp
+        vs.fmt, vs.intrinsics = fmt, _rs_intrinsics(rs, si)
         streams.append(sensor.add_video_stream(vs))
     identity = rs.extrinsics()
     identity.rotation, identity.translation = [1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0], [0.0, 0.0, 0.0]
