@@ -121,6 +121,7 @@ class ControllerClient(LinkWorker):
         self.settings = settings or ClientSettings()
         self.settings.workspace.validate()
         self._on_event = on_event
+        self._hooks: list[Callable[[str, str], None]] = []
         self.counters: Counter = Counter()
         self.events: deque = deque(maxlen=1000)
         self.status: ControllerStatus | None = None
@@ -190,6 +191,8 @@ class ControllerClient(LinkWorker):
                 t0 = time.monotonic()
                 try:
                     for f in frames:
+                        if self._estop or not self._link_up:  # latched while the frames were going out
+                            break
                         self.link.send(f)
                 except LinkError as err:
                     self._event("bus_error", str(err))
@@ -214,8 +217,11 @@ class ControllerClient(LinkWorker):
             return "estop"
         if not self._link_up:
             return "link_down"
-        if time.monotonic() - target.capture_time > self.settings.max_target_age_s:
+        age = time.monotonic() - target.capture_time
+        if age > self.settings.max_target_age_s:
             return "stale"
+        if age < -0.01:  # captured "in the future": a clock mix-up, so its age cannot be trusted
+            return "invalid"
         if not self.settings.workspace.contains(tuple(target.position_m)):
             return "out_of_reach"
         return None
@@ -236,13 +242,30 @@ class ControllerClient(LinkWorker):
             self._event("bus_error", str(err))
             return False
 
+    def add_event_hook(self, hook: Callable[[str, str], None]) -> None:
+        """Another `hook(kind, detail)` for every event (after the one given at construction)."""
+        self._hooks.append(hook)
+
     def _event(self, kind: str, detail: str) -> None:
         self.counters[f"event_{kind}"] += 1
         self.events.append((time.monotonic(), kind, detail))
-        if self._on_event is not None:
-            self._on_event(kind, detail)
+        for hook in ([self._on_event] if self._on_event is not None else []) + self._hooks:
+            try:
+                hook(kind, detail)
+            except Exception:  # noqa: BLE001 - a logging hook must not take the link down
+                self.counters["hook_errors"] += 1
 
     def _work(self) -> None:
+        while self._running:
+            try:
+                self._run_until_error()
+            except Exception as err:  # noqa: BLE001 - this thread must outlive any bug or odd frame
+                self.counters["worker_errors"] += 1
+                self._set_link(False, f"client worker error: {type(err).__name__}: {err}")
+                self._event("worker_error", f"{type(err).__name__}: {err}")
+                time.sleep(0.05)
+
+    def _run_until_error(self) -> None:
         period = 1.0 / self.settings.heartbeat_hz
         next_beat = time.monotonic()
         while self._running:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import select
 import threading
+import tty
 
 
 class PtyCable:
@@ -19,6 +20,7 @@ class PtyCable:
         self._slaves = []
         for _ in range(2):
             master, slave = os.openpty()
+            tty.setraw(slave)  # no echo, no line editing: a cable carries bytes, until pyserial opens it
             self._masters.append(master)
             self._slaves.append(slave)  # kept open so the master never sees a hang-up between users
             self.ends.append(os.ttyname(slave))
@@ -35,11 +37,13 @@ class PtyCable:
             for fd in ready:
                 try:
                     data = os.read(fd, 4096)
+                    view = memoryview(data)
+                    while view:  # a pty may take less than offered
+                        n = os.write(peer[fd], view)
+                        view = view[n:]
+                        self.bytes_moved += n
                 except OSError:
-                    continue
-                if data:
-                    os.write(peer[fd], data)
-                    self.bytes_moved += len(data)
+                    continue  # the other end not open (yet): the bytes are lost, like on a real line
 
     def close(self) -> None:
         self._stop.set()

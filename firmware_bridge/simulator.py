@@ -32,6 +32,7 @@ from firmware_bridge.protocol import (
     STOP_RESUME,
     AliveCounters,
     ControllerStatus,
+    CounterCheck,
     ProtocolError,
     TargetAssembler,
     TargetReply,
@@ -115,6 +116,7 @@ class ControllerSimulator(LinkWorker):
         self._rng = random.Random(self.settings.seed)
         self._tx = AliveCounters()
         self._assembler = TargetAssembler()
+        self._rx_check = CounterCheck()
         self._queue: deque[tuple[WireTarget, float]] = deque()
         self._recent_ids: deque[int] = deque(maxlen=64)
         self._current: tuple[WireTarget, float] | None = None
@@ -237,6 +239,9 @@ class ControllerSimulator(LinkWorker):
             d = decode(frame)
         except ProtocolError as err:
             self.counters[f"rx_{err.kind}"] += 1
+            return
+        if self._rx_check.classify(frame.arbitration_id, d.counter) == "duplicate":
+            self.counters["rx_duplicates"] += 1  # CAN may deliver a frame twice: apply it once
             return
         if frame.arbitration_id == HOST_HEARTBEAT:
             self._host_seen = now

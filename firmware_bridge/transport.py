@@ -207,7 +207,9 @@ class SerialLink(Link):
         super().__init__(f"serial:{settings.serial_url}")
         self._serial_mod = serial
         try:
-            self._port = serial.serial_for_url(settings.serial_url, baudrate=settings.baudrate, timeout=0.0)
+            # write_timeout: a controller that stops reading must not block the heartbeat or shutdown
+            self._port = serial.serial_for_url(settings.serial_url, baudrate=settings.baudrate, timeout=0.0,
+                                               write_timeout=0.05)
         except (serial.SerialException, OSError, ValueError) as err:
             raise LinkError(f"cannot open serial {settings.serial_url}: {err}") from None
         self._splitter = PacketSplitter()

@@ -1,21 +1,23 @@
 #!/usr/bin/env bash
 # Install ys3am-edge as a systemd service on the harvester (Debian/Ubuntu, run as root):
-#   sudo bash systemd/install.sh [--prefix /opt/ys3am-edge] [--root DIR] [--no-start]
+#   sudo bash systemd/install.sh [--prefix /opt/ys3am-edge] [--root DIR] [--start]
 # It copies this checkout to PREFIX, builds PREFIX/.venv (scripts/bootstrap.sh), creates the system
 # user `ys3am` (groups plugdev, dialout), installs the unit, the udev rules, the CAN .network file and
-# /etc/ys3am-edge/ys3am-edge.toml (kept if it exists), verifies the unit and enables it.
+# /etc/ys3am-edge/ys3am-edge.toml (kept if it exists), verifies the unit and enables it. It starts the
+# service only with --start: first put this machine's hand-eye calibration into the config (the
+# installed one is a placeholder) and check with `ys3am-edge doctor`.
 # --root DIR installs into DIR instead of / (for packaging and the test); it skips user creation,
 # the venv and systemctl.
 set -euo pipefail
 prefix=/opt/ys3am-edge
 root=""
-start=1
+start=0
 while [ $# -gt 0 ]; do
   case "$1" in
     --prefix) prefix=$2; shift 2 ;;
     --root) root=$2; shift 2 ;;
-    --no-start) start=0; shift ;;
-    *) echo "usage: install.sh [--prefix DIR] [--root DIR] [--no-start]" >&2; exit 2 ;;
+    --start) start=1; shift ;;
+    *) echo "usage: install.sh [--prefix DIR] [--root DIR] [--start]" >&2; exit 2 ;;
   esac
 done
 src="$(cd "$(dirname "$0")/.." && pwd)"
@@ -47,8 +49,12 @@ systemd-analyze verify /etc/systemd/system/ys3am-edge.service
 udevadm control --reload-rules && udevadm trigger || true
 systemctl daemon-reload
 systemctl enable systemd-networkd ys3am-edge.service
+systemctl restart systemd-networkd
 if [ "$start" = 1 ]; then
-  systemctl restart systemd-networkd
   systemctl restart ys3am-edge.service
-  echo "started: journalctl -u ys3am-edge -f    (and: $dest/.venv/bin/ys3am-edge doctor --config /etc/ys3am-edge/ys3am-edge.toml)"
+  echo "started: journalctl -u ys3am-edge -f"
+else
+  echo "installed and enabled, not started: set [hand_eye] in /etc/ys3am-edge/ys3am-edge.toml, run"
+  echo "  $dest/.venv/bin/ys3am-edge doctor --config /etc/ys3am-edge/ys3am-edge.toml"
+  echo "then: systemctl start ys3am-edge   (it starts by itself at the next boot)"
 fi

@@ -59,6 +59,10 @@ def add_parser(sub) -> None:
     mon.add_argument("--duration", type=float, help="stop after this many seconds")
     mon.add_argument("--count", type=int, help="stop after this many frames")
 
+    res = bsub.add_parser("resume", help="the operator's resume after an e-stop: clears the latch the running "
+                          "service holds (it then sends RESUME to the controller)")
+    res.add_argument("--config", type=Path, help="the service's config (the latch file is in run.output_dir)")
+
     send = bsub.add_parser("send", help="send one test target (robot frame, metres) and wait for its answer")
     _link_options(send)
     send.add_argument("--x", type=float, required=True, help="metres, robot base frame")
@@ -94,6 +98,18 @@ def run(args) -> int:
     from firmware_bridge import tools
     from ys3am_edge.runtime.bridge import client_settings, simulator_settings
 
+    if args.bridge_command == "resume":
+        latch = Path(load_config(args.config).run.output_dir) / "estop.latched"
+        if not latch.exists():
+            print(f"no e-stop latched ({latch} does not exist)")
+            return 0
+        why = latch.read_text().strip()
+        try:
+            latch.unlink()
+        except OSError as err:
+            raise UserError(f"cannot clear the e-stop latch {latch}: {err}") from None
+        print(f"e-stop latch cleared ({why}); the running service resumes the controller")
+        return 0
     cfg, ls = _settings(args)
     if args.bridge_command == "monitor":
         if ls.transport == "can" and ls.interface == "virtual":

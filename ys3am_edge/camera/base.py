@@ -32,6 +32,10 @@ class EndOfStream(Exception):
     """A recording has no more frames."""
 
 
+class CaptureDied(RuntimeError):
+    """The capture thread ended with an unexpected error: fatal, the service restarts."""
+
+
 @dataclass
 class SourceStats:
     frames: int = 0
@@ -200,7 +204,7 @@ class LatestFrame:
             self._cond.wait_for(lambda: self._latest is not None or self.ended or self.error is not None, timeout)
             frame, self._latest = self._latest, None
         if frame is None and self.error is not None:
-            raise self.error
+            raise CaptureDied(f"capture thread died: {type(self.error).__name__}: {self.error}")
         if frame is None and self.ended:
             raise EndOfStream
         return frame

@@ -62,6 +62,19 @@ def already_aligned(depth_profile, color_profile) -> bool:
     return bool(same and identity)
 
 
+def capture_time(rs, fs, arrived: float) -> float:
+    """The frame's capture time on the host monotonic clock. With the global or system time domain
+    (librealsense's default for the D435i) the frame's own timestamp says how long ago the exposure
+    was, so the age checks downstream include USB transfer and queueing; with the hardware clock
+    only the arrival time is known."""
+    domain = fs.get_frame_timestamp_domain()
+    if domain in (rs.timestamp_domain.global_time, rs.timestamp_domain.system_time):
+        age = time.time() - fs.get_timestamp() / 1000.0
+        if 0.0 <= age < 2.0:  # a clock that disagrees more than that is not trusted
+            return arrived - age
+    return arrived
+
+
 class _Converter:
     """frameset -> Frame: filters on depth, align to color, copy out of librealsense's buffers."""
 
@@ -71,7 +84,9 @@ class _Converter:
         self.align = rs.align(rs.stream.color) if align else None
         self.intr = intr
 
-    def __call__(self, fs, sequence: int, gravity=None) -> Frame | None:
+    def __call__(self, fs, sequence: int, gravity=None, live: bool = True) -> Frame | None:
+        arrived = time.monotonic()
+        captured = capture_time(self.rs, fs, arrived) if live else arrived
         for f in self.filters:
             fs = f.process(fs).as_frameset()
         if self.align is not None:
@@ -83,7 +98,7 @@ class _Converter:
         c = np.array(color.get_data(), dtype=np.uint8, copy=True)
         if c.shape != (self.intr.height, self.intr.width, 3) or d.shape != c.shape[:2]:
             raise SourceError(f"unexpected frame shapes color {c.shape} depth {d.shape}")
-        return Frame(c, d, self.intr, time.monotonic(), sequence, gravity)
+        return Frame(c, d, self.intr, captured, sequence, gravity)
 
 
 class RealSenseSource(FrameSource):
@@ -102,6 +117,13 @@ class RealSenseSource(FrameSource):
         self.firmware = ""
 
     def _open(self) -> None:
+        try:
+            self._open_device()
+        except BaseException:
+            self._close()  # a half-opened device must not keep its pipelines running
+            raise
+
+    def _open_device(self) -> None:
         rs = _rs()
         devices = list(rs.context().query_devices())
         if not devices:
@@ -227,7 +249,7 @@ class RecordingSource(FrameSource):
                 raise EndOfStream
             raise TimeoutError()
         self._seq += 1
-        return self._convert(fs, self._seq)
+        return self._convert(fs, self._seq, live=False)
 
     def _close(self) -> None:
         if self._pipe is not None:

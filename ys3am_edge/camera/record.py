@@ -63,7 +63,7 @@ def record_frames(frames, path: Path, fps: int = 30, depth_intrinsics: Intrinsic
                                        (color_sensor, streams[1], frame.color, 3)):
             f = rs.software_video_frame()
             f.pixels = np.ascontiguousarray(arr)
-            f.bpp, f.stride = bpp, bpp * intr.width
+            f.bpp, f.stride = bpp, bpp * arr.shape[1]
             f.timestamp = number * 1000.0 / fps
             f.domain = rs.timestamp_domain.hardware_clock
             f.frame_number = number

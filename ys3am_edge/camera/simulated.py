@@ -34,8 +34,8 @@ def _render(args):
 
 
 def render_pool(cfg, count: int, workers: int = 0) -> list[tuple]:
-    """Frames 0..count-1 of the configured seed as (color, depth, intrinsics, gravity, truth) tuples.
-    Worker processes are forked: call this before the process starts threads (see runtime.main)."""
+    """Frames 0..count-1 of the configured seed as (color, depth, intrinsics, gravity, truth) tuples,
+    rendered on worker processes (started by a forkserver, safe whatever threads this process has)."""
     from ys3am_edge.sim.render import RenderSettings, render_frame  # noqa: F401 - loaded before the fork
 
     settings = RenderSettings(weather=cfg.sim.weather, resolution=cfg.camera.resolution,
@@ -51,7 +51,11 @@ def render_pool(cfg, count: int, workers: int = 0) -> list[tuple]:
             out.append(_render(j))
             progress.update()
     else:
-        ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+        # forkserver, not fork: a fork copies whatever lock another thread holds at that moment (a
+        # library's thread pool, an import) into the child, which then hangs; it happened at start-up
+        # about one time in five. The forkserver process is started clean and forks the workers.
+        methods = mp.get_all_start_methods()
+        ctx = mp.get_context("forkserver" if "forkserver" in methods else "spawn")
         with ctx.Pool(workers, initializer=_init, initargs=(settings,)) as pool:
             for r in pool.imap(_render, jobs):
                 out.append(r)

@@ -56,6 +56,8 @@ class FieldLog:
         self.written = 0
         self.bytes = 0
         self._part = 0
+        self._images_queued = 0
+        self.last_error = ""
         self._file = self._open_part()
         self._q: queue.Queue = queue.Queue(queue_size)
         self._thread = threading.Thread(target=self._run, name="fieldlog", daemon=True)
@@ -67,8 +69,14 @@ class FieldLog:
     def write_json(self, name: str, obj: dict) -> None:
         (self.dir / name).write_text(json.dumps(obj, indent=2, default=_default) + "\n")
 
+    BULK_TOPICS = ("frame", "bus")  # dropped first when the log reaches its size limit
+
     def record(self, topic: str, **fields) -> None:
-        """Queue one record; never blocks (a full queue drops and counts)."""
+        """Queue one record; never blocks (a full queue drops and counts). Past `max_mb` only the
+        small topics (target, event, summary) are kept."""
+        if self.bytes > self.max_bytes and topic in self.BULK_TOPICS:
+            self.dropped += 1
+            return
         try:
             self._q.put_nowait(("rec", {"t": round(time.monotonic(), 6), "wall": round(time.time(), 3),
                                         "topic": topic, **fields}))
@@ -79,8 +87,12 @@ class FieldLog:
         """Queue a frame's images when it is one of every Nth and the log has room."""
         if not self.images_every or sequence % self.images_every or self.bytes > self.max_bytes:
             return False
+        if self._images_queued >= 8:  # each is ~1.5 MB: bound the memory a slow disk can take
+            self.dropped += 1
+            return False
         try:
             self._q.put_nowait(("img", (sequence, color_rgb.copy(), depth.copy())))
+            self._images_queued += 1
             return True
         except queue.Full:
             self.dropped += 1
@@ -90,6 +102,7 @@ class FieldLog:
         while True:
             kind, item = self._q.get()
             if kind == "stop":
+                self._file.close()
                 break
             try:
                 if kind == "rec":
@@ -102,6 +115,7 @@ class FieldLog:
                     self.bytes += len(line)
                     self.written += 1
                 else:
+                    self._images_queued -= 1
                     seq, color, depth = item
                     for name, img, params in ((f"{seq:06d}.color.jpg", cv2.cvtColor(color, cv2.COLOR_RGB2BGR),
                                                [cv2.IMWRITE_JPEG_QUALITY, 90]),
@@ -110,18 +124,19 @@ class FieldLog:
                         if ok:
                             (self.dir / "images" / name).write_bytes(buf.tobytes())
                             self.bytes += len(buf)
-            except (OSError, ValueError, TypeError) as err:  # a full disk must not stop the harvester
+            except Exception as err:  # noqa: BLE001 - a full disk or a bad value must not stop the log
                 self.dropped += 1
-                self._last_error = str(err)
+                self.last_error = f"{type(err).__name__}: {err}"
 
     def close(self, timeout: float = 1.0) -> None:
-        """Flush what is queued (up to `timeout` s) and close."""
+        """Flush what is queued (up to `timeout` s in all); the writer thread closes the file. If
+        the disk is too slow for that, what is left is lost with the (daemon) thread at exit."""
+        end = time.monotonic() + timeout
         try:
             self._q.put(("stop", None), timeout=timeout)
         except queue.Full:
-            pass
-        self._thread.join(timeout)
-        self._file.close()
+            self.dropped += self._q.qsize()
+        self._thread.join(max(0.0, end - time.monotonic()))
 
 
 def read_records(folder: Path, topic: str | None = None) -> list[dict]:

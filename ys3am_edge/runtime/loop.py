@@ -14,7 +14,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ys3am_edge.camera.base import EndOfStream, LatestFrame
+from ys3am_edge.camera.base import CaptureDied, EndOfStream, LatestFrame
+from ys3am_edge.errors import UserError
 from ys3am_edge.geometry.frame import model_frame
 from ys3am_edge.types import Frame
 
@@ -84,8 +85,8 @@ class HarvestLoop:
         of a recording."""
         try:
             frame = self._next_frame(timeout)
-        except EndOfStream:
-            raise
+        except (EndOfStream, UserError, CaptureDied):
+            raise  # the end, a configuration error, a dead capture thread: not for retrying here
         except Exception as err:  # noqa: BLE001 - a broken source must not take the service down
             self._error(f"source:{type(err).__name__}", str(err))
             self.last_step_end = time.monotonic()
@@ -156,9 +157,12 @@ class HarvestLoop:
         outcome = self.client.send_target(target)
         if outcome.attempts > 0:
             self.targets_sent += 1
+        if outcome.acked or (outcome.status == "gave_up" and outcome.attempts > 0):
+            # acked, or sent and unanswered (its reply may be what was lost): either way the
+            # controller may hold it, so the same spear is not sent again under a new id
+            self.selector.accepted(target)
         if outcome.acked:
             self.targets_acked += 1
-            self.selector.accepted(target)
         elif outcome.status == "rejected":
             self.targets_rejected += 1
         elif outcome.status == "not_sent":

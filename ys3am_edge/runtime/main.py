@@ -40,7 +40,7 @@ def run(cfg: Config, duration_s: float | None = None, summary_json: Path | None 
     from firmware_bridge.simulator import ControllerSimulator
     from firmware_bridge.transport import LinkError, open_link
     from ys3am_edge.camera import LatestFrame, open_source
-    from ys3am_edge.camera.base import EndOfStream
+    from ys3am_edge.camera.base import CaptureDied, EndOfStream
     from ys3am_edge.errors import UserError
     from ys3am_edge.fieldlog import FieldLog
     from ys3am_edge.geometry.stem import params_from_config
@@ -59,10 +59,13 @@ def run(cfg: Config, duration_s: float | None = None, summary_json: Path | None 
     previous = {s: signal.signal(s, stop) for s in (signal.SIGTERM, signal.SIGINT)}
     hand_eye = HandEye.from_config(cfg.hand_eye)
     ws = workspace(cfg.bridge)
+    if cfg.camera.source == "recording" and not cfg.bridge.simulate_controller:
+        raise UserError("camera.source = 'recording' with bridge.simulate_controller = false would send old "
+                        "scenes to a real arm as fresh targets; replay only against the controller simulator")
+    latch = EstopLatch(Path(cfg.run.output_dir) / "estop.latched")
     root = Path(cfg.run.log_dir or Path(cfg.run.output_dir) / "fieldlog")
-    # The source first: the simulator renders its pool in forked worker processes, which must happen
-    # before this process has any other thread (the field log's, ONNX Runtime's, the bridge's): a
-    # thread holding a lock (an import, a queue) at the fork leaves the child deadlocked.
+    # The source first: the simulated camera renders its pool now (the slow part of start-up, on
+    # worker processes from a forkserver), before the field log, the models and the link start.
     notifier.status("starting camera")
     source = open_source(cfg)
     try:
@@ -96,7 +99,13 @@ def run(cfg: Config, duration_s: float | None = None, summary_json: Path | None 
         loop = HarvestLoop(frames, perception, params_from_config(cfg), selector, client, flog, log=_log)
         if cfg.run.metrics_port:
             metrics = MetricsServer(cfg.run.metrics_port, lambda: _metrics(loop, client))
-        client.wait_link_up(2.0)
+        for _ in range(20):  # up to 2 s for the controller's first status, but SIGTERM still counts
+            if stop.event.is_set() or client.wait_link_up(0.1):
+                break
+        if latch.latched():
+            client._latch_estop(f"e-stop latched before this start ({latch.path}); resume with "
+                                "`ys3am-edge bridge resume`")
+        client.add_event_hook(lambda kind, detail: latch.set(detail) if kind == "estop" else None)
         t_start = time.monotonic()
         notifier.ready(f"running: source {cfg.camera.source}, link {'up' if client.link_up else 'down'}")
         _log(f"running (source {cfg.camera.source}, controller link {'up' if client.link_up else 'down'}, "
@@ -104,6 +113,7 @@ def run(cfg: Config, duration_s: float | None = None, summary_json: Path | None 
         status = _StatusLine(out, cfg.run.status_interval_s)
         stall_limit = max(5.0, 3.0 * cfg.camera.frame_timeout_s)
         ended = False
+        exit_code = 0
         while not stop.event.is_set():
             if duration_s and time.monotonic() - t_start >= duration_s:
                 break
@@ -113,6 +123,13 @@ def run(cfg: Config, duration_s: float | None = None, summary_json: Path | None 
                 ended = True
                 _log("recording ended")
                 break
+            except CaptureDied as err:
+                _log(f"{err}; exiting so that systemd restarts the service")
+                exit_code = 1
+                break
+            if client.estop_latched and not latch.latched() and latch.was_set:
+                client.resume()  # the operator removed the latch file: `ys3am-edge bridge resume`
+                latch.was_set = False
             stalled = isinstance(frames, LatestFrame) and frames.stalled_s > stall_limit
             if not stalled:
                 notifier.watchdog()
@@ -125,8 +142,10 @@ def run(cfg: Config, duration_s: float | None = None, summary_json: Path | None 
         summary = loop.summary(elapsed)
         summary["stopped_by"] = stop.why or ("end of recording" if ended else "duration")
         summary["source"] = source.stats.to_json()
-        summary["link"] = {k: v for k, v in client.counters.items()}
         summary["fieldlog"] = str(flog.dir)
+    except BaseException:
+        flog.close()
+        raise
     finally:
         if client is not None:
             try:
@@ -142,6 +161,7 @@ def run(cfg: Config, duration_s: float | None = None, summary_json: Path | None 
             metrics.close()
         for s, h in previous.items():
             signal.signal(s, h)
+    summary["link"] = dict(client.counters)  # the client's thread has stopped: a stable copy
     flog.record("summary", **summary)
     flog.close()
     summary["fieldlog_dropped"] = flog.dropped
@@ -150,7 +170,27 @@ def run(cfg: Config, duration_s: float | None = None, summary_json: Path | None 
         Path(summary_json).write_text(json.dumps(summary, indent=2) + "\n")
     out.write(_summary_text(summary))
     out.flush()
-    return 0
+    return exit_code
+
+
+class EstopLatch:
+    """An e-stop survives a restart: the file exists from the e-stop until the operator's
+    `ys3am-edge bridge resume` removes it; while it exists no target is sent."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.was_set = path.exists()
+
+    def latched(self) -> bool:
+        return self.path.exists()
+
+    def set(self, why: str) -> None:
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.path.write_text(f"{time.strftime('%Y-%m-%dT%H:%M:%S')} {why}\n")
+            self.was_set = True
+        except OSError as err:
+            _log(f"cannot write the e-stop latch {self.path}: {err}")
 
 
 def _close_quickly(frames) -> None:
@@ -209,7 +249,14 @@ def _summary_text(s: dict) -> str:
 
 
 def _metrics(loop, client) -> dict:
-    s = loop.summary(1.0)
+    for _ in range(3):  # the loop appends to the windows meanwhile; a copy can race once
+        try:
+            s = loop.summary(1.0)
+            break
+        except RuntimeError:
+            continue
+    else:
+        s = {"latency_ms": {"p95": None}}
     m = {"ys3am_frames_total": loop.frames_done, "ys3am_frames_skipped_total": loop.frames_skipped,
          "ys3am_stems_total": loop.stems_ok, "ys3am_targets_sent_total": loop.targets_sent,
          "ys3am_targets_acked_total": loop.targets_acked, "ys3am_targets_rejected_total": loop.targets_rejected,

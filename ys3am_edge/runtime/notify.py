@@ -8,13 +8,14 @@ from __future__ import annotations
 import os
 import socket
 import time
+from collections import deque
 
 
 class Notifier:
     def __init__(self, environ=None):
         env = os.environ if environ is None else environ
         self.address = env.get("NOTIFY_SOCKET") or None
-        self.sent: list[str] = []
+        self.sent: deque = deque(maxlen=100)  # the last message kinds, for tests and doctor
         self.errors = 0
         self._sock = None
         if self.address:
