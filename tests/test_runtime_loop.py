@@ -222,3 +222,22 @@ def test_a_flaky_camera_does_not_stop_the_loop(perception, sim_frames):
     st = frames.source.stats
     assert done >= 3 and st.timeouts >= 3 and st.invalid_frames >= 3 and st.errors >= 9 and st.reconnects >= 3
     assert loop.errors == {}  # the camera's trouble is the source's to count, not a stage error
+
+
+def test_a_dead_capture_thread_is_fatal_for_the_loop(perception):
+    from ys3am_edge.camera.base import CaptureDied, LatestFrame
+
+    class Buggy(FrameSource):
+        name = "buggy"
+
+        def _open(self):
+            pass
+
+        def read(self):  # a bug below the base class's handling
+            raise KeyboardInterrupt("not a camera problem")
+
+    frames = LatestFrame(Buggy())
+    loop = make_loop(frames, perception, None)
+    with pytest.raises(CaptureDied, match="capture thread died"):
+        for _ in range(5):
+            loop.step(timeout=0.2)

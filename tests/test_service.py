@@ -213,3 +213,41 @@ def test_install_script_places_every_file(tmp_path):
     assert not (root / "opt/ys3am-edge/.venv").exists()
     unit = (root / "etc/systemd/system/ys3am-edge.service").read_text()
     assert "ExecStart=/opt/ys3am-edge/.venv/bin/ys3am-edge run --config /etc/ys3am-edge/ys3am-edge.toml" in unit
+
+
+def test_recording_with_a_real_controller_is_refused(tmp_path):
+    rec = tmp_path / "r.db3"
+    rec.write_bytes(b"x")
+    f = tmp_path / "c.toml"
+    f.write_text(f'[camera]\nsource = "recording"\nrecording_path = "{rec}"\n[bridge]\nsimulate_controller = false\n')
+    r = subprocess.run([*CLI, "run", "--config", str(f), "--duration", "1"], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2 and "replay only against the controller simulator" in r.stderr
+
+
+def test_estop_latch_survives_and_bridge_resume_clears_it(tmp_path):
+    from ys3am_edge.runtime.main import EstopLatch
+
+    cfg = small_config(tmp_path)
+    latch = EstopLatch(tmp_path / "out" / "estop.latched")
+    assert not latch.latched()
+    latch.set("controller reports e-stop")
+    assert EstopLatch(latch.path).latched() and EstopLatch(latch.path).was_set  # what a restart sees
+    r = subprocess.run([*CLI, "bridge", "resume", "--config", str(cfg)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "e-stop latch cleared" in r.stdout and "controller reports e-stop" in r.stdout
+    assert not latch.latched()
+    r = subprocess.run([*CLI, "bridge", "resume", "--config", str(cfg)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "no e-stop latched" in r.stdout
+
+
+def test_a_latched_estop_holds_targets_back_after_a_restart(tmp_path):
+    cfg = small_config(tmp_path)
+    (tmp_path / "out").mkdir(exist_ok=True)
+    (tmp_path / "out" / "estop.latched").write_text("earlier e-stop\n")
+    summary = tmp_path / "s.json"
+    r = subprocess.run([*CLI, "run", "--config", str(cfg), "--duration", "3", "--summary-json", str(summary)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    s = json.loads(summary.read_text())
+    assert s["targets_sent"] == 0 and s["targets_held_back"] > 0
+    assert "e-stop latched before this start" in r.stderr
