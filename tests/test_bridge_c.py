@@ -125,4 +125,4 @@ def test_c_assembler_rejects_broken_sequences(harness):
     broken = fs[:2] + fs[3:]  # part 2 lost
     stdin = "".join(f"{f.arbitration_id:X} {f.data.hex()}\n" for f in broken)
     out = subprocess.run([str(harness)], input=stdin, capture_output=True, text=True, check=True).stdout
-    assert "TARGET malformed" in out and "TARGET target_id" not in out
+    assert "TARGET malformed target_id=5" in out and "TARGET target_id" not in out

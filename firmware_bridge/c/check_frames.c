@@ -109,7 +109,7 @@ int main(void)
                        "approach_el=%d length=%u valid_for=%u\n", t.target_id, t.pos_x, t.pos_y, t.pos_z, t.radius,
                        t.confidence, t.approach_az, t.approach_el, t.length, t.valid_for);
             } else if (s == YS3AM_TARGET_MALFORMED) {
-                printf("TARGET malformed\n");
+                printf("TARGET malformed target_id=%u\n", as.rejected_id);
             }
         }
     }

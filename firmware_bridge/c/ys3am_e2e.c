@@ -52,17 +52,20 @@ void ys3am_target_reset(struct ys3am_target_assembler *a)
     memset(a, 0, sizeof(*a));
 }
 
-static int broken(struct ys3am_target_assembler *a)
+static int broken(struct ys3am_target_assembler *a, uint16_t frame_target_id)
 {
+    uint16_t id = a->active ? a->target_id : frame_target_id;
     ys3am_target_reset(a);
+    a->rejected_id = id;
     return YS3AM_TARGET_MALFORMED;
 }
 
 int ys3am_target_feed(struct ys3am_target_assembler *a, const uint8_t data[8], struct ys3am_target *out)
 {
     struct ys3am_cut_target_t m;
+    memset(&m, 0, sizeof m);
     if (ys3am_cut_target_unpack(&m, data, 8) != 0 || m.part > 4) {
-        return broken(a);
+        return broken(a, m.target_id);
     }
     if (m.part == 0) { /* a new target always starts here, abandoning an unfinished one */
         ys3am_target_reset(a);
@@ -74,12 +77,12 @@ int ys3am_target_feed(struct ys3am_target_assembler *a, const uint8_t data[8], s
         return YS3AM_TARGET_PENDING;
     }
     if (!a->active || m.target_id != a->target_id || m.counter != ((a->counter + 1u) & 0x0Fu)) {
-        return broken(a);
+        return broken(a, m.target_id);
     }
     a->counter = m.counter;
     if (m.part < 4) {
         if (m.part != a->parts) {
-            return broken(a);
+            return broken(a, m.target_id);
         }
         memcpy(a->frames[m.part], data, 8);
         a->parts++;
@@ -91,7 +94,7 @@ int ys3am_target_feed(struct ys3am_target_assembler *a, const uint8_t data[8], s
         crc = ys3am_crc16(a->frames[p] + 2, 6, crc);
     }
     if (a->parts != 4 || m.data_parts != 4 || m.payload_crc != crc) {
-        return broken(a);
+        return broken(a, m.target_id);
     }
     struct ys3am_cut_target_t p0, p1, p2, p3;
     ys3am_cut_target_unpack(&p0, a->frames[0], 8);

@@ -37,6 +37,7 @@ struct ys3am_target {
 };
 
 struct ys3am_target_assembler {
+    uint16_t rejected_id; /* after YS3AM_TARGET_MALFORMED: the target_id to put in the reply */
     int active;
     uint16_t target_id;
     uint8_t counter;
@@ -46,7 +47,9 @@ struct ys3am_target_assembler {
 
 void ys3am_target_reset(struct ys3am_target_assembler *a);
 /* Feed one E2E-checked CUT_TARGET frame (8 bytes). On YS3AM_TARGET_COMPLETE *out holds the target;
- * on YS3AM_TARGET_MALFORMED the half-built target was discarded (answer: rejected, malformed). */
+ * on YS3AM_TARGET_MALFORMED the half-built target was discarded: answer TARGET_REPLY rejected,
+ * malformed, with target_id = a->rejected_id. Drop frames whose alive counter repeats the previous
+ * one before feeding them (CAN can deliver a frame twice). */
 int ys3am_target_feed(struct ys3am_target_assembler *a, const uint8_t data[8], struct ys3am_target *out);
 
 #endif
