@@ -92,3 +92,22 @@ def test_model_card_problems_are_one_line(tmp_path):
     open_session(model, require_card=False)
     with pytest.raises(UserError, match="not available"):
         open_session(model, provider="tensorrt", require_card=False)
+
+
+def test_models_card_makes_an_external_export_loadable(tmp_path, capsys):
+    """An external YOLOv5-layout export without a card: the runtime refuses it, `models card` writes
+    one, then it loads and detects through the same Detector."""
+    from ys3am_edge.cli import main
+
+    v8 = _boxes_v8()
+    rows = v8[0].T
+    v5 = np.concatenate([rows[:, :4], np.ones((len(rows), 1), np.float32), rows[:, 4:]], axis=1)[None]
+    model = _constant_model(tmp_path / "yolov5-export.onnx", v5)
+    model.with_suffix(".json").unlink()
+    with pytest.raises(UserError, match="card"):
+        Detector.open(model)
+    assert main(["models", "card", str(model), "--note", "YOLOv5 export from elsewhere"]) == 0
+    card = json.loads(model.with_suffix(".json").read_text())
+    assert card["sha256"] == sha256_of(model) and card["outputs"][0]["shape"] == ["1", "50", "6"]
+    assert len(Detector.open(model, conf=0.25)(np.zeros((64, 64, 3), np.uint8))) == 2
+    assert main(["models", "card", str(tmp_path / "missing.onnx")]) == 2

@@ -88,6 +88,14 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--summary-json", type=Path, metavar="PATH", help="write the run summary here")
     run.add_argument("--out", type=Path, help="output folder (default: config run.output_dir)")
 
+    mdl = sub.add_parser("models", help="model files: write a model card for an external ONNX export")
+    msub = mdl.add_subparsers(dest="models_command", metavar="ACTION")
+    msub.required = True
+    mcard = msub.add_parser("card", help="write NAME.json (sha256, input, outputs) beside an external ONNX model "
+                            "so the runtime accepts it")
+    mcard.add_argument("model", type=Path)
+    mcard.add_argument("--note", default="external export", help="what it is and where it came from")
+
     doc = sub.add_parser("doctor", help="check camera, controller link, models, disk and config; one line each")
     doc.add_argument("--config", type=Path, help="TOML config file (default: the embedded default)")
 
@@ -578,6 +586,29 @@ def _cmd_bench(args) -> int:
     return 0
 
 
+def _cmd_models(args) -> int:
+    import datetime as dt
+
+    from ys3am_edge.perception.session import card_path, sha256_of
+
+    m = args.model
+    if not m.is_file():
+        raise UserError(f"{m}: no such file")
+    try:
+        import onnxruntime as ort
+
+        sess = ort.InferenceSession(str(m), providers=["CPUExecutionProvider"])
+    except Exception as err:  # noqa: BLE001 - ORT's own exception types
+        raise UserError(f"{m}: onnxruntime cannot load it ({str(err).splitlines()[0]})") from None
+    inp = sess.get_inputs()[0]
+    card = {"file": m.name, "sha256": sha256_of(m), "bytes": m.stat().st_size, "date": dt.date.today().isoformat(),
+            "model": args.note, "input": {"name": inp.name, "shape": [str(d) for d in inp.shape]},
+            "outputs": [{"name": o.name, "shape": [str(d) for d in o.shape]} for o in sess.get_outputs()]}
+    card_path(m).write_text(json.dumps(card, indent=2) + "\n")
+    print(f"wrote {card_path(m)} (input {card['input']['shape']}, outputs {[o['shape'] for o in card['outputs']]})")
+    return 0
+
+
 def _cmd_doctor(args) -> int:
     from ys3am_edge.runtime.doctor import run_doctor
 
@@ -596,7 +627,7 @@ def main(argv: list[str] | None = None) -> int:
     handlers = {"config": _cmd_config, "sim": _cmd_sim, "run": _cmd_run, "bench": _cmd_bench,
                 "process": _cmd_process, "eval": _cmd_eval, "data": _cmd_data, "train": _cmd_train,
                 "export": _cmd_export, "bridge": _cmd_bridge,
-                "doctor": _cmd_doctor}
+                "doctor": _cmd_doctor, "models": _cmd_models}
     try:
         return handlers[args.command](args)
     except UserError as err:
