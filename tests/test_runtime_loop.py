@@ -241,3 +241,20 @@ def test_a_dead_capture_thread_is_fatal_for_the_loop(perception):
     with pytest.raises(CaptureDied, match="capture thread died"):
         for _ in range(5):
             loop.step(timeout=0.2)
+
+
+def test_a_full_controller_is_not_offered_targets_every_frame(perception, sim_frames):
+    ls = LinkSettings(channel=f"busy-{uuid.uuid4().hex}")
+    sim = ControllerSimulator(open_link(ls), SimulatorSettings(cycle_time_s=30.0, queue_size=1)).start()
+    client = ControllerClient(open_link(ls), ClientSettings()).start()
+    try:
+        assert client.wait_link_up(2.0)
+        frames = [replace(f, sequence=k) for k, f in enumerate(sim_frames * 3)]
+        loop = make_loop(ListSource(frames), perception, client)
+        run_to_end(loop)
+        assert loop.targets_acked == 2  # one cutting, one queued
+        assert loop.targets_rejected <= 2  # a busy answer, then it waits for the queue to move
+        assert loop.summary(1.0)["frames_waiting_for_controller"] >= len(frames) - 6
+    finally:
+        client.close()
+        sim.close()

@@ -68,6 +68,8 @@ class HarvestLoop:
         self.targets_acked = 0
         self.targets_rejected = 0
         self.targets_held = 0
+        self.targets_deferred = 0  # frames whose targets waited for a full controller queue
+        self._busy_at_depth: int | None = None
         self.rate = RateKeeper()
         self.last_step_end = time.monotonic()
 
@@ -133,11 +135,13 @@ class HarvestLoop:
         res.stems_ok = sum(s.ok for s in geo.stems)
         self.stems_ok += res.stems_ok
         t0 = time.perf_counter()
-        for target in choice.targets[: self.max_targets_per_frame]:
+        for target in choice.targets[: self.max_targets_per_frame] if not self._controller_full() else []:
             outcome = self._send(target)
             res.outcomes.append((target, outcome))
             if outcome is not None and outcome.reason == "busy":
-                break  # the controller's queue is full: the rest waits for a later frame
+                # the controller's queue is full: wait until its status shows a free place
+                self._busy_at_depth = self.client.status.queue_depth if self.client.status else 0
+                break
         stage_ms["send"] = (time.perf_counter() - t0) * 1000.0
         res.targets = len(res.outcomes)
         self._finish(frame, res)
@@ -150,6 +154,18 @@ class HarvestLoop:
                 soil_plane=None if geo.soil_plane is None else [float(x) for x in geo.soil_plane])
             self.fieldlog.image(frame.sequence, frame.color, frame.depth)
         return res
+
+    def _controller_full(self) -> bool:
+        """After a `busy` answer, hold targets back until the controller's status shows its queue
+        shorter than it was then (or idle), instead of offering it every frame's targets."""
+        if self._busy_at_depth is None or self.client is None:
+            return False
+        st = self.client.status
+        if st is None or st.queue_depth < self._busy_at_depth or st.state == "idle":
+            self._busy_at_depth = None
+            return False
+        self.targets_deferred += 1
+        return True
 
     def _send(self, target):
         if self.client is None:
@@ -195,5 +211,6 @@ class HarvestLoop:
             "stage_ms": {k: {"p50": pct(v, 50), "p95": pct(v, 95)} for k, v in self.stage_ms.items()},
             "stems": self.stems_ok, "targets_sent": self.targets_sent, "targets_acked": self.targets_acked,
             "targets_rejected": self.targets_rejected, "targets_held_back": self.targets_held,
+            "frames_waiting_for_controller": self.targets_deferred,
             "errors": dict(self.errors),
         }
