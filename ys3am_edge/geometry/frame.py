@@ -55,19 +55,34 @@ def near_spears(points: np.ndarray, labels: np.ndarray, depth_m: np.ndarray, int
     return points[near] if near.sum() >= 200 else points
 
 
+@dataclass(frozen=True)
+class Soil:
+    plane: np.ndarray | None
+    rms_m: float
+    local_points: np.ndarray  # subsampled soil points for the stems' local soil height
+
+
+def fit_soil(labels: np.ndarray, depth_m: np.ndarray, intr: Intrinsics) -> Soil:
+    """The soil plane from the depth away from the spears of `labels`, near them. The loop may pass
+    the previous frame's labels, to fit the soil while the models look at this frame."""
+    pts = soil_points(depth_m, labels > 0, intr)
+    pts = near_spears(pts, labels, depth_m, intr)
+    plane, rms = fit_soil_plane(pts)
+    return Soil(plane, rms, pts[:: max(len(pts) // 4000, 1)])  # enough for a local median, cheap to search
+
+
 def model_frame(labels: np.ndarray, depth_m: np.ndarray, intr: Intrinsics,
-                params: GeometryParams = GeometryParams()) -> FrameGeometry:
+                params: GeometryParams = GeometryParams(), soil: Soil | None = None) -> FrameGeometry:
     """Model every spear k > 0 of an instance-label image. Never raises for one bad spear: it is
-    rejected with a reason code instead."""
+    rejected with a reason code instead. `soil`: a plane fitted already (else fitted here)."""
     timing = {}
     t0 = time.perf_counter()
     vs, us = np.nonzero(labels)
     lab = labels[vs, us]
     ids = [int(k) for k in np.unique(lab)]
-    pts = soil_points(depth_m, labels > 0, intr)
-    pts = near_spears(pts, labels, depth_m, intr)
-    plane, rms = fit_soil_plane(pts)
-    local = pts[:: max(len(pts) // 4000, 1)]  # enough for a local median, cheap to search
+    if soil is None:
+        soil = fit_soil(labels, depth_m, intr)
+    plane, rms, local = soil.plane, soil.rms_m, soil.local_points
     timing["soil_plane"] = (time.perf_counter() - t0) * 1e3
     t1 = time.perf_counter()
     stems = []
