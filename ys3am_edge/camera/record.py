@@ -5,6 +5,7 @@ tests and by `ys3am-edge sim record`."""
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -74,6 +75,8 @@ def record_frames(frames, path: Path, fps: int = 30, depth_intrinsics: Intrinsic
     for number, frame in enumerate([first, *it], start=1):
         push(frame, number)
         n += 1
+        # paced like a camera: the recorder writes on its own thread and drops what it cannot keep up with
+        time.sleep(0.5 / fps)
     for sensor in (depth_sensor, color_sensor):
         sensor.stop()
         sensor.close()
