@@ -164,7 +164,8 @@ def op_time_shares(model, runs: int = 20, threads: int = 2) -> dict:
     return {op: round(100.0 * t / total, 2) for op, t in sorted(by_op.items(), key=lambda kv: -kv[1])}
 
 
-def bench_loop(frames: int = 60, max_spears: int = 10, seed: int = 3000, live_seconds: float = 0.0) -> dict:
+def bench_loop(frames: int = 60, max_spears: int = 10, seed: int = 3000, live_seconds: float = 0.0,
+               detector: str | None = None) -> dict:
     """The harvest loop's latency from frame capture to targets sent, per stage: 640x480 simulated
     frames, the shipped int8 models (2 ORT threads each), at most `max_spears` detections per frame,
     the controller simulator on a virtual CAN bus in the same process (as in the embedded default).
@@ -189,7 +190,8 @@ def bench_loop(frames: int = 60, max_spears: int = 10, seed: int = 3000, live_se
     from ys3am_edge.types import Frame
 
     cfg = Config()
-    cfg = replace(cfg, sim=replace(cfg.sim, seed=seed), models=replace(cfg.models, max_spears=max_spears),
+    models = replace(cfg.models, max_spears=max_spears, **({"detector": detector} if detector else {}))
+    cfg = replace(cfg, sim=replace(cfg.sim, seed=seed), models=models,
                   bridge=replace(cfg.bridge, can_channel=f"bench-{uuid.uuid4().hex}",
                                  simulator=replace(cfg.bridge.simulator, cycle_time_s=0.05, queue_size=64)))
     pool = render_pool(cfg, frames)
@@ -212,7 +214,8 @@ def bench_loop(frames: int = 60, max_spears: int = 10, seed: int = 3000, live_se
             r = loop.process(Frame(color, depth, intr, time.monotonic(), k, g))
             dets.append(r.detections)
             truth_spears.append(len(truth["spears"]))
-        out = {"frames": frames, "max_spears": max_spears, "processing": loop.summary(1.0),
+        out = {"frames": frames, "max_spears": max_spears, "detector": cfg.models.detector,
+               "processing": loop.summary(1.0),
                "detections_per_frame": {"mean": float(np.mean(dets)), "max": int(np.max(dets))},
                "spears_in_view_mean": float(np.mean(truth_spears))}
         if live_seconds:

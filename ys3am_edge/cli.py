@@ -233,6 +233,7 @@ def build_parser() -> argparse.ArgumentParser:
     blp.add_argument("--seed", type=_int_in(0, 2**31 - 1), default=3000)
     blp.add_argument("--live-seconds", type=_float_in(0.0, 3600.0), default=20.0,
                      help="also run the real loop against the 30 fps simulated camera this long (0: skip)")
+    blp.add_argument("--detector", help="another detector model (default: config models.detector, int8)")
     blp.add_argument("--json", action="store_true")
     bbr = bsub.add_parser("bridge", help="target -> acknowledgement round trip and bus load (virtual CAN bus)")
     bbr.add_argument("--targets", type=_int_in(10, 100000), default=2000)
@@ -516,7 +517,7 @@ def _cmd_bench(args) -> int:
     if args.bench_command == "loop":
         from ys3am_edge.bench import bench_loop
 
-        r = bench_loop(args.frames, args.max_spears, args.seed, args.live_seconds)
+        r = bench_loop(args.frames, args.max_spears, args.seed, args.live_seconds, args.detector)
         if args.json:
             print(json.dumps(r))
             return 0
@@ -532,6 +533,7 @@ def _cmd_bench(args) -> int:
                   f"(goal p95 <= 33 ms)")
             print("  stages p50/p95 ms: " + ", ".join(f"{k} {v['p50']}/{v['p95']}" for k, v in s["stage_ms"].items()))
         d = r["detections_per_frame"]
+        print(f"detector {r['detector']}")
         print(f"detections per frame: mean {d['mean']:.1f}, max {d['max']} (cap {r['max_spears']}); spears in view "
               f"(truth) mean {r['spears_in_view_mean']:.1f}")
         return 0
