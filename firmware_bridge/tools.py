@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -68,9 +68,7 @@ def send_one(link: Link, settings: ClientSettings, target: TestTarget, link_wait
             return 1
         st = client.status
         out.write(f"controller: {st.state}, queue {st.queue_depth}, cuts done {st.cuts_done}\n")
-        t = TestTarget(target.position_m, target.approach, target.radius_m, target.length_m, target.confidence,
-                       time.monotonic())
-        o = client.send_target(t)
+        o = client.send_target(replace(target, capture_time=time.monotonic()))
         rtt = f" in {o.round_trip_s * 1000:.2f} ms" if o.round_trip_s is not None else ""
         out.write(f"target {o.wire_id}: {o.status} ({o.detail}) after {o.attempts} attempt(s){rtt}\n")
         return 0 if o.acked else 1

@@ -52,7 +52,7 @@ def bench_geometry(frames: int = 20, seed: int = 2024) -> dict:
     from ys3am_edge.geometry.completion import complete_depth
     from ys3am_edge.geometry.frame import near_spears, soil_points
     from ys3am_edge.geometry.soil import fit_soil_plane
-    from ys3am_edge.geometry.stem import model_stem_pixels
+    from ys3am_edge.geometry.stem import model_stem_pixels, stem_roi
     from ys3am_edge.sim.render import RenderSettings, render_frame
 
     cv2.setNumThreads(1)
@@ -77,10 +77,7 @@ def bench_geometry(frames: int = 20, seed: int = 2024) -> dict:
             per.append(best)
             u, v = us[sel], vs[sel]
             if len(u):  # the completion alone, on the same ROI the model uses
-                x0, x1 = max(int(u.min()) - 6, 0), min(int(u.max()) + 7, depth.shape[1])
-                y0, y1 = max(int(v.min()) - 6, 0), min(int(v.max()) + 7, depth.shape[0])
-                roi = np.zeros((y1 - y0, x1 - x0), bool)
-                roi[v - y0, u - x0] = True
+                (x0, x1, y0, y1), roi = stem_roi(u, v, depth.shape)
                 best_c = np.inf
                 for _ in range(3):
                     t0 = time.perf_counter()

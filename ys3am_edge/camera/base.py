@@ -63,7 +63,7 @@ class FrameSource:
         self.backoff_max_s = backoff_max_s
         self.reset_after = reset_after
         self.stats = SourceStats()
-        self._log = log or (lambda msg: None)
+        self.log = log or (lambda msg: None)  # public: the runtime points it at the field log
         self._opened = False
         self._failures = 0  # consecutive
         self._retry_at = 0.0
@@ -79,7 +79,7 @@ class FrameSource:
             try:
                 self._open()
                 self._opened = True
-                self._log(f"{self.name}: opened")
+                self.log(f"{self.name}: opened")
             except (EndOfStream, UserError):
                 raise  # the end of a recording, or a configuration error no retry can fix
             except Exception as err:  # noqa: BLE001 - any backend failure is a reason to retry later
@@ -121,7 +121,7 @@ class FrameSource:
         self.stats.errors += 1
         self.stats.last_error = why
         self._failures += 1
-        self._log(f"{self.name}: {why} (failure {self._failures} in a row)")
+        self.log(f"{self.name}: {why} (failure {self._failures} in a row)")
         if self._failures < 2 and why.startswith("no frame"):
             return  # one timeout is a hiccup: try again before tearing the device down
         self.close()
@@ -129,9 +129,9 @@ class FrameSource:
             try:
                 if self._hardware_reset():
                     self.stats.hardware_resets += 1
-                    self._log(f"{self.name}: hardware reset after {self._failures} failures")
+                    self.log(f"{self.name}: hardware reset after {self._failures} failures")
             except Exception as err:  # noqa: BLE001
-                self._log(f"{self.name}: hardware reset failed: {err}")
+                self.log(f"{self.name}: hardware reset failed: {err}")
         self.stats.reconnects += 1
         self._retry_at = time.monotonic() + self._backoff
         self._backoff = min(self._backoff * 2.0, self.backoff_max_s)

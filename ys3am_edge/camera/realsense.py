@@ -84,6 +84,15 @@ class _Converter:
         self.align = rs.align(rs.stream.color) if align else None
         self.intr = intr
 
+    @classmethod
+    def for_pipeline(cls, rs, profile, filter_names: list[str]) -> _Converter:
+        """The converter a started pipeline needs: color intrinsics and depth scale from the device
+        (or file), alignment unless the depth is already in the color geometry."""
+        scale = profile.get_device().first_depth_sensor().get_depth_scale()
+        color = profile.get_stream(rs.stream.color)
+        align = not already_aligned(profile.get_stream(rs.stream.depth), color)
+        return cls(rs, make_filters(rs, filter_names), intrinsics_of(color, scale), align)
+
     def __call__(self, fs, sequence: int, gravity=None, live: bool = True) -> Frame | None:
         arrived = time.monotonic()
         captured = capture_time(self.rs, fs, arrived) if live else arrived
@@ -142,11 +151,9 @@ class RealSenseSource(FrameSource):
         pipe = rs.pipeline()
         profile = pipe.start(cfg)
         self._pipe = pipe
-        scale = profile.get_device().first_depth_sensor().get_depth_scale()
-        color_profile = profile.get_stream(rs.stream.color)
-        self._convert = _Converter(rs, make_filters(rs, self.cam.filters), intrinsics_of(color_profile, scale))
+        self._convert = _Converter.for_pipeline(rs, profile, self.cam.filters)
         if self.cam.use_imu:
-            self._start_imu(rs, serial, color_profile)
+            self._start_imu(rs, serial, profile.get_stream(rs.stream.color))
 
     def _start_imu(self, rs, serial: str, color_profile) -> None:
         """Accelerometer on its own pipeline (its rate differs from the video's); the latest sample,
@@ -226,13 +233,9 @@ class RecordingSource(FrameSource):
             profile = pipe.start(cfg)
             self._playback = profile.get_device().as_playback()
             self._playback.set_real_time(False)
-            scale = profile.get_device().first_depth_sensor().get_depth_scale()
-            color_profile = profile.get_stream(rs.stream.color)
-            align = not already_aligned(profile.get_stream(rs.stream.depth), color_profile)
-            intr = intrinsics_of(color_profile, scale)
+            self._convert = _Converter.for_pipeline(rs, profile, self.cam.filters)
         except RuntimeError as err:  # a file cannot be reconnected: this is final
             raise UserError(f"recording {self.path}: librealsense cannot play it ({err})") from None
-        self._convert = _Converter(rs, make_filters(rs, self.cam.filters), intr, align)
         self._pipe = pipe
 
     def read(self) -> Frame | None:

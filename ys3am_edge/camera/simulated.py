@@ -25,7 +25,7 @@ def _init(settings) -> None:
 
 
 def _render(args):
-    from ys3am_edge.sim.render import render_frame  # imported by render_pool before any fork
+    from ys3am_edge.sim.render import render_frame
 
     seed, index = args
     f = render_frame(seed, index, _SETTINGS)
@@ -36,7 +36,7 @@ def _render(args):
 def render_pool(cfg, count: int, workers: int = 0) -> list[tuple]:
     """Frames 0..count-1 of the configured seed as (color, depth, intrinsics, gravity, truth) tuples,
     rendered on worker processes (started by a forkserver, safe whatever threads this process has)."""
-    from ys3am_edge.sim.render import RenderSettings, render_frame  # noqa: F401 - loaded before the fork
+    from ys3am_edge.sim.render import RenderSettings
 
     settings = RenderSettings(weather=cfg.sim.weather, resolution=cfg.camera.resolution,
                               cut_height_m=cfg.harvest.cut_height_m, augment=tuple(cfg.sim.augment),

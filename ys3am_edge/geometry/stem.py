@@ -206,6 +206,17 @@ def _walk_to_height(poly: np.ndarray, plane: np.ndarray, height: float) -> tuple
     return poly[k - 1] + f * (poly[k] - poly[k - 1]), k - 1
 
 
+def stem_roi(us: np.ndarray, vs: np.ndarray, shape: tuple[int, int]) -> tuple[tuple[int, int, int, int], np.ndarray]:
+    """The region a spear's depth is completed in: its pixels' bounding box grown by 6 px, clipped
+    to the image, as (x0, x1, y0, y1) and the spear's mask inside it."""
+    H, W = shape
+    x0, x1 = max(int(us.min()) - 6, 0), min(int(us.max()) + 7, W)
+    y0, y1 = max(int(vs.min()) - 6, 0), min(int(vs.max()) + 7, H)
+    roi_mask = np.zeros((y1 - y0, x1 - x0), bool)
+    roi_mask[vs - y0, us - x0] = True
+    return (x0, x1, y0, y1), roi_mask
+
+
 def model_stem(stem_id: int, mask: np.ndarray, depth_m: np.ndarray, intr: Intrinsics, plane: np.ndarray | None,
                params: GeometryParams = GeometryParams(), soil_points: np.ndarray | None = None,
                n_sections: int | None = None) -> StemModel:
@@ -229,10 +240,7 @@ def model_stem_pixels(stem_id: int, us: np.ndarray, vs: np.ndarray, depth_m: np.
         return rejected(stem_id, "touches_border")
     if plane is None or not np.all(np.isfinite(plane)):
         return rejected(stem_id, "no_soil_plane")
-    x0, x1 = max(int(us.min()) - 6, 0), min(int(us.max()) + 7, W)
-    y0, y1 = max(int(vs.min()) - 6, 0), min(int(vs.max()) + 7, H)
-    roi_mask = np.zeros((y1 - y0, x1 - x0), bool)
-    roi_mask[vs - y0, us - x0] = True
+    (x0, x1, y0, y1), roi_mask = stem_roi(us, vs, (H, W))
     filled, n_seed = complete_depth(depth_m[y0:y1, x0:x1], roi_mask, params.completion)
     if n_seed < params.min_depth_pixels:
         return rejected(stem_id, "too_few_depth")

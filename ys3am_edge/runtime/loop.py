@@ -126,8 +126,7 @@ class HarvestLoop:
             scores = {k + 1: d.score for k, d in enumerate(dets)}
             choice = timed("select", self.selector.choose, geo.stems, scores, frame.timestamp, frame.sequence)
         except Exception as err:  # noqa: BLE001 - a whole stage failed: skip this frame, say why
-            stage = next((s for s in STAGES if s not in stage_ms), "?")
-            failed = [s for s in STAGES if s in stage_ms][-1] if stage_ms else stage
+            failed = next(reversed(stage_ms))  # `timed` records a stage even when it raises
             res.error = f"stage:{failed}:{type(err).__name__}"
             self._error(res.error, str(err), frame.sequence)
             self._finish(frame, res)

@@ -73,7 +73,7 @@ def run(cfg: Config, duration_s: float | None = None, summary_json: Path | None 
     except OSError as err:
         source.close()
         raise UserError(f"field log {root}: cannot create ({err})") from None
-    source._log = lambda m: (_log(m), flog.record("event", kind="camera", detail=m))
+    source.log = lambda m: (_log(m), flog.record("event", kind="camera", detail=m))
     sim = client = frames = metrics = None
     t_start = time.monotonic()
     try:
