@@ -73,3 +73,83 @@ def test_resume_refuses_changed_settings(tmp_path):
     assert (tmp_path / "run" / "train.log").read_text().splitlines() == log_lines
     with pytest.raises(UserError, match="other settings"):
         train_detector(str(sim / "yolo"), tmp_path / "run", TrainConfig(size=64, epochs=2, batch=2, max_steps=1))
+
+
+def _randomize_bn(model):
+    for mod in model.modules():
+        if isinstance(mod, torch.nn.BatchNorm2d):
+            mod.running_mean.uniform_(-0.5, 0.5)
+            mod.running_var.uniform_(0.5, 2.0)
+
+
+def test_pretrained_backbone_loads_imagenet_weights():
+    from ys3am_edge.train.backbone import EfficientNetLite0, pretrained_weights_path
+
+    m = EfficientNetLite0()
+    unused = m.load_pretrained()
+    state = torch.load(pretrained_weights_path(), map_location="cpu", weights_only=True)
+    assert torch.equal(m._blocks[7]._depthwise_conv.weight, state["_blocks.7._depthwise_conv.weight"])
+    assert "_fc.weight" in unused and "_conv_head.weight" in unused
+    feats = m.eval()(torch.rand(1, 3, 128, 128))
+    assert [tuple(f.shape[1:]) for f in feats] == [(40, 16, 16), (112, 8, 8), (320, 4, 4)]
+
+
+def test_lite0_export_is_exact_and_int8_keeps_hardswish_quantized(tmp_path):
+    """The exported graph (folded input normalisation, re-parameterized neck, HardSwish written as
+    Add/Clip/Mul) computes what the trained model computes, and ORT runs its int8 copy without a
+    float HardSigmoid island: the HardSwish products become QLinearMul."""
+    import onnxruntime as ort
+
+    from ys3am_edge.train.export import export_onnx, quantize_int8
+    from ys3am_edge.train.model import build_detector
+
+    torch.manual_seed(0)
+    m = build_detector("lite0")
+    _randomize_bn(m)
+    m.eval()
+    x = torch.rand(1, 3, 96, 96)
+    with torch.no_grad():
+        ref = ExportHead(m)(x).numpy()
+    for friendly in (False, True):
+        path = export_onnx(m, 96, tmp_path / f"d{int(friendly)}.onnx", int8_friendly=friendly)
+        got = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(None, {"images": x.numpy()})[0]
+        assert np.abs(got - ref).max() < 1e-4 * np.abs(ref).max()  # float32 rounding only
+    import cv2
+
+    calib = []
+    for i in range(3):
+        p = tmp_path / f"c{i}.png"
+        cv2.imwrite(str(p), (np.random.default_rng(i).random((96, 96, 3)) * 255).astype(np.uint8))
+        calib.append(p)
+    q = quantize_int8(tmp_path / "d1.onnx", tmp_path / "q.onnx", calib, 96)
+    opts = ort.SessionOptions()
+    opts.optimized_model_filepath = str(tmp_path / "q-opt.onnx")
+    ort.InferenceSession(str(q), opts, providers=["CPUExecutionProvider"])
+    import onnx
+
+    nodes = onnx.load(str(tmp_path / "q-opt.onnx")).graph.node
+    ops = {n.op_type for n in nodes}
+    assert "HardSigmoid" not in ops and "QLinearMul" in ops and "QLinearConv" in ops
+    first = [n.op_type for n in nodes if "images" in n.input]
+    assert first and set(first) <= {"Pad", "QuantizeLinear"}  # normalisation folded into the stem
+
+
+def test_ignore_regions_silence_background_loss_only():
+    from ys3am_edge.train.detector import build_targets
+
+    gt = [np.array([[8, 8, 24, 60]], np.float32)]
+    ign = [np.array([[40, 8, 56, 60], [10, 10, 20, 20]], np.float32)]
+    cls_t, _, w = build_targets(gt, 64, ignore=ign)
+    cls_t, w = cls_t.reshape(8, 8).numpy(), w.reshape(8, 8).numpy()
+    assert w[3, 6] == 0 and cls_t[3, 6] == 0  # inside the unlabelled spear: no loss
+    assert (w[cls_t > 0] == 1).all() and cls_t.sum() > 0  # a positive inside an ignore box still counts
+    assert w[3, 4] == 1  # between the two: ordinary background
+
+
+def test_teacher_keeps_only_detections_no_label_explains():
+    from ys3am_edge.train.teacher import unexplained
+
+    gt = np.array([[0, 0, 10, 100]], float)
+    det = np.array([[1, 2, 10, 98], [50, 0, 60, 100], [2, 10, 9, 40], [5, 0, 30, 100]], float)
+    assert unexplained(det, gt).tolist() == [False, True, False, True]
+    assert unexplained(det, np.zeros((0, 4))).all()

@@ -24,7 +24,7 @@ from ys3am_edge.errors import UserError
 from ys3am_edge.perception.postprocess import decode, letterbox
 from ys3am_edge.progress import Progress
 from ys3am_edge.train.checkpoint import resume_state, save_atomic
-from ys3am_edge.train.model import ExportHead, YS3AMLite
+from ys3am_edge.train.model import ExportHead, YS3AMLite, build_detector
 
 
 @dataclass
@@ -40,38 +40,120 @@ class TrainConfig:
     max_steps: int = 0  # stop after this many steps in total (0: no limit); for smoke tests
     init: str = ""  # a checkpoint (best.pt / last.pt) whose weights start this run (fine-tuning)
     act: str = "hardswish"  # or "relu6", the int8-friendly variant
+    arch: str = "lite0"  # "lite0": pretrained EfficientNet-Lite0 backbone; "lite": YS3AM-lite from scratch
+    freeze_blocks: int = 3  # lite0: the stem and this many first blocks (strides 2 and 4) stay frozen
+    backbone_lr: float = 0.3  # lite0: the backbone's learning rate as a fraction of --lr
+    mosaic: float = 0.3  # probability of a 2x2 mosaic (four images at half scale: far, small spears)
+    scale: tuple = (0.6, 1.4)  # random zoom range (with random shift)
+    ignore: str = ""  # JSON {image path: [[x0,y0,x1,y1] normalised], ...}: no background loss there
 
 
-def _load(sample: Sample, size: int, rng: random.Random, augment: bool):
+def _hsv_flip(rgb: np.ndarray, boxes: np.ndarray, rng: random.Random) -> tuple[np.ndarray, np.ndarray]:
+    h, w = rgb.shape[:2]
+    if rng.random() < 0.5:
+        rgb = rgb[:, ::-1].copy()
+        boxes = boxes.copy()
+        boxes[:, [0, 2]] = w - boxes[:, [2, 0]]
+    hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV).astype(np.float32)
+    hsv[..., 0] = (hsv[..., 0] + rng.uniform(-6, 6)) % 180
+    hsv[..., 1:] *= [rng.uniform(0.6, 1.4), rng.uniform(0.5, 1.5)]
+    return cv2.cvtColor(np.clip(hsv, 0, 255).astype(np.uint8), cv2.COLOR_HSV2RGB), boxes
+
+
+def _read(sample: Sample):
     img = cv2.imread(str(sample.image), cv2.IMREAD_COLOR)
-    if img is None:
+    return None if img is None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def _one(sample: Sample, size: int, rng: random.Random, augment: bool, ignore: dict):
+    """One letterboxed uint8 image (size x size x 3), its boxes and ignore boxes in its pixels."""
+    rgb = _read(sample)
+    if rgb is None:
         return None
-    rgb = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     h, w = rgb.shape[:2]
     boxes = np.array([i.box for i in sample.instances], np.float32).reshape(-1, 4) * [w, h, w, h]
+    ign = np.array(ignore.get(str(sample.image), []), np.float32).reshape(-1, 4) * [w, h, w, h]
+    n = len(boxes)
+    allb = np.concatenate([boxes, ign])
     if augment:
-        if rng.random() < 0.5:
-            rgb = rgb[:, ::-1].copy()
-            boxes[:, [0, 2]] = w - boxes[:, [2, 0]]
-        hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV).astype(np.float32)
-        hsv[..., 0] = (hsv[..., 0] + rng.uniform(-6, 6)) % 180
-        hsv[..., 1:] *= [rng.uniform(0.7, 1.3), rng.uniform(0.6, 1.4)]
-        rgb = cv2.cvtColor(np.clip(hsv, 0, 255).astype(np.uint8), cv2.COLOR_HSV2RGB)
+        rgb, allb = _hsv_flip(rgb, allb, rng)
     x, lb = letterbox(rgb, size)
-    boxes = boxes * lb.scale + [lb.pad_x, lb.pad_y, lb.pad_x, lb.pad_y]
-    return x[0], boxes
+    img = (x[0].transpose(1, 2, 0) * 255).round().astype(np.uint8)
+    allb = allb * lb.scale + [lb.pad_x, lb.pad_y, lb.pad_x, lb.pad_y]
+    return img, allb[:n], allb[n:]
 
 
-def build_targets(boxes: list[np.ndarray], size: int, stride: int = YS3AMLite.STRIDE):
-    """Per image: cls target (H*W,) in {0,1} and the GT box (H*W,4) of each positive cell. A cell is
-    positive when its centre lies inside a box and near its centre (1.5 strides, or 40 % of the
-    box's extent if larger); overlapping boxes go to the smaller one."""
+def _load(samples: list[Sample], j: int, cfg: TrainConfig, rng: random.Random, augment: bool, ignore: dict):
+    """The training view of sample j: zoomed, sometimes a mosaic of it and three random others.
+    Returns (CHW float32 in [0, 1], boxes (K,4), ignore boxes (M,4)) in input pixels, or None."""
+    size = cfg.size
+    if augment and cfg.mosaic > 0 and rng.random() < cfg.mosaic and size % 2 == 0:
+        half = size // 2
+        canvas = np.full((size, size, 3), 114, np.uint8)
+        boxes, ign = [], []
+        picks = [j] + [rng.randrange(len(samples)) for _ in range(3)]
+        for k, (oy, ox) in zip(picks, ((0, 0), (0, half), (half, 0), (half, half))):
+            got = _one(samples[k], half, rng, True, ignore)
+            if got is None:
+                continue
+            img, b, g = got
+            img, (b, g), cut = _zoom(img, np.concatenate([b, g]), len(b), rng, 0.8, 1.2)
+            canvas[oy:oy + half, ox:ox + half] = img
+            off = np.array([ox, oy, ox, oy], np.float32)
+            boxes.append(b + off)
+            ign += [g + off, cut + off]
+        b = np.concatenate(boxes) if boxes else np.zeros((0, 4), np.float32)
+        g = np.concatenate(ign) if ign else np.zeros((0, 4), np.float32)
+        return canvas.transpose(2, 0, 1).astype(np.float32) / 255.0, b, g
+    got = _one(samples[j], size, rng, augment, ignore)
+    if got is None:
+        return None
+    img, b, g = got
+    if augment:
+        img, (b, g), cut = _zoom(img, np.concatenate([b, g]), len(b), rng, *cfg.scale)
+        g = np.concatenate([g, cut])
+    return img.transpose(2, 0, 1).astype(np.float32) / 255.0, b, g
+
+
+def _zoom(img, allb, n, rng, lo, hi):
+    """Random scale about a random point, grey 114 outside. `allb` holds the labelled boxes (the
+    first n) and then the ignore boxes; returns the image, (labelled, ignore) boxes clipped to it,
+    and the labelled boxes mostly cut off, which become ignore boxes: a spear with only a sliver
+    in view is neither a positive nor a negative."""
+    size = img.shape[0]
+    s = rng.uniform(lo, hi)
+    tx = rng.uniform(min(0.0, size * (1 - s)), max(0.0, size * (1 - s)))
+    ty = rng.uniform(min(0.0, size * (1 - s)), max(0.0, size * (1 - s)))
+    m = np.array([[s, 0, tx], [0, s, ty]], np.float32)
+    out = cv2.warpAffine(img, m, (size, size), flags=cv2.INTER_LINEAR, borderValue=(114, 114, 114))
+    b = allb * s + [tx, ty, tx, ty]
+    c = np.clip(b, 0, size)
+    area = np.maximum(b[:, 2] - b[:, 0], 1e-6) * np.maximum(b[:, 3] - b[:, 1], 1e-6)
+    kept = (c[:, 2] - c[:, 0]) * (c[:, 3] - c[:, 1]) / area
+    ok = (kept > 0.6) & (c[:, 2] - c[:, 0] >= 2) & (c[:, 3] - c[:, 1] >= 2)
+    lab = np.arange(len(b)) < n
+    return out, (c[ok & lab], c[(kept > 0.05) & ~lab]), c[lab & ~ok & (kept > 0.05)]
+
+
+def build_targets(boxes: list[np.ndarray], size: int, stride: int = YS3AMLite.STRIDE,
+                  ignore: list[np.ndarray] | None = None):
+    """Per image: cls target (H*W,) in {0,1}, the GT box (H*W,4) of each positive cell, and the
+    classification weight (H*W,): 0 on non-positive cells whose centre lies in an ignore box (an
+    unlabelled spear a teacher found, a spear cut off by the crop), else 1. A cell is positive when
+    its centre lies inside a box and near its centre (1.5 strides, or 40 % of the box's extent if
+    larger); overlapping boxes go to the smaller one."""
     g = size // stride
     c = (np.arange(g) + 0.5) * stride
     gx, gy = np.meshgrid(c, c)
     gx, gy = gx.reshape(-1), gy.reshape(-1)
     cls_t = np.zeros((len(boxes), g * g), np.float32)
     box_t = np.zeros((len(boxes), g * g, 4), np.float32)
+    weight = np.ones((len(boxes), g * g), np.float32)
+    for i, ig in enumerate(ignore or []):
+        if len(ig):
+            inside = ((gx[:, None] >= ig[:, 0]) & (gx[:, None] <= ig[:, 2]) &
+                      (gy[:, None] >= ig[:, 1]) & (gy[:, None] <= ig[:, 3])).any(axis=1)
+            weight[i, inside] = 0.0
     for i, b in enumerate(boxes):
         if len(b) == 0:
             continue
@@ -89,7 +171,8 @@ def build_targets(boxes: list[np.ndarray], size: int, stride: int = YS3AMLite.ST
         pos = np.isfinite(area[np.arange(len(gx)), best])
         cls_t[i, pos] = 1.0
         box_t[i, pos] = b[best[pos]]
-    return torch.from_numpy(cls_t), torch.from_numpy(box_t)
+    weight[cls_t > 0] = 1.0
+    return torch.from_numpy(cls_t), torch.from_numpy(box_t), torch.from_numpy(weight)
 
 
 def _giou(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
@@ -106,13 +189,15 @@ def _giou(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     return iou - (enc - union) / enc
 
 
-def detector_loss(logits, ltrb, cls_t, box_t, stride: int = YS3AMLite.STRIDE):
+def detector_loss(logits, ltrb, cls_t, box_t, weight=None, stride: int = YS3AMLite.STRIDE):
     n, _, h, w = logits.shape
     lg = logits.reshape(n, -1)
     p = torch.sigmoid(lg)
     ce = F.binary_cross_entropy_with_logits(lg, cls_t, reduction="none")
     pt = p * cls_t + (1 - p) * (1 - cls_t)
     focal = ce * (1 - pt) ** 2 * (0.25 * cls_t + 0.75 * (1 - cls_t))
+    if weight is not None:
+        focal = focal * weight
     npos = cls_t.sum().clamp(min=1.0)
     loss_cls = focal.sum() / npos
     pos = cls_t > 0
@@ -128,19 +213,33 @@ def detector_loss(logits, ltrb, cls_t, box_t, stride: int = YS3AMLite.STRIDE):
     return loss_cls + 2.0 * loss_box, float(loss_cls.detach()), float(loss_box.detach())
 
 
-def _batches(samples, cfg: TrainConfig, rng: random.Random, augment: bool):
+def _batches(samples, cfg: TrainConfig, rng: random.Random, augment: bool, ignore: dict | None = None):
     order = list(range(len(samples)))
     if augment:
         rng.shuffle(order)
     for i in range(0, len(order), cfg.batch):
-        xs, bs = [], []
+        xs, bs, gs = [], [], []
         for j in order[i:i + cfg.batch]:
-            got = _load(samples[j], cfg.size, rng, augment)
+            got = _load(samples, j, cfg, rng, augment, ignore or {})
             if got is not None:
                 xs.append(got[0])
                 bs.append(got[1])
+                gs.append(got[2])
         if xs:
-            yield torch.from_numpy(np.stack(xs)), bs
+            yield torch.from_numpy(np.stack(xs)), bs, gs
+
+
+def read_ignore(path: str) -> dict:
+    """Ignore regions per image (see `TrainConfig.ignore`), written by `train teacher-ignore`."""
+    if not path:
+        return {}
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as err:
+        raise UserError(f"--ignore {path}: not a readable JSON file ({err})") from None
+    if not isinstance(data, dict) or not isinstance(data.get("regions"), dict):
+        raise UserError(f"--ignore {path}: expected {{\"regions\": {{image: [[x0, y0, x1, y1], ...]}}}}")
+    return data["regions"]
 
 
 @torch.no_grad()
@@ -160,17 +259,20 @@ def train_detector(data: str, out: Path, cfg: TrainConfig, resume: bool = True) 
     if not ds.samples:
         raise UserError(f"--data {data}: no images")
     train, val = split_by_blocks(ds.samples, cfg.val_fraction, seed=cfg.seed)
-    model = YS3AMLite(cfg.width, act=cfg.act)
+    ignore = read_ignore(cfg.ignore)
+    model = build_detector(cfg.arch, cfg.width, act=cfg.act, pretrained=not cfg.init)
     if cfg.init:
         try:
             model.load_state_dict(torch.load(cfg.init, map_location="cpu", weights_only=False)["model"])
         except (OSError, KeyError, RuntimeError) as err:
             raise UserError(f"--init {cfg.init}: not a detector checkpoint of this width ({err})") from None
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=1e-4)
+    frozen = _freeze(model, cfg)
+    opt = torch.optim.AdamW(_param_groups(model, cfg), lr=cfg.lr, weight_decay=1e-4)
     steps_per_epoch = math.ceil(len(train) / cfg.batch)
     total = cfg.epochs * steps_per_epoch
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=max(total, 1), pct_start=0.1)
-    start_epoch, step, best = 0, 0, float("inf")
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=[g["lr"] for g in opt.param_groups],
+                                                total_steps=max(total, 1), pct_start=0.1)
+    start_epoch, step, best = 0, 0, -1.0
     last = out / "last.pt"
     ck = resume_state(last, asdict(cfg)) if resume else None
     if ck is not None:
@@ -181,13 +283,16 @@ def train_detector(data: str, out: Path, cfg: TrainConfig, resume: bool = True) 
         rng.setstate(ck["rng"])
     log = open(out / "train.log", "a")
     progress = Progress(max(total - step, 1), "training detector", "steps")
+    model = model.to(memory_format=torch.channels_last)
     for epoch in range(start_epoch, cfg.epochs):
         model.train()
+        for m in frozen:
+            m.eval()  # frozen layers keep their ImageNet batch statistics
         t0, losses = time.time(), []
-        for x, boxes in _batches(train, cfg, rng, augment=True):
-            cls_t, box_t = build_targets(boxes, cfg.size)
-            logits, ltrb = model(x)
-            loss, lc, lb = detector_loss(logits, ltrb, cls_t, box_t)
+        for x, boxes, ign in _batches(train, cfg, rng, augment=True, ignore=ignore):
+            cls_t, box_t, weight = build_targets(boxes, cfg.size, ignore=ign)
+            logits, ltrb = model(x.contiguous(memory_format=torch.channels_last))
+            loss, lc, lb = detector_loss(logits, ltrb, cls_t, box_t, weight)
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
@@ -200,15 +305,17 @@ def train_detector(data: str, out: Path, cfg: TrainConfig, resume: bool = True) 
             if cfg.max_steps and step >= cfg.max_steps:
                 break
         mean = np.mean(losses, axis=0) if losses else np.zeros(3)
+        v = validate(model, val, cfg) if val else {"f1": 0.0, "precision": 0.0, "recall": 0.0}
         rec = {"epoch": epoch, "step": step, "loss": float(mean[0]), "loss_cls": float(mean[1]),
-               "loss_box": float(mean[2]), "seconds": round(time.time() - t0, 1)}
+               "loss_box": float(mean[2]), "val_p": round(v["precision"], 4), "val_r": round(v["recall"], 4),
+               "val_f1": round(v["f1"], 4), "seconds": round(time.time() - t0, 1)}
         log.write(json.dumps(rec) + "\n")
         log.flush()
         state = {"model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(), "epoch": epoch,
-                 "step": step, "best": min(best, rec["loss"]), "rng": rng.getstate(), "config": asdict(cfg)}
+                 "step": step, "best": max(best, rec["val_f1"]), "rng": rng.getstate(), "config": asdict(cfg)}
         save_atomic(state, last)
-        if rec["loss"] < best:
-            best = rec["loss"]
+        if rec["val_f1"] > best:  # best by validation F1 at conf 0.5 (IoU 0.5)
+            best = rec["val_f1"]
             torch.save({"model": model.state_dict(), "config": asdict(cfg)}, out / "best.pt")
         if cfg.max_steps and step >= cfg.max_steps:
             break
@@ -224,10 +331,33 @@ def validate(model: YS3AMLite, samples: list[Sample], cfg: TrainConfig, conf: fl
 
     model.eval()
     tp = fp = fn = 0
-    for x, boxes in _batches(samples, cfg, random.Random(0), augment=False):
+    for x, boxes, _ in _batches(samples, cfg, random.Random(0), augment=False):
         for (pb, _, _), gt in zip(predict(model, x, conf), boxes):
             a, b, c = match_counts(pb, gt, 0.5)
             tp, fp, fn = tp + a, fp + b, fn + c
     p = tp / max(tp + fp, 1)
     r = tp / max(tp + fn, 1)
-    return {"val_images": len(samples), "precision": p, "recall": r, "tp": tp, "fp": fp, "fn": fn, "conf": conf}
+    f1 = 2 * p * r / max(p + r, 1e-9)
+    return {"val_images": len(samples), "precision": p, "recall": r, "f1": f1, "tp": tp, "fp": fp, "fn": fn,
+            "conf": conf}
+
+
+def _freeze(model, cfg: TrainConfig) -> list:
+    """lite0: stem and the first `freeze_blocks` blocks keep their ImageNet weights. They run at
+    strides 2 and 4, where backpropagation costs most on a CPU (1.2 s instead of 2.7 s a step of 16
+    at 320 on 2 cores, measured); generic edges and colours is what they hold anyway."""
+    if cfg.arch != "lite0" or cfg.freeze_blocks <= 0:
+        return []
+    bb = model.backbone
+    mods = [bb._conv_stem, bb._bn0, *bb._blocks[:cfg.freeze_blocks]]
+    for m in mods:
+        for prm in m.parameters():
+            prm.requires_grad = False
+    return mods
+
+
+def _param_groups(model, cfg: TrainConfig) -> list[dict]:
+    if cfg.arch != "lite0":
+        return [{"params": [p for p in model.parameters() if p.requires_grad], "lr": cfg.lr}]
+    bb = [p for p in model.backbone.parameters() if p.requires_grad]
+    return [{"params": bb, "lr": cfg.lr * cfg.backbone_lr}, {"params": model.head_parameters(), "lr": cfg.lr}]

@@ -183,3 +183,88 @@ class ExportHead(nn.Module):
         x0, y0, x1, y1 = gx - l, gy - t, gx + r, gy + b
         boxes = torch.stack([(x0 + x1) / 2, (y0 + y1) / 2, x1 - x0, y1 - y0], dim=1)
         return torch.cat([boxes, torch.sigmoid(logits)], dim=1).reshape(n, 4 + c, h * w)
+
+
+class YS3AMLite0(nn.Module):
+    """The field detector: EfficientNet-Lite0 (ImageNet weights, ReLU6) with our neck and head.
+
+    Neck (the paper's ideas, kept): cross-scale fusion top-down from strides 32 and 16 into 8
+    through re-parameterizable MobileOne units; coordinate attention on the fused stride-8 map (it
+    localises thin, near-vertical objects along rows and columns); HardSwish in the neck and head
+    (exported as x * clip(x + 3, 0, 6) / 6, see `HardSwishQ`, so it stays int8). Head: the same
+    anchor-free stride-8 head as YS3AMLite, so targets, loss and export are shared.
+    """
+
+    STRIDE = 8
+
+    def __init__(self, width: float = 1.0, num_classes: int = 1, act: str = "hardswish", pretrained: bool = True,
+                 depth: int = 2):
+        super().__init__()
+        from ys3am_edge.train.backbone import EfficientNetLite0
+
+        self.act_name = act
+        self.backbone = EfficientNetLite0(depth)
+        if pretrained:
+            self.backbone.load_pretrained()
+        c = max(16, int(64 * width))
+        c8, c16 = self.backbone.channels[:2]
+        self.lat32 = CBH(self.backbone.channels[2], c, act=act) if depth == 3 else None
+        self.lat16 = CBH(c16, c, act=act)
+        self.lat8 = CBH(c8, c, act=act)
+        self.td16 = MobileOneUnit(c, c, 1, act)
+        self.ca = CoordAttention(c, act=act)
+        self.fuse = nn.Sequential(MobileOneUnit(c, c, 1, act), MobileOneUnit(c, c, 1, act))
+        self.cls = nn.Conv2d(c, num_classes, 1)
+        self.box = nn.Conv2d(c, 4, 1)
+        nn.init.constant_(self.cls.bias, -4.0)
+
+    def forward(self, x):
+        f8, f16, *f32 = self.backbone(x)
+        p16 = self.lat16(f16)
+        if self.lat32 is not None:
+            p16 = p16 + F.interpolate(self.lat32(f32[0]), size=f16.shape[-2:], mode="nearest")
+        p16 = self.td16(p16)
+        p8 = self.lat8(f8) + F.interpolate(p16, size=f8.shape[-2:], mode="nearest")
+        p = self.fuse(self.ca(p8))
+        return self.cls(p), F.softplus(self.box(p)) * self.STRIDE
+
+    def head_parameters(self):
+        return [p for n, p in self.named_parameters() if not n.startswith("backbone.")]
+
+    def reparameterize(self) -> YS3AMLite0:
+        for m in self.modules():
+            if isinstance(m, RepConv):
+                m.reparameterize()
+        return self
+
+
+ARCHS = ("lite0", "lite")  # lite0: pretrained EfficientNet-Lite0 backbone; lite: the from-scratch YS3AM-lite
+
+
+def build_detector(arch: str = "lite0", width: float = 1.0, act: str = "hardswish", pretrained: bool = True,
+                   depth: int = 2):
+    if arch == "lite0":
+        return YS3AMLite0(width, act=act, pretrained=pretrained, depth=depth)
+    if arch == "lite":
+        return YS3AMLite(width, act=act)
+    raise ValueError(f"detector arch {arch!r}: expected one of {', '.join(ARCHS)}")
+
+
+class HardSwishQ(nn.Module):
+    """HardSwish written as x * clip(x + 3, 0, 6) / 6 for export: the same function as
+    nn.Hardswish, but as Add, Clip, Mul, Mul, which ORT's int8 QDQ graph runs as QLinearAdd (the
+    Clip folds into its output range) and QLinearMul, instead of a float HardSigmoid island
+    between DequantizeLinear and QuantizeLinear."""
+
+    def forward(self, x):
+        return x * torch.clamp(x + 3.0, 0.0, 6.0) * (1.0 / 6.0)
+
+
+def int8_friendly_activations(model: nn.Module) -> nn.Module:
+    """Swap every nn.Hardswish for `HardSwishQ` (in place; same outputs)."""
+    for name, child in model.named_children():
+        if isinstance(child, nn.Hardswish):
+            setattr(model, name, HardSwishQ())
+        else:
+            int8_friendly_activations(child)
+    return model
