@@ -29,6 +29,9 @@ from dataclasses import dataclass, field
 from firmware_bridge.protocol import (
     CAN_ERR_BUSOFF,
     CTRL_STATUS,
+    HOST_HEARTBEAT,
+    HOST_STATES,
+    STOP_RESUME,
     TARGET_REPLY,
     AliveCounters,
     ControllerStatus,
@@ -46,6 +49,8 @@ from firmware_bridge.protocol import (
 )
 from firmware_bridge.transport import Link, LinkError
 from firmware_bridge.worker import LinkWorker
+
+_ids = {StopResume: STOP_RESUME, HostHeartbeat: HOST_HEARTBEAT}
 
 
 @dataclass(frozen=True)
@@ -136,7 +141,12 @@ class ControllerClient(LinkWorker):
         self._pending: _Pending | None = None
         self._cond = threading.Condition()
         self._target_lock = threading.Lock()
+        self._tx_lock = threading.Lock()  # the alive counters are shared by the worker and the caller
+        # What the host heartbeat reports: `health()` when set (asked at every beat, so a stuck caller
+        # shows even though this thread still runs), else `host_state`; "stopping" once `stopping()`.
         self.host_state = "ok"
+        self.health: Callable[[], str] | None = None
+        self._stopping = False
 
     @property
     def link_up(self) -> bool:
@@ -153,14 +163,38 @@ class ControllerClient(LinkWorker):
     # --- commands --------------------------------------------------------------------------
     def stop(self, reason: int = 0) -> None:
         """Tell the controller to abort motion and clear its queue (also sent on shutdown)."""
-        self._send(encode_message(StopResume("stop", reason), self._tx_counters.take(0x080)))
+        self._send_message(StopResume("stop", reason))
+
+    def stopping(self) -> None:
+        """The host is shutting down: from now on (and at once) the heartbeat says `stopping`."""
+        self._stopping = True
+        self._beat()
 
     def resume(self) -> None:
         """The operator's explicit resume: clears the e-stop latch and asks the controller to resume."""
         with self._cond:
             self._estop = False
         self._event("resume", "e-stop latch cleared by resume()")
-        self._send(encode_message(StopResume("resume"), self._tx_counters.take(0x080)))
+        self._send_message(StopResume("resume"))
+
+    def latch_estop(self, why: str) -> None:
+        """Latch an e-stop from outside (one that outlived a restart): nothing is sent until `resume()`."""
+        self._latch_estop(why)
+
+    def current_host_state(self) -> str:
+        if self._stopping:
+            return "stopping"
+        if self.health is None:
+            return self.host_state
+        try:
+            state = self.health()
+        except Exception:  # noqa: BLE001 - a failing health check is itself a sign of trouble
+            self.counters["health_errors"] += 1
+            return "degraded"
+        return state if state in HOST_STATES else "degraded"
+
+    def _beat(self) -> None:
+        self._send_message(HostHeartbeat(self.current_host_state(), int(time.monotonic() - self._started)))
 
     def send_target(self, target) -> TargetOutcome:
         """`target`: a ys3am_edge.types.CutTarget (robot frame), or anything with the same fields."""
@@ -181,7 +215,8 @@ class ControllerClient(LinkWorker):
                 wt = WireTarget(wire_id, tuple(target.position_m), tuple(target.approach), target.radius_m,
                                 target.length_m, target.confidence, max(0.0, s.max_target_age_s - age))
                 try:
-                    frames = encode_target(wt, self._tx_counters)
+                    with self._tx_lock:
+                        frames = encode_target(wt, self._tx_counters)
                 except ProtocolError as err:
                     return self._outcome("not_sent", "invalid", wire_id, attempts, detail=str(err))
                 pending = _Pending(wire_id)
@@ -234,6 +269,11 @@ class ControllerClient(LinkWorker):
         return TargetOutcome(status, reason, wire_id, attempts, rtt, detail or reason)
 
     # --- background: heartbeat out, everything in ------------------------------------------
+    def _send_message(self, message) -> bool:
+        with self._tx_lock:
+            frame = encode_message(message, self._tx_counters.take(_ids[type(message)]))
+            return self._send(frame)
+
     def _send(self, frame: WireFrame) -> bool:
         try:
             self.link.send(frame)
@@ -271,8 +311,7 @@ class ControllerClient(LinkWorker):
         while self._running:
             now = time.monotonic()
             if now >= next_beat:
-                uptime = int(now - self._started)
-                self._send(encode_message(HostHeartbeat(self.host_state, uptime), self._tx_counters.take(0x130)))
+                self._beat()
                 next_beat = max(next_beat + period, now)
             if self._link_up and now - self._last_status > self.settings.link_timeout_s:
                 self._set_link(False, f"no controller status for {now - self._last_status:.2f} s")

@@ -108,6 +108,9 @@ class ControllerSimulator(LinkWorker):
         self.run()
 
     def __init__(self, link: Link, settings: SimulatorSettings | None = None, faults: Faults | None = None):
+        if link.hardware is not None:  # a stand-in must never answer in place of (or beside) a real arm
+            link.close()
+            raise LinkError(f"the controller simulator never opens a hardware interface: {link.hardware}")
         super().__init__(link)
         self.settings = settings or SimulatorSettings()
         self.faults = faults or Faults()
@@ -126,6 +129,7 @@ class ControllerSimulator(LinkWorker):
         self._estop = False
         self._was_bus_off = False
         self._host_seen = -1.0
+        self.host_state: str | None = None  # the last host state its heartbeat reported
         self._inbox: deque[tuple[float, WireFrame]] = deque()
         self._held: tuple[float, WireFrame] | None = None
         self._lock = threading.Lock()
@@ -212,6 +216,8 @@ class ControllerSimulator(LinkWorker):
         if lost and self._error != HOST_LOST:
             self._error = HOST_LOST
             self._abort()
+            self._rx_check.reset()  # a restarted host counts from 0 again: its first frame is not a duplicate
+            self._assembler = TargetAssembler()
             self.counters["host_lost"] += 1
         elif not lost and self._error == HOST_LOST:
             self._error = 0
@@ -245,6 +251,7 @@ class ControllerSimulator(LinkWorker):
             return
         if frame.arbitration_id == HOST_HEARTBEAT:
             self._host_seen = now
+            self.host_state = d.message.host_state
         elif frame.arbitration_id == STOP_RESUME:
             if d.message.command == "stop":
                 self.counters["stops"] += 1

@@ -76,7 +76,8 @@ def send_one(link: Link, settings: ClientSettings, target: TestTarget, link_wait
 
 def run_sim_controller(link: Link, settings: SimulatorSettings, faults: Faults, duration_s: float | None,
                        out=None) -> dict:
-    """Run the simulator in the foreground, printing one status line per second."""
+    """Run the simulator in the foreground, printing one status line per second; its counters and
+    the frames its link received and sent at the end."""
     out = out or sys.stdout
     sim = ControllerSimulator(link, settings, faults)
     sim.start()
@@ -93,7 +94,7 @@ def run_sim_controller(link: Link, settings: SimulatorSettings, faults: Faults, 
         pass
     finally:
         sim.close()
-    return dict(sim.counters)
+    return {**sim.counters, "frames_received": link.counters["rx"], "frames_sent": link.counters["tx"]}
 
 
 def bench_bridge(targets: int = 1000, load_seconds: float = 5.0, rate_hz: float = 10.0,

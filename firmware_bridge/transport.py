@@ -42,8 +42,36 @@ class LinkSettings:
     baudrate: int = 1_000_000
 
 
+SOFTWARE_CAN_INTERFACES = ("virtual", "udp_multicast")
+
+
+def hardware_reason(settings: LinkSettings) -> str | None:
+    """Why these settings may reach real hardware (a CAN adapter, a serial port), or None for a
+    software-only link: python-can's `virtual` (one process) or `udp_multicast` (processes on one
+    host), serial `loop://` or a pseudo-terminal (`/dev/pts/N`). The controller simulator runs
+    only on a software link."""
+    if settings.transport == "can":
+        if settings.interface in SOFTWARE_CAN_INTERFACES:
+            return None
+        return (f"CAN interface {settings.interface}:{settings.channel} may be a real bus (software buses: "
+                f"{', '.join(SOFTWARE_CAN_INTERFACES)})")
+    url = settings.serial_url
+    if url.startswith("loop://"):
+        return None
+    if not url.startswith(("/", ".")) and "://" in url:
+        return f"serial URL {url} may reach a real controller (software: loop:// or a pty /dev/pts/N)"
+    import os
+
+    if os.path.realpath(url).startswith("/dev/pts/"):
+        return None
+    return f"serial port {url} is not a pseudo-terminal (/dev/pts/N): it may be a real controller"
+
+
 class Link:
-    """Base class: counters, taps (every frame in and out), a lock so threads can share a link."""
+    """Base class: counters, taps (every frame in and out), a lock so threads can share a link.
+    `hardware` is None for a software-only link, else why it may reach real hardware."""
+
+    hardware: str | None = "unknown link type"
 
     def __init__(self, name: str):
         self.name = name
@@ -108,6 +136,7 @@ class CanLink(Link):
         import can
 
         super().__init__(f"can:{settings.interface}:{settings.channel}")
+        self.hardware = hardware_reason(settings)
         self._can = can
         self._fd = settings.fd
         kwargs = {"interface": settings.interface, "channel": settings.channel, "fd": settings.fd}
@@ -205,6 +234,7 @@ class SerialLink(Link):
         import serial
 
         super().__init__(f"serial:{settings.serial_url}")
+        self.hardware = hardware_reason(settings)
         self._serial_mod = serial
         try:
             # write_timeout: a controller that stops reading must not block the heartbeat or shutdown

@@ -133,6 +133,13 @@ def test_notify_ready_watchdog_status_and_sigterm_within_2_s(tmp_path):
     assert any("STOPPING=1" in m for m in got)
     s = json.loads((tmp_path / "s.json").read_text())
     assert s["stopped_by"] == "SIGTERM"
+    # the controller was told: the last host heartbeats on the bus (field log) say "stopping"
+    from firmware_bridge.protocol import HOST_HEARTBEAT, WireFrame, decode
+
+    beats = [decode(WireFrame(HOST_HEARTBEAT, bytes.fromhex(r["data"]))).message.host_state
+             for p in sorted(Path(s["fieldlog"]).glob("records-*.jsonl")) for r in map(json.loads, p.open())
+             if r["topic"] == "bus" and r["dir"] == "tx" and r["id"] == HOST_HEARTBEAT]
+    assert beats[0] == "ok" and beats[-1] == "stopping"
     # models are loaded before READY: nothing but status lines precede it
     first_ready = next(i for i, m in enumerate(got) if "READY=1" in m)
     assert all(m.startswith("STATUS=") for m in got[:first_ready])
@@ -149,16 +156,25 @@ def _free_port() -> int:
 
 def test_doctor_passes_on_the_embedded_default_and_fails_on_a_missing_device(tmp_path):
     r = subprocess.run([*CLI, "doctor"], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 0 and "6/6 checks passed" in r.stdout, r.stdout
-    cfg = tmp_path / "h.toml"
-    cfg.write_text('[camera]\nsource = "recording"\nrecording_path = "/nonexistent.db3"\n'
-                   '[bridge]\ntransport = "serial"\nserial_url = "/dev/ys3am-nonexistent"\n')
+    assert r.returncode == 0 and "8/8 checks passed" in r.stdout, r.stdout
+    assert "[ok  ] safety interlock: synthetic source (sim) -> simulated controller" in r.stdout
+    cfg = tmp_path / "h.toml"  # the harvester's shape (live camera, real controller) with nothing plugged in
+    cfg.write_text('[camera]\nsource = "realsense"\nserial = "000000000000"\n'
+                   '[bridge]\nsimulate_controller = false\ntransport = "serial"\n'
+                   'serial_url = "/dev/ys3am-nonexistent"\n')
     r = subprocess.run([*CLI, "doctor", "--config", str(cfg)], capture_output=True, text=True, timeout=60)
     assert r.returncode == 1
     lines = r.stdout.splitlines()
     assert any(ln.startswith("[FAIL] camera") for ln in lines)
     assert any(ln.startswith("[FAIL] controller link") and "/dev/ys3am-nonexistent" in ln for ln in lines)
-    assert "4/6 checks passed" in r.stdout
+    assert any(ln.startswith("[ok  ] safety interlock: live source (realsense) -> real controller") for ln in lines)
+    assert any(ln.startswith("[FAIL] hand-eye: [hand_eye] is the uncalibrated placeholder") for ln in lines)
+    assert "5/8 checks passed" in r.stdout
+    rec = tmp_path / "r.toml"
+    rec.write_text('[camera]\nsource = "recording"\nrecording_path = "/nonexistent.db3"\n')
+    r = subprocess.run([*CLI, "doctor", "--config", str(rec)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and any(ln.startswith("[FAIL] camera: recording /nonexistent.db3")
+                                     for ln in r.stdout.splitlines())
 
 
 def test_harvester_config_is_valid():
@@ -222,20 +238,21 @@ def test_recording_with_a_real_controller_is_refused(tmp_path):
     f.write_text(f'[camera]\nsource = "recording"\nrecording_path = "{rec}"\n[bridge]\nsimulate_controller = false\n')
     r = subprocess.run([*CLI, "run", "--config", str(f), "--duration", "1"], capture_output=True, text=True,
                        timeout=60)
-    assert r.returncode == 2 and "replay only against the controller simulator" in r.stderr
+    assert r.returncode == 2 and "safety interlock" in r.stderr and "not a live camera" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
 
 
 def test_estop_latch_survives_and_bridge_resume_clears_it(tmp_path):
-    from ys3am_edge.runtime.main import EstopLatch
+    from ys3am_edge.runtime.estop import Estop
 
     cfg = small_config(tmp_path)
-    latch = EstopLatch(tmp_path / "out" / "estop.latched")
-    assert not latch.latched()
-    latch.set("controller reports e-stop")
-    assert EstopLatch(latch.path).latched() and EstopLatch(latch.path).was_set  # what a restart sees
+    latch = Estop(tmp_path / "out" / "estop.latched")
+    assert not latch.latched
+    latch.seen("controller reports e-stop")
+    assert Estop(latch.path).latched  # what a restart sees
     r = subprocess.run([*CLI, "bridge", "resume", "--config", str(cfg)], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and "e-stop latch cleared" in r.stdout and "controller reports e-stop" in r.stdout
-    assert not latch.latched()
+    assert not latch.path.exists() and latch.poll() and not latch.latched
     r = subprocess.run([*CLI, "bridge", "resume", "--config", str(cfg)], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and "no e-stop latched" in r.stdout
 

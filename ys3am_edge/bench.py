@@ -199,8 +199,8 @@ def bench_loop(frames: int = 60, max_spears: int = 10, seed: int = 3000, live_se
     client.wait_link_up(2.0)
 
     def new_loop(source):
-        selector = TargetSelector(SelectionRules.from_config(cfg.harvest), HandEye.from_config(cfg.hand_eye),
-                                  workspace(cfg.bridge))
+        selector = TargetSelector(SelectionRules.from_config(cfg.harvest, perception.card),
+                                  HandEye.from_config(cfg.hand_eye), workspace(cfg.bridge))
         return HarvestLoop(source, perception, params_from_config(cfg), selector, client)
 
     loop = new_loop(None)

@@ -88,13 +88,23 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--summary-json", type=Path, metavar="PATH", help="write the run summary here")
     run.add_argument("--out", type=Path, help="output folder (default: config run.output_dir)")
 
-    mdl = sub.add_parser("models", help="model files: write a model card for an external ONNX export")
+    mdl = sub.add_parser("models", help="model files: write a model card for an external ONNX export, choose "
+                         "the operating threshold")
     msub = mdl.add_subparsers(dest="models_command", metavar="ACTION")
     msub.required = True
     mcard = msub.add_parser("card", help="write NAME.json (sha256, input, outputs) beside an external ONNX model "
                             "so the runtime accepts it")
     mcard.add_argument("model", type=Path)
     mcard.add_argument("--note", default="external export", help="what it is and where it came from")
+    mthr = msub.add_parser("threshold", help="choose the detector's operating threshold on labelled images and "
+                           "(with --write) put it into the model card, where the runtime takes its default "
+                           "models.confidence and harvest.min_confidence from")
+    mthr.add_argument("--model", type=Path, required=True, help="detector .onnx (its card beside it)")
+    mthr.add_argument("--data", required=True, help="DIR[,DIR...] or COCO JSON with labels (e.g. a valid split)")
+    mthr.add_argument("--rule", default="best-f1", help="best-f1 (default), 'precision>=P' or 'recall>=R'")
+    mthr.add_argument("--iou", type=_float_in(0.05, 0.95), default=0.5, help="IoU for a match")
+    mthr.add_argument("--write", action="store_true", help="write operating_threshold into the model card")
+    mthr.add_argument("--json", action="store_true", help="print the operating_threshold object as JSON")
 
     doc = sub.add_parser("doctor", help="check camera, controller link, models, disk and config; one line each")
     doc.add_argument("--config", type=Path, help="TOML config file (default: the embedded default)")
@@ -148,9 +158,15 @@ def build_parser() -> argparse.ArgumentParser:
     ed.add_argument("--data", required=True, help="DIR[,DIR...] or COCO JSON")
     ed.add_argument("--model", type=Path, default=Path("models/ys3am-lite-320-int8.onnx"))
     ed.add_argument("--iou", type=_float_in(0.05, 0.95), default=0.5, help="IoU for precision/recall")
-    ed.add_argument("--conf", type=_float_in(0.0, 1.0), default=0.5, help="confidence for precision/recall")
+    ed.add_argument("--conf", type=_float_in(0.0, 1.0), help="confidence for precision/recall (default: the "
+                    "model card's operating_threshold, else 0.5)")
     ed.add_argument("--segmenter", type=Path, help="also score masks (mask_miou) with this segmenter")
     ed.add_argument("--json", action="store_true")
+    ed.add_argument("--report", type=Path, metavar="DIR", help="also write pr.png, worst-misses.png, "
+                    "worst-false-positives.png, per-image.csv and report.md into DIR")
+    ed.add_argument("--corrections", type=Path, help="reviewed false positives (JSON, see "
+                    "docs/label-corrections/): adds the label-corrected precision")
+    ed.add_argument("--worst", type=_int_in(1, 100), default=12, help="images per overlay sheet of --report")
     ec = esub.add_parser("completion", help="depth completion: ours vs IP_BASIC vs librealsense hole filling")
     ec.add_argument("--frames", type=_int_in(1, 5000), default=20)
     ec.add_argument("--seed", type=_int_in(0, 2**31 - 1), default=7)
@@ -172,6 +188,21 @@ def build_parser() -> argparse.ArgumentParser:
     td.add_argument("--init", type=Path, help="start from this checkpoint's weights (fine-tune), new schedule")
     td.add_argument("--act", choices=("hardswish", "relu6"), default="hardswish",
                     help="activation: the paper's HardSwish, or ReLU6 (int8-friendly)")
+    td.add_argument("--arch", choices=("lite0", "lite"), default="lite0",
+                    help="lite0: pretrained EfficientNet-Lite0 backbone (default); lite: YS3AM-lite from scratch")
+    td.add_argument("--freeze-blocks", type=_int_in(0, 16), default=3,
+                    help="lite0: keep the stem and this many first backbone blocks frozen (CPU time)")
+    td.add_argument("--mosaic", type=_float_in(0.0, 1.0), default=0.3, help="probability of a 2x2 mosaic")
+    td.add_argument("--ignore", type=Path, help="ignore regions (JSON from `train ignore-regions`): no "
+                    "background loss on unlabelled spears a teacher found")
+
+    ti = tsub.add_parser("ignore-regions", help="a teacher's confident detections no label explains -> ignore "
+                         "regions for `train detector --ignore` (no torch needed)")
+    ti.add_argument("--teacher", type=Path, required=True, help="the teacher detector (ONNX)")
+    ti.add_argument("--data", required=True, help="DIR[,DIR...]: the training data")
+    ti.add_argument("--out", type=Path, required=True, help="JSON file to write")
+    ti.add_argument("--conf", type=_float_in(0.05, 0.99), default=0.5, help="teacher score at least this")
+    ti.add_argument("--iou", type=_float_in(0.0, 1.0), default=0.3, help="explained by a label at this IoU")
 
     ts = tsub.add_parser("segmenter", help="the box-prompted segmenter")
     ts.add_argument("--data", required=True, help="DIR[,DIR...]: YOLO-seg folders or COCO JSON")
@@ -183,6 +214,9 @@ def build_parser() -> argparse.ArgumentParser:
     ts.add_argument("--seed", type=_int_in(0, 2**31 - 1), default=0)
     ts.add_argument("--max-steps", type=_int_in(0, 10**9), default=0)
     ts.add_argument("--no-resume", action="store_true")
+    ts.add_argument("--context", action="store_true", help="a fifth input channel with the frame's other boxes "
+                    "(separates touching spears)")
+    ts.add_argument("--lr", dest="seg_lr", type=_float_in(1e-5, 1.0), default=3e-3, help="learning rate")
 
     ex = sub.add_parser("export", help="export a trained model to ONNX (fp32 and int8) with model cards")
     xsub = ex.add_subparsers(dest="export_command", metavar="MODEL")
@@ -264,8 +298,25 @@ def _cmd_config(args) -> int:
         print(f"{args.file}: ok")
         return 0
     cfg = load_config(args.file)
-    sys.stdout.write(render_toml(cfg, comments=not args.no_comments))
+    sys.stdout.write(render_toml(cfg, comments=not args.no_comments, effective=_effective_thresholds(cfg)))
     return 0
+
+
+def _effective_thresholds(cfg: Config) -> dict:
+    """The confidences in use and where they come from (the detector card may set them), for `config show`;
+    a detector that cannot be found or checked is said so, not fatal here (`doctor` checks models)."""
+    from ys3am_edge.perception.operating import effective_thresholds
+    from ys3am_edge.perception.session import load_card
+    from ys3am_edge.runtime.perception import resolve_model
+
+    try:
+        path = resolve_model(cfg.models.detector)
+        card = load_card(path, require=False)
+        where = f"detector model card {path.with_suffix('.json').name}"
+        return effective_thresholds(cfg.models, cfg.harvest, card, where)
+    except UserError as err:
+        return {k: {"value": v["value"], "source": f"{v['source']}; detector card not read: {err}"}
+                for k, v in effective_thresholds(cfg.models, cfg.harvest, None).items()}
 
 
 def _cmd_sim(args) -> int:
@@ -349,6 +400,13 @@ def cv2_write(path: Path, img) -> None:
 
 
 def _cmd_train(args) -> int:
+    if args.train_command == "ignore-regions":
+        from ys3am_edge.train.teacher import ignore_regions
+
+        if not args.teacher.is_file():
+            raise UserError(f"--teacher {args.teacher}: no such file")
+        print(json.dumps(ignore_regions(args.data, args.teacher, args.out, args.conf, args.iou)))
+        return 0
     try:
         from ys3am_edge.train.detector import TrainConfig, train_detector
         from ys3am_edge.train.segmenter import SegConfig, train_segmenter
@@ -358,11 +416,12 @@ def _cmd_train(args) -> int:
         if args.crop % 4:
             raise UserError(f"train segmenter: --crop {args.crop} must be a multiple of 4")
         scfg = SegConfig(epochs=args.epochs, batch=args.batch, seed=args.seed, max_steps=args.max_steps,
-                         crop=args.crop, channels=args.channels)
+                         crop=args.crop, channels=args.channels, context=args.context, lr=args.seg_lr)
         print(json.dumps(train_segmenter(args.data, args.out, scfg, resume=not args.no_resume)))
         return 0
     cfg = TrainConfig(size=args.size, epochs=args.epochs, batch=args.batch, seed=args.seed, max_steps=args.max_steps,
-                      lr=args.lr, init=str(args.init) if args.init else "", act=args.act)
+                      lr=args.lr, init=str(args.init) if args.init else "", act=args.act, arch=args.arch,
+                      freeze_blocks=args.freeze_blocks, mosaic=args.mosaic, ignore=str(args.ignore or ""))
     if args.size % 32:
         raise UserError(f"train: --size {args.size} must be a multiple of 32")
     report = train_detector(args.data, args.out, cfg, resume=not args.no_resume)
@@ -374,6 +433,7 @@ def _cmd_export(args) -> int:
     try:
         from ys3am_edge.train.export import (
             ATTRIBUTION,
+            BACKBONE_PROVENANCE,
             CONTRACT,
             export_onnx,
             load_checkpoint,
@@ -395,12 +455,19 @@ def _cmd_export(args) -> int:
         fp32, int8 = Path(f"{args.out}-fp32.onnx"), Path(f"{args.out}-int8.onnx")
         seg_cfg = torch.load(args.checkpoint, weights_only=False).get("config", {})
         crop = seg_cfg.get("crop", 64)
+        context = bool(seg_cfg.get("context", False))
         export_segmenter(args.checkpoint, fp32)
-        n = quantize_segmenter_int8(fp32, int8, args.calib, args.calib_crops, crop)
+        decomposed = Path(f"{args.out}-fp32.int8src.onnx")
+        export_segmenter(args.checkpoint, decomposed, int8_friendly=True)
+        try:
+            n = quantize_segmenter_int8(decomposed, int8, args.calib, args.calib_crops, crop, context)
+        finally:
+            decomposed.unlink(missing_ok=True)
         rep = args.checkpoint.parent / "report.json"
         common = {"model": "box-prompted segmenter", "input_size": crop, "classes": ["asparagus_spear"],
-                  "contract": {"input": f"[B, 4, {crop}, {crop}]: RGB crop of the box grown by 15 % (at least "
-                               "3 px), resized, in [0, 1], plus a channel that is 1 inside the box",
+                  "contract": {"input": f"[B, {5 if context else 4}, {crop}, {crop}]: RGB crop of the box grown by "
+                               "15 % (at least 3 px), resized, in [0, 1], plus a channel that is 1 inside the box"
+                               + (" and one that is 1 inside the frame's other boxes" if context else ""),
                                "output": f"[B, 1, {crop}, {crop}] mask probabilities; resize to the crop and paste"},
                   "training_config": seg_cfg,
                   "training": {"data": args.data_note or "see train.log", "attribution": ATTRIBUTION},
@@ -415,22 +482,32 @@ def _cmd_export(args) -> int:
         raise UserError(f"export: --size {size} must be a multiple of 32")
     fp32 = Path(f"{args.out}-fp32.onnx")
     int8 = Path(f"{args.out}-int8.onnx")
-    export_onnx(model, size, fp32)
+    # fp32 keeps HardSwish as one op (ORT fuses it into the convolution); the int8 copy is quantized
+    # from the same weights written as x * clip(x + 3, 0, 6) / 6, which stays int8 end to end.
+    export_onnx(model, size, fp32, int8_friendly=False)
+    decomposed = Path(f"{args.out}-fp32.int8src.onnx")
+    export_onnx(model, size, decomposed, int8_friendly=True)
     imgs = [s.image for s in read_any(args.calib).samples]
     imgs = imgs[:: max(len(imgs) // args.calib_images, 1)][: args.calib_images]
-    quantize_int8(fp32, int8, imgs, size)
+    try:
+        quantize_int8(decomposed, int8, imgs, size)
+    finally:
+        decomposed.unlink(missing_ok=True)
     report = {}
     rep = args.checkpoint.parent / "report.json"
     if rep.exists():
         report = json.loads(rep.read_text())
-    common = {"model": f"YS3AM-lite detector ({cfg.get('act', 'hardswish')})", "input_size": size,
-              "classes": ["asparagus_spear"],
-              "contract": CONTRACT, "training": {"config": cfg, "data": args.data_note or "see train.log",
-                                                 "attribution": ATTRIBUTION},
+    arch = cfg.get("arch", "lite")
+    common = {"model": (f"YS3AM-Lite0 detector (EfficientNet-Lite0 backbone, {cfg.get('act', 'hardswish')} neck)"
+                        if arch == "lite0" else f"YS3AM-lite detector ({cfg.get('act', 'hardswish')})"),
+              "input_size": size, "classes": ["asparagus_spear"], "contract": CONTRACT,
+              "training": {"config": cfg, "data": args.data_note or "see train.log", "attribution": ATTRIBUTION},
               "metrics": {"validation_at_training": report}}
+    if arch == "lite0":
+        common["provenance"] = BACKBONE_PROVENANCE
     write_card(fp32, precision="fp32", **common)
     write_card(int8, precision="int8 static QDQ, per-channel weights, MinMax calibration on "
-               f"{len(imgs)} training images", **common)
+               f"{len(imgs)} training images; HardSwish as Add/Clip/Mul (QLinearAdd, QLinearMul)", **common)
     print(f"wrote {fp32} and {int8} with their model cards")
     return 0
 
@@ -451,21 +528,61 @@ def _cmd_data(args) -> int:
     return 0
 
 
+def _eval_conf(model: Path, conf: float | None) -> tuple[float, str]:
+    """`--conf` when given, else the model card's operating threshold, else 0.5; and where it came from."""
+    from ys3am_edge.perception.operating import card_conf
+    from ys3am_edge.perception.session import card_path, load_card
+
+    if conf is not None:
+        return conf, "--conf"
+    card = load_card(model, require=False)
+    c = card_conf(card, f"model card {card_path(model)}")
+    if c is not None:
+        return c, f"the model card's operating_threshold ({card['operating_threshold'].get('rule', 'no rule')})"
+    return 0.5, "default: the model has no card operating_threshold"
+
+
 def _cmd_eval(args) -> int:
     if args.eval_command == "detect":
-        from ys3am_edge.eval.detect import eval_detect
+        from ys3am_edge.eval.detect import run_detector, summarise
 
-        res = eval_detect(args.data, args.model, args.iou, args.conf, segmenter=args.segmenter)
+        conf, conf_source = _eval_conf(args.model, args.conf)
+        if args.report is not None:
+            from ys3am_edge.eval.report import check_writable, write_report
+
+            check_writable(args.report)
+        run = run_detector(args.data, args.model, conf, segmenter=args.segmenter)
+        res = summarise(run, args.iou, conf)
+        res["conf_source"] = conf_source
+        if args.corrections is not None:
+            from ys3am_edge.eval.corrections import corrected_precision, read_corrections
+
+            res.update(corrected_precision(run, read_corrections(args.corrections), args.iou, conf))
+        if args.report is not None:
+            files = write_report(args.report, run, res, model=args.model, data=args.data, conf_source=conf_source,
+                                 worst=args.worst)
+            res["report"] = {k: str(v) for k, v in files.items()}
         if args.json:
             print(json.dumps(res))
         else:
+            def ap(v):
+                return "n/a" if v is None else f"{v:.4f}"
             print(f"{res['images']} images, {res['instances']} instances: P {res['precision']:.4f} "
-                  f"R {res['recall']:.4f} F1 {res['f1']:.4f} mAP50 {res['map50']:.4f} mAP20 {res['map20']:.4f} "
-                  f"(IoU {res['iou']}, conf {res['conf']})")
+                  f"R {res['recall']:.4f} F1 {res['f1']:.4f} mAP50 {ap(res['map50'])} mAP20 {ap(res['map20'])} "
+                  f"(IoU {res['iou']}, conf {res['conf']}: {conf_source}; TP {res['tp']} FP {res['fp']} "
+                  f"FN {res['fn']})")
+            if res["unreadable_images"]:
+                print(f"  {res['unreadable_images']} images could not be read and were left out")
+            if res.get("corrected_precision") is not None:
+                print(f"  label-corrected P {res['corrected_precision']:.4f}: {res['fp_unlabelled_spears']} false "
+                      f"positives are unlabelled spears ({args.corrections}), {res['fp_remaining']} remain "
+                      f"({res['fp_in_unreviewed_images']} in images not reviewed)")
             if res.get("mask_miou") is not None:
                 print(f"  mask mIoU {res['mask_miou']:.4f} over {res['mask_instances']} matched spears")
             for row in res["per_conf"]:
                 print(f"  conf {row['conf']:.1f}: P {row['precision']:.4f} R {row['recall']:.4f} F1 {row['f1']:.4f}")
+            if args.report is not None:
+                print(f"  report: {files['md']} (pr.png, worst-misses.png, worst-false-positives.png, per-image.csv)")
         return 0
     if args.eval_command == "completion":
         from ys3am_edge.eval import completion
@@ -588,11 +705,35 @@ def _cmd_bench(args) -> int:
     return 0
 
 
+def _cmd_models_threshold(args) -> int:
+    from ys3am_edge.eval.detect import pooled, run_detector
+    from ys3am_edge.eval.threshold import operating_threshold, parse_rule, write_into_card
+    from ys3am_edge.perception.session import card_path, load_card
+
+    parse_rule(args.rule)  # a bad rule fails before the detector runs
+    if args.write:
+        load_card(args.model, require=True)  # the card must exist and match the model before minutes of work
+    run = run_detector(args.data, args.model, conf=0.5)
+    scores, hits, n_gt = pooled(run.per_image(), args.iou)
+    ot = operating_threshold(scores, hits, n_gt, args.rule, args.iou, args.data, len(run.images))
+    if args.json:
+        print(json.dumps(ot))
+    else:
+        print(f"operating threshold conf {ot['conf']:g}: P {ot['precision']:.4f} R {ot['recall']:.4f} "
+              f"F1 {ot['f1']:.4f} (TP {ot['tp']} FP {ot['fp']} FN {ot['fn']}; {ot['rule']}; {ot['chosen_on']})")
+    if args.write:
+        write_into_card(args.model, ot)
+        print(f"wrote operating_threshold into {card_path(args.model)}", file=sys.stderr if args.json else sys.stdout)
+    return 0
+
+
 def _cmd_models(args) -> int:
     import datetime as dt
 
     from ys3am_edge.perception.session import card_path, sha256_of
 
+    if args.models_command == "threshold":
+        return _cmd_models_threshold(args)
     m = args.model
     if not m.is_file():
         raise UserError(f"{m}: no such file")

@@ -99,15 +99,13 @@ def run(args) -> int:
     from ys3am_edge.runtime.bridge import client_settings, simulator_settings
 
     if args.bridge_command == "resume":
-        latch = Path(load_config(args.config).run.output_dir) / "estop.latched"
-        if not latch.exists():
+        from ys3am_edge.runtime.estop import clear_latch, latch_path
+
+        latch = latch_path(load_config(args.config))
+        why = clear_latch(latch)
+        if why is None:
             print(f"no e-stop latched ({latch} does not exist)")
             return 0
-        why = latch.read_text().strip()
-        try:
-            latch.unlink()
-        except OSError as err:
-            raise UserError(f"cannot clear the e-stop latch {latch}: {err}") from None
         print(f"e-stop latch cleared ({why}); the running service resumes the controller")
         return 0
     cfg, ls = _settings(args)
@@ -146,6 +144,19 @@ def run(args) -> int:
           f"({ls.interface + ':' + ls.channel if ls.transport == 'can' else ls.serial_url}), "
           f"cycle {settings.cycle_time_s:g} s, faults: "
           f"{', '.join(f'{k}={v}' for k, v in args.fault) or 'none'}", flush=True)
+    from firmware_bridge.transport import hardware_reason
+
+    hw = hardware_reason(ls)
+    if hw is not None:  # checked before anything opens; the simulator itself refuses such a link too
+        if cable is not None:
+            cable.close()
+        raise UserError(f"the controller simulator never opens a hardware interface: {hw}")
+    import signal
+
+    def _terminate(_signum, _frame):  # SIGTERM (systemd, kill) ends it like Ctrl-C: with its summary
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, _terminate)
     try:
         counters = tools.run_sim_controller(_open(ls), settings, faults, args.duration)
     finally:

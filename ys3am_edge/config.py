@@ -27,9 +27,16 @@ RESOLUTIONS = ("640x480", "848x480", "1280x720")
 AUGMENTATIONS = ("gamma", "blur", "noise", "fog", "rain")
 
 
+# Used when neither the config nor the detector's model card (`operating_threshold`) gives a value.
+CONFIDENCE_FALLBACK = 0.3  # models.confidence
+MIN_CONFIDENCE_FALLBACK = 0.4  # harvest.min_confidence
+
+
 def _f(default: Any, help: str, *, range: tuple[float, float] | None = None,
-       choices: tuple | None = None, factory: Any = None) -> Any:
-    meta = {"help": help, "range": range, "choices": choices}
+       choices: tuple | None = None, factory: Any = None, unset: str | None = None) -> Any:
+    """A config field. `unset`: the key is optional (default None = not set) and this says what is
+    used instead; set in the file, the value given wins."""
+    meta = {"help": help, "range": range, "choices": choices, "unset": unset}
     if factory is not None:
         return field(default_factory=factory, metadata=meta)
     return field(default=default, metadata=meta)
@@ -83,7 +90,9 @@ class HarvestConfig:
                              "25-28 cm for the domestic market)", range=(0.0, 1.0))
     max_cut_uncertainty_m: float = _f(0.02, "skip spears whose cut point is less certain than this",
                                       range=(0.001, 0.5))
-    min_confidence: float = _f(0.4, "skip spears the detector is less sure of", range=(0.0, 1.0))
+    min_confidence: float | None = _f(
+        None, "skip spears the detector is less sure of", range=(0.0, 1.0),
+        unset=f"the detector model card's operating_threshold.conf, else {MIN_CONFIDENCE_FALLBACK}")
     resend_radius_m: float = _f(0.02, "a spear within this of one already accepted by the controller is "
                                 "the same spear: not sent again", range=(0.0, 0.5))
     resend_after_s: float = _f(10.0, "...unless that acceptance is older than this", range=(0.0, 3600.0))
@@ -146,7 +155,12 @@ class CameraConfig:
 
 @dataclass
 class ModelsConfig:
-    """The ONNX models (each with its model card beside it)."""
+    """The ONNX models (each with its model card beside it).
+
+    `confidence` here and `harvest.min_confidence` are optional: left out, both take the detector
+    card's `operating_threshold.conf` (chosen on labelled images by `ys3am-edge models threshold
+    --write`), or the fallbacks 0.3 / 0.4 when the card has none; set in the file, the file wins.
+    `config show` prints the value in use and where it came from (ys3am_edge/perception/operating.py)."""
 
     detector: str = _f("models/ys3am-lite-320-int8.onnx", "detector model (relative paths: from the "
                        "package's install folder first, then the working directory)")
@@ -155,7 +169,9 @@ class ModelsConfig:
     detector_threads: int = _f(1, "intra-op threads of the detector session (int8 at 320 px: 1 thread is "
                                "faster than 2 on a 2-core CPU, measured by `bench loop`)", range=(1, 64))
     segmenter_threads: int = _f(2, "intra-op threads of the segmenter session (one batch of crops)", range=(1, 64))
-    confidence: float = _f(0.3, "detections below this score are dropped", range=(0.01, 0.99))
+    confidence: float | None = _f(
+        None, "detections below this score are dropped", range=(0.01, 0.99),
+        unset=f"the detector model card's operating_threshold.conf, else {CONFIDENCE_FALLBACK}")
     iou: float = _f(0.5, "non-maximum suppression IoU", range=(0.05, 0.95))
     max_spears: int = _f(20, "at most this many detections (highest scores) go on to segmentation",
                          range=(1, 200))
@@ -287,7 +303,7 @@ def _build(cls: type, data: dict, prefix: str) -> Any:
         path = f"{prefix}{key}"
         if key not in fields:
             raise UserError(f"config: unknown key {path!r}; allowed here: {', '.join(fields)}")
-        tp = hints[key]
+        tp = _plain(hints[key])
         if dataclasses.is_dataclass(tp):
             kwargs[key] = _build(tp, value, path + ".")
         else:
@@ -296,8 +312,13 @@ def _build(cls: type, data: dict, prefix: str) -> Any:
 
 
 def parse_config(data: dict) -> Config:
-    """Validate a TOML-like dict into a Config (defaults for what is absent)."""
-    return _build(Config, data, "")
+    """Validate a TOML-like dict into a Config (defaults for what is absent), then the rules that
+    span several keys (`config_rules`: ordered ranges, source <-> path, the safety interlock)."""
+    from ys3am_edge.config_rules import check
+
+    cfg = _build(Config, data, "")
+    check(cfg)
+    return cfg
 
 
 def load_config(path: str | Path | None) -> Config:
@@ -336,28 +357,47 @@ HEADER = """\
 # ys3am-edge configuration (TOML). Every key is optional: what is left out takes the default shown.
 # Unknown keys, wrong types and out-of-range values are rejected at start-up, naming the key.
 # Check a file with `ys3am-edge config check FILE`; print the effective config with `config show FILE`.
-# This file is generated by `ys3am-edge config show` and is tested to match it.
+# This file is generated by `ys3am-edge config show` and is tested to match it (`config show` also
+# says, for a key left unset, the value in use and where it comes from).
 
 """
 
 
-def render_toml(cfg: Any, comments: bool = True) -> str:
-    """The config as TOML; with `comments`, each key is preceded by its help and allowed values."""
-    return (HEADER if comments else "") + _render_table(cfg, comments, "")
+def _plain(tp: Any) -> Any:
+    """`float | None` (an optional key) -> float; other types unchanged."""
+    args = [a for a in getattr(tp, "__args__", ()) if a is not type(None)]
+    return args[0] if len(args) == 1 and type(None) in getattr(tp, "__args__", ()) else tp
 
 
-def _render_table(cfg: Any, comments: bool, _prefix: str) -> str:
+def render_toml(cfg: Any, comments: bool = True, effective: dict[str, dict] | None = None) -> str:
+    """The config as TOML; with `comments`, each key is preceded by its help and allowed values.
+    A key that is not set is left out, or with `comments` written as a comment saying what is used
+    instead; `effective` ({"models.confidence": {"value", "source"}, ...}) adds the value in use and
+    where it came from."""
+    return (HEADER if comments else "") + _render_table(cfg, comments, "", effective or {})
+
+
+def _render_table(cfg: Any, comments: bool, _prefix: str, effective: dict | None = None) -> str:
     hints = get_type_hints(type(cfg))
     scalars, tables = [], []
     for f in dataclasses.fields(cfg):
         value = getattr(cfg, f.name)
-        tp = hints[f.name]
+        tp = _plain(hints[f.name])
         if dataclasses.is_dataclass(tp):
             tables.append((f, value))
             continue
+        unset, eff = f.metadata.get("unset"), (effective or {}).get(f"{_prefix}{f.name}")
         if comments:
-            scalars.append(f"# {f.metadata['help']} ({_describe_allowed(tp, dict(f.metadata))})")
+            opt = f"; optional, not set: {unset}" if unset else ""
+            scalars.append(f"# {f.metadata['help']} ({_describe_allowed(tp, dict(f.metadata))}{opt})")
+        if value is None:
+            if comments:
+                scalars.append(f"# {f.name} is not set" + (f": {_toml_value(eff['value'])} from the {eff['source']}"
+                                                           if eff else ""))
+            continue
         scalars.append(f"{f.name} = {_toml_value(value)}")
+        if comments and eff and unset:
+            scalars.append("# (set here: the model card's operating threshold is not used)")
     out = []
     if scalars:
         if _prefix:
@@ -367,5 +407,5 @@ def _render_table(cfg: Any, comments: bool, _prefix: str) -> str:
     for f, value in tables:
         if comments:
             out.append(f"# --- {_prefix}{f.name}: {f.metadata['help']}")
-        out.append(_render_table(value, comments, f"{_prefix}{f.name}."))
+        out.append(_render_table(value, comments, f"{_prefix}{f.name}.", effective))
     return "\n".join(out).rstrip("\n") + "\n"

@@ -27,8 +27,14 @@ class SelectionRules:
     resend_after_s: float = 10.0
 
     @classmethod
-    def from_config(cls, h) -> SelectionRules:
-        return cls(h.min_length_m, h.max_cut_uncertainty_m, h.min_confidence, h.resend_radius_m, h.resend_after_s)
+    def from_config(cls, h, detector_card: dict | None = None) -> SelectionRules:
+        """`[harvest]` rules; `min_confidence` not set there: the detector card's operating threshold
+        (pass the card), else MIN_CONFIDENCE_FALLBACK."""
+        from ys3am_edge.config import MIN_CONFIDENCE_FALLBACK
+        from ys3am_edge.perception.operating import resolve
+
+        conf, _ = resolve(h.min_confidence, detector_card, MIN_CONFIDENCE_FALLBACK)
+        return cls(h.min_length_m, h.max_cut_uncertainty_m, conf, h.resend_radius_m, h.resend_after_s)
 
 
 @dataclass

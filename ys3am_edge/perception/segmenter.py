@@ -1,8 +1,10 @@
 """Box-prompted segmenter on ONNX Runtime: the paper's SAM stage sized for the edge.
 
 Each box is grown by a margin, cropped, resized to a fixed CROP x CROP and stacked with a fourth
-channel marking the box inside the crop (the prompt); all boxes of a frame go through one batched
-call; each mask is resized back and pasted at full resolution.
+channel marking the box inside the crop (the prompt) and, for models with five input channels, a
+fifth marking the *other* boxes of the frame inside the crop (the neighbours in a cluster: what the
+mask must not bleed into); all boxes of a frame go through one batched call; each mask is resized
+back and pasted at full resolution.
 """
 
 from __future__ import annotations
@@ -18,9 +20,16 @@ CROP = 48  # default crop side; a model's own input size wins at run time
 MARGIN = 0.15
 
 
-def crop_boxes(rgb: np.ndarray, boxes: np.ndarray, crop: int = CROP, margin: float = MARGIN
-               ) -> tuple[np.ndarray, np.ndarray]:
-    """(B,4,crop,crop) float32 inputs and the (B,4) integer crop windows [x0, y0, x1, y1]."""
+def _box_in_crop(box, x0, y0, sx, sy, crop) -> tuple[int, int, int, int]:
+    bx0, by0 = int((box[0] - x0) * sx), int((box[1] - y0) * sy)
+    bx1, by1 = int(np.ceil((box[2] - x0) * sx)), int(np.ceil((box[3] - y0) * sy))
+    return max(bx0, 0), max(by0, 0), min(bx1, crop), min(by1, crop)
+
+
+def crop_boxes(rgb: np.ndarray, boxes: np.ndarray, crop: int = CROP, margin: float = MARGIN,
+               context: bool = False, others: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(B,4 or 5,crop,crop) float32 inputs and the (B,4) integer crop windows [x0, y0, x1, y1].
+    With `context`, channel 4 marks the other boxes (`others`, default: the rest of `boxes`)."""
     h, w = rgb.shape[:2]
     boxes = np.asarray(boxes, float).reshape(-1, 4)
     bw = np.maximum(boxes[:, 2] - boxes[:, 0], 1.0)
@@ -31,16 +40,21 @@ def crop_boxes(rgb: np.ndarray, boxes: np.ndarray, crop: int = CROP, margin: flo
     win[:, [0, 2]] = win[:, [0, 2]].clip(0, w)
     win[:, [1, 3]] = win[:, [1, 3]].clip(0, h)
     win = win.astype(np.int64)
-    x = np.zeros((len(boxes), 4, crop, crop), np.float32)
+    x = np.zeros((len(boxes), 5 if context else 4, crop, crop), np.float32)
     for i, (x0, y0, x1, y1) in enumerate(win):
         if x1 - x0 < 1 or y1 - y0 < 1:
             continue
         patch = cv2.resize(rgb[y0:y1, x0:x1], (crop, crop), interpolation=cv2.INTER_LINEAR)
         x[i, :3] = patch.transpose(2, 0, 1) * np.float32(1 / 255)
         sx, sy = crop / (x1 - x0), crop / (y1 - y0)
-        bx0, by0 = int((boxes[i, 0] - x0) * sx), int((boxes[i, 1] - y0) * sy)
-        bx1, by1 = int(np.ceil((boxes[i, 2] - x0) * sx)), int(np.ceil((boxes[i, 3] - y0) * sy))
-        x[i, 3, max(by0, 0):by1, max(bx0, 0):bx1] = 1.0
+        bx0, by0, bx1, by1 = _box_in_crop(boxes[i], x0, y0, sx, sy, crop)
+        x[i, 3, by0:by1, bx0:bx1] = 1.0
+        if context:
+            rest = np.delete(boxes, i, axis=0) if others is None else np.asarray(others, float).reshape(-1, 4)
+            near = rest[(rest[:, 2] > x0) & (rest[:, 0] < x1) & (rest[:, 3] > y0) & (rest[:, 1] < y1)]
+            for b in near:
+                ox0, oy0, ox1, oy1 = _box_in_crop(b, x0, y0, sx, sy, crop)
+                x[i, 4, oy0:oy1, ox0:ox1] = 1.0
     return x, win
 
 
@@ -59,6 +73,7 @@ class Segmenter:
     def __init__(self, session: Session):
         self.session = session
         self.crop = int(session.input_shape[-1])
+        self.context = len(session.input_shape) == 4 and session.input_shape[1] == 5
 
     @classmethod
     def open(cls, model: Path, provider: str = "cpu", threads: int = 2, require_card: bool = True) -> Segmenter:
@@ -68,6 +83,6 @@ class Segmenter:
         """Boolean masks (B,H,W) for boxes (B,4) xyxy in image pixels, one batched call."""
         if len(boxes) == 0:
             return np.zeros((0, *rgb.shape[:2]), bool)
-        x, win = crop_boxes(rgb, boxes, self.crop)
+        x, win = crop_boxes(rgb, boxes, self.crop, context=self.context)
         probs = self.session.sess.run(None, {self.session.input_name: x})[0][:, 0]
         return paste_masks(probs, win, rgb.shape[:2])

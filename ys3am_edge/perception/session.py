@@ -43,9 +43,11 @@ def load_card(model: Path, require: bool = True) -> dict | None:
             raise UserError(f"model {model}: its model card {card_file.name} is missing")
         return None
     try:
-        card = json.loads(card_file.read_text())
-    except (OSError, json.JSONDecodeError) as err:
+        card = json.loads(card_file.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
         raise UserError(f"model card {card_file}: not valid JSON ({err})") from None
+    if not isinstance(card, dict):
+        raise UserError(f"model card {card_file}: must be a JSON object, got a {type(card).__name__}")
     want = card.get("sha256")
     if not isinstance(want, str):
         raise UserError(f"model card {card_file}: no sha256")
@@ -71,7 +73,9 @@ class Session:
 
 
 def open_session(model: Path, provider: str = "cpu", threads: int = 2, require_card: bool = True,
-                 warmup: bool = True) -> Session:
+                 warmup: bool = True, role: str | None = None) -> Session:
+    """`role` ("detector" / "segmenter"): also check the graph against what that role is fed and
+    returns (`check_contract`), before the warm-up run."""
     import onnxruntime as ort
 
     card = load_card(model, require=require_card)
@@ -95,6 +99,41 @@ def open_session(model: Path, provider: str = "cpu", threads: int = 2, require_c
     inp = sess.get_inputs()[0]
     shape = tuple(d if isinstance(d, int) else 1 for d in inp.shape)
     s = Session(Path(model), card, sess, inp.name, shape)
+    if role is not None:
+        check_contract(s, role)
     if warmup:
-        s.run(np.zeros(shape, np.float32))
+        try:
+            s.run(np.zeros(shape, np.float32))
+        except Exception as err:  # noqa: BLE001 - ORT's own exception types
+            raise UserError(f"model {model}: its warm-up run failed ({str(err).splitlines()[0]})") from None
     return s
+
+
+# What the runtime feeds each role and reads back (the model card's `contract`, as graph shapes):
+# (input rank, input channels, output rank, output dim 1 or None)
+# role: (input rank, allowed input channels, output rank, output dim 1). A segmenter takes 4
+# channels (RGB + box prompt) or 5 (plus the frame's other boxes, perception/segmenter.py).
+CONTRACTS = {"detector": (4, (3,), 3, None), "segmenter": (4, (4, 5), 4, 1)}
+
+
+def check_contract(s: Session, role: str) -> None:
+    """The graph (and the card's `role` / `input_size` where it states them) fits `role`; else one line."""
+    if role not in CONTRACTS:
+        raise ValueError(role)
+    inputs, outputs = s.sess.get_inputs(), s.sess.get_outputs()
+    in_shape = list(inputs[0].shape)
+    out_shape = list(outputs[0].shape) if outputs else []
+    in_rank, channels, out_rank, out_dim1 = CONTRACTS[role]
+    card = s.card or {}
+    why = None
+    if card.get("role") not in (None, role):
+        why = f"its card says role {card.get('role')!r}"
+    elif len(inputs) != 1 or len(in_shape) != in_rank or in_shape[1] not in channels:
+        why = f"input {in_shape} is not [N, {' or '.join(map(str, channels))}, H, W]"
+    elif len(out_shape) != out_rank or (out_dim1 is not None and out_shape[1] != out_dim1):
+        why = f"output {out_shape} is not " + ("[1, 4+C, N] or [1, N, 5+C]" if role == "detector" else "[B, 1, H, W]")
+    elif isinstance(card.get("input_size"), int) and any(isinstance(d, int) and d != card["input_size"]
+                                                          for d in in_shape[2:]):
+        why = f"input {in_shape} does not match the card's input_size {card['input_size']}"
+    if why is not None:
+        raise UserError(f"model {s.path}: not usable as the {role}: {why}")

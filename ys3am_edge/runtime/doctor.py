@@ -1,6 +1,9 @@
 """`ys3am-edge doctor`: is this machine ready to harvest with this config? One line per check.
 
-Checks: config valid; model files match their cards; camera present (and its firmware), or the
+Checks: config valid (its cross-field rules and the safety interlock's configuration rules
+included); model files match their cards, load, fit their role and run once; the safety interlock
+(`interlock.py`, with its listen for another node on a shared bus); the hand-eye is a proper
+rotation and, for a real controller, not the shipped placeholder; camera present (and its firmware), or the
 recording readable, or the simulator; the CAN interface up (socketcan) or the serial port there and
 openable; free disk for the field log. Exit status 1 when any check fails.
 """
@@ -11,6 +14,8 @@ import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
 
 from ys3am_edge.errors import UserError
 
@@ -38,19 +43,43 @@ def check_config(path) -> tuple[Check, object]:
 
 
 def check_models(cfg) -> list[Check]:
-    from ys3am_edge.perception.session import load_card
+    """Each model: its card's sha256, then loaded as `run` loads it, checked against its role's
+    contract, and one inference (the warm-up run)."""
+    from ys3am_edge.perception.session import open_session
     from ys3am_edge.runtime.perception import resolve_model
 
     out = []
+    m = cfg.models
     for role in ("detector", "segmenter"):
-        name = getattr(cfg.models, role)
+        name = getattr(m, role)
         try:
             p = resolve_model(name)
-            card = load_card(p, require=True)
-            out.append(Check(f"model {role}", True, f"{p.name} matches its card (sha256 {card['sha256'][:12]}...)"))
+            s = open_session(p, m.provider, getattr(m, f"{role}_threads"), True, warmup=True, role=role)
+            out.append(Check(f"model {role}", True, f"{p.name} matches its card (sha256 {s.card['sha256'][:12]}...), "
+                             f"loads, fits the {role} contract (input {list(s.input_shape)}) and runs"))
         except UserError as err:
             out.append(Check(f"model {role}", False, str(err)))
     return out
+
+
+def check_hand_eye(cfg) -> Check:
+    """A real controller needs this machine's calibration, not the shipped placeholder (the defaults)."""
+    from ys3am_edge.config import HandEyeConfig
+    from ys3am_edge.harvest.handeye import HandEye
+
+    h = cfg.hand_eye
+    try:
+        he = HandEye.from_config(h)  # a proper rotation, or one line
+    except UserError as err:
+        return Check("hand-eye", False, str(err))
+    placeholder = h == HandEyeConfig()
+    where = f"t = [{h.tx_m:g}, {h.ty_m:g}, {h.tz_m:g}] m, rpy = [{h.roll_deg:g}, {h.pitch_deg:g}, {h.yaw_deg:g}] deg"
+    if placeholder and not cfg.bridge.simulate_controller:
+        return Check("hand-eye", False, f"[hand_eye] is the uncalibrated placeholder ({where}); a real arm would "
+                                        "be sent targets in the wrong place: calibrate and set it first")
+    det = float(np.linalg.det(he.rotation))
+    return Check("hand-eye", True, f"{where} (det R = {det:.6f})" +
+                 (" - the placeholder, fine for the simulated controller" if placeholder else ""))
 
 
 def check_camera(cfg) -> Check:
@@ -109,6 +138,27 @@ def check_link(cfg) -> Check:
     return Check("controller link", True, f"python-can {b.can_interface} {b.can_channel} (not checked further)")
 
 
+def check_interlock(cfg) -> Check:
+    """The safety interlock as `run` applies it, the bus probe included (nothing is sent)."""
+    from firmware_bridge.transport import LinkError, open_link
+    from ys3am_edge.runtime import interlock
+    from ys3am_edge.runtime.bridge import link_settings
+
+    try:
+        decision = interlock.decide(cfg)
+    except UserError as err:
+        return Check("safety interlock", False, str(err).removeprefix("safety interlock: "))
+    if decision.probe:
+        try:
+            with open_link(link_settings(cfg.bridge)) as link:
+                other = interlock.foreign_traffic(link)
+        except LinkError as err:
+            return Check("safety interlock", False, f"cannot listen on the bus: {err}")
+        if other is not None:
+            return Check("safety interlock", False, f"{other}; the controller simulator needs a bus of its own")
+    return Check("safety interlock", True, decision.line())
+
+
 def check_disk(cfg, min_free_gb: float = 2.0) -> Check:
     root = Path(cfg.run.log_dir or Path(cfg.run.output_dir) / "fieldlog")
     probe = root
@@ -127,7 +177,7 @@ def run_doctor(config_path, out) -> int:
     checks = [first]
     if cfg is not None:
         checks += check_models(cfg)
-        for fn in (check_camera, check_link, check_disk):
+        for fn in (check_interlock, check_hand_eye, check_camera, check_link, check_disk):
             try:
                 checks.append(fn(cfg))
             except Exception as err:  # noqa: BLE001 - a check that crashes is a failed check, said plainly

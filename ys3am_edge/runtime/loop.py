@@ -49,7 +49,7 @@ class RateKeeper:
 
 class HarvestLoop:
     def __init__(self, frames, perception, geometry_params, selector, client=None, fieldlog=None,
-                 max_targets_per_frame: int = 2, log=None):
+                 max_targets_per_frame: int = 2, log=None, source: tuple[str, str] | None = None):
         self.frames = frames  # a LatestFrame (live, sim) or a FrameSource (recordings: every frame)
         self.perception = perception
         self.params = geometry_params
@@ -58,6 +58,8 @@ class HarvestLoop:
         self.fieldlog = fieldlog
         self.max_targets_per_frame = max_targets_per_frame
         self.log = log or (lambda msg: None)
+        # (camera.source, its kind: live / replay / synthetic), written with every target in the field log
+        self.source = source or ("unknown", "unknown")
         self.errors: Counter = Counter()
         # the last 100 000 frames (an hour at 30 fps) for the percentiles: bounded on a day-long run
         self.latency_ms: deque = deque(maxlen=100_000)
@@ -183,7 +185,8 @@ class HarvestLoop:
         elif outcome.status == "not_sent":
             self.targets_held += 1
         if self.fieldlog is not None:
-            self.fieldlog.record("target", target_id=target.target_id, wire_id=outcome.wire_id,
+            self.fieldlog.record("target", source=self.source[0], source_kind=self.source[1],
+                                 target_id=target.target_id, wire_id=outcome.wire_id,
                                  frame=target.frame_sequence, position_m=[round(x, 5) for x in target.position_m],
                                  approach=[round(x, 4) for x in target.approach], radius_m=round(target.radius_m, 5),
                                  length_m=round(target.length_m, 4), confidence=round(target.confidence, 3),

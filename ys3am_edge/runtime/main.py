@@ -3,8 +3,14 @@
 Start-up order matters to systemd: models are loaded and warmed up, the controller link is opened
 and the camera source is started before READY=1. WATCHDOG=1 is sent only from the loop, only
 while it advances and the capture thread is not stuck inside the driver, so a hung stage or camera
-makes systemd restart the service. SIGTERM/SIGINT: tell the controller to stop, flush the field log,
-write the summary, exit 0 — within 2 s.
+makes systemd restart the service. SIGTERM/SIGINT: the host heartbeat says
+"stopping", tell the controller to stop, flush the field log, write the summary, exit 0.
+
+Before anything opens, the safety interlock (`interlock.py`) decides whether this config may reach
+a real controller; the e-stop (`estop.py`) is attached to the client before its thread starts, so
+an e-stop the controller reports at start-up is latched too. The host heartbeat reports the loop's
+real state (`host_state`): degraded while a step has not ended for `STUCK_AFTER_S` or the capture
+stalled, stopping on shutdown.
 """
 
 from __future__ import annotations
@@ -35,10 +41,24 @@ def _log(msg: str) -> None:
     sys.stderr.flush()
 
 
+STUCK_AFTER_S = 2.0  # the host heartbeat says "degraded" when one loop step has not ended for this long
+
+
+def host_state(stopping: bool, since_step_end_s: float, capture_stalled: bool) -> str:
+    """What the host heartbeat reports: stopping on shutdown, degraded while the loop is stuck or
+    the camera stalled, else ok. Asked by the client's thread at every beat, so a stuck loop shows."""
+    if stopping:
+        return "stopping"
+    if capture_stalled or since_step_end_s > STUCK_AFTER_S:
+        return "degraded"
+    return "ok"
+
+
 def run(cfg: Config, duration_s: float | None = None, summary_json: Path | None = None, out=None) -> int:
     from firmware_bridge.client import ControllerClient
     from firmware_bridge.simulator import ControllerSimulator
     from firmware_bridge.transport import LinkError, open_link
+    from ys3am_edge import config_rules
     from ys3am_edge.camera import LatestFrame, open_source
     from ys3am_edge.camera.base import CaptureDied, EndOfStream
     from ys3am_edge.errors import UserError
@@ -46,72 +66,101 @@ def run(cfg: Config, duration_s: float | None = None, summary_json: Path | None 
     from ys3am_edge.geometry.stem import params_from_config
     from ys3am_edge.harvest.handeye import HandEye
     from ys3am_edge.harvest.select import SelectionRules, TargetSelector
+    from ys3am_edge.perception.operating import effective_thresholds
+    from ys3am_edge.runtime import interlock
     from ys3am_edge.runtime.bridge import client_settings, link_settings, simulator_settings, workspace
+    from ys3am_edge.runtime.estop import Estop, latch_path
     from ys3am_edge.runtime.loop import HarvestLoop
     from ys3am_edge.runtime.metrics import MetricsServer
     from ys3am_edge.runtime.notify import Notifier
     from ys3am_edge.runtime.perception import Perception
 
+    config_rules.check(cfg)  # the same cross-field rules as `config check` (cfg may be built in code)
+    decision = interlock.decide(cfg)  # before anything opens: may this config reach a real arm at all?
     out = out or sys.stdout
     duration_s = cfg.run.duration_s if duration_s is None else duration_s
+    hand_eye = HandEye.from_config(cfg.hand_eye)
+    ws = workspace(cfg.bridge)
+    estop = Estop(latch_path(cfg), log=_log)
     notifier = Notifier()
     stop = _Stop()
     previous = {s: signal.signal(s, stop) for s in (signal.SIGTERM, signal.SIGINT)}
-    hand_eye = HandEye.from_config(cfg.hand_eye)
-    ws = workspace(cfg.bridge)
-    if cfg.camera.source == "recording" and not cfg.bridge.simulate_controller:
-        raise UserError("camera.source = 'recording' with bridge.simulate_controller = false would send old "
-                        "scenes to a real arm as fresh targets; replay only against the controller simulator")
-    latch = EstopLatch(Path(cfg.run.output_dir) / "estop.latched")
     root = Path(cfg.run.log_dir or Path(cfg.run.output_dir) / "fieldlog")
     # The source first: the simulated camera renders its pool now (the slow part of start-up, on
     # worker processes from a forkserver), before the field log, the models and the link start.
     notifier.status("starting camera")
-    source = open_source(cfg)
+    try:
+        source = open_source(cfg)
+    except BaseException:
+        _restore(previous)
+        raise
     try:
         flog = FieldLog(root, cfg.run.log_images_every, cfg.run.log_max_mb)
     except OSError as err:
         source.close()
+        _restore(previous)
         raise UserError(f"field log {root}: cannot create ({err})") from None
     source.log = lambda m: (_log(m), flog.record("event", kind="camera", detail=m))
-    sim = client = frames = metrics = None
+    sim = client = frames = metrics = loop = None
     t_start = time.monotonic()
     try:
         notifier.status("loading models")
         perception = Perception.from_config(cfg.models)
         cards = {"detector": perception.detector.session.card, "segmenter": perception.segmenter.session.card}
         flog.write_json("run.json", {"version": __version__, "config": render_toml(cfg, comments=False),
-                                     "models": cards, "start_wall": time.time()})
+                                     "models": cards, "interlock": decision.line(), "start_wall": time.time(),
+                                     "thresholds": effective_thresholds(cfg.models, cfg.harvest, perception.card)})
+        flog.record("event", kind="interlock", detail=decision.line())
         ls = link_settings(cfg.bridge)
         try:
-            if cfg.bridge.simulate_controller:
-                sim = ControllerSimulator(open_link(ls), simulator_settings(cfg.bridge)).start()
-            client = ControllerClient(open_link(ls), client_settings(cfg.bridge),
-                                      on_event=lambda k, d: (flog.record("event", kind=k, detail=d),
-                                                             _log(f"controller link: {k}: {d}")))
+            client_link = open_link(ls)
         except LinkError as err:
             raise UserError(str(err)) from None
+        try:
+            # a simulated controller on a shared bus: nobody else may be there (listened to before it starts)
+            interlock.check_bus_is_private(client_link, decision)
+            if cfg.bridge.simulate_controller:
+                sim = ControllerSimulator(open_link(ls), simulator_settings(cfg.bridge)).start()
+        except LinkError as err:
+            client_link.close()
+            raise UserError(str(err)) from None
+        except BaseException:
+            client_link.close()
+            raise
+        client = ControllerClient(client_link, client_settings(cfg.bridge),
+                                  on_event=lambda k, d: (flog.record("event", kind=k, detail=d),
+                                                         _log(f"controller link: {k}: {d}")))
+        estop.attach(client)  # before the client's thread starts: an e-stop at start-up is latched too
+
+        def health() -> str:
+            if loop is None:  # starting up: nothing stuck yet
+                return "stopping" if stop.event.is_set() else "ok"
+            stalled = isinstance(frames, LatestFrame) and frames.stalled_s > stall_limit
+            return host_state(stop.event.is_set(), time.monotonic() - loop.last_step_end, stalled)
+
+        stall_limit = max(5.0, 3.0 * cfg.camera.frame_timeout_s)
+        client.health = health
         client.link.add_tap(lambda d, f: flog.record("bus", dir=d, id=f.arbitration_id, data=f.data.hex(),
                                                      error=f.is_error))
         client.start()
-        frames = LatestFrame(source) if source.realtime else source
-        selector = TargetSelector(SelectionRules.from_config(cfg.harvest), hand_eye, ws)
-        loop = HarvestLoop(frames, perception, params_from_config(cfg), selector, client, flog, log=_log)
-        if cfg.run.metrics_port:
-            metrics = MetricsServer(cfg.run.metrics_port, lambda: _metrics(loop, client))
         for _ in range(20):  # up to 2 s for the controller's first status, but SIGTERM still counts
             if stop.event.is_set() or client.wait_link_up(0.1):
                 break
-        if latch.latched():
-            client._latch_estop(f"e-stop latched before this start ({latch.path}); resume with "
-                                "`ys3am-edge bridge resume`")
-        client.add_event_hook(lambda kind, detail: latch.set(detail) if kind == "estop" else None)
+        frames = LatestFrame(source) if source.realtime else source
+        selector = TargetSelector(SelectionRules.from_config(cfg.harvest, perception.card), hand_eye, ws)
+        loop = HarvestLoop(frames, perception, params_from_config(cfg), selector, client, flog, log=_log,
+                           source=(decision.source, decision.source_kind))
+        if cfg.run.metrics_port:
+            try:
+                metrics = MetricsServer(cfg.run.metrics_port, lambda: _metrics(loop, client))
+            except OSError as err:
+                raise UserError(f"run.metrics_port {cfg.run.metrics_port}: cannot listen on 127.0.0.1 "
+                                f"({err.strerror or err})") from None
         t_start = time.monotonic()
         notifier.ready(f"running: source {cfg.camera.source}, link {'up' if client.link_up else 'down'}")
-        _log(f"running (source {cfg.camera.source}, controller link {'up' if client.link_up else 'down'}, "
-             f"field log {flog.dir})")
+        _log(f"running ({decision.line()}; controller link {'up' if client.link_up else 'down'}"
+             f"{', E-STOP LATCHED' if client.estop_latched else ''}; field log {flog.dir})")
         status = _StatusLine(out, cfg.run.status_interval_s)
-        stall_limit = max(5.0, 3.0 * cfg.camera.frame_timeout_s)
         ended = False
         exit_code = 0
         while not stop.event.is_set():
@@ -127,9 +176,8 @@ def run(cfg: Config, duration_s: float | None = None, summary_json: Path | None 
                 _log(f"{err}; exiting so that systemd restarts the service")
                 exit_code = 1
                 break
-            if client.estop_latched and not latch.latched() and latch.was_set:
+            if estop.poll():
                 client.resume()  # the operator removed the latch file: `ys3am-edge bridge resume`
-                latch.was_set = False
             stalled = isinstance(frames, LatestFrame) and frames.stalled_s > stall_limit
             if not stalled:
                 notifier.watchdog()
@@ -137,10 +185,13 @@ def run(cfg: Config, duration_s: float | None = None, summary_json: Path | None 
             if text:
                 notifier.status(text)
         elapsed = time.monotonic() - t_start
+        client.stopping()  # the heartbeat says so at once
         status.end()
         notifier.stopping()
         summary = loop.summary(elapsed)
         summary["stopped_by"] = stop.why or ("end of recording" if ended else "duration")
+        summary["interlock"] = decision.line()
+        summary["estop_latched"] = estop.latched
         summary["source"] = source.stats.to_json()
         summary["fieldlog"] = str(flog.dir)
     except BaseException:
@@ -149,6 +200,7 @@ def run(cfg: Config, duration_s: float | None = None, summary_json: Path | None 
     finally:
         if client is not None:
             try:
+                client.stopping()
                 client.stop()  # the arm must not go on cutting for a process that is going away
             except Exception:  # noqa: BLE001
                 pass
@@ -157,40 +209,29 @@ def run(cfg: Config, duration_s: float | None = None, summary_json: Path | None 
             sim.close()
         if frames is not None:
             _close_quickly(frames)
+        elif source is not None:
+            _close_quickly(source)
         if metrics is not None:
             metrics.close()
-        for s, h in previous.items():
-            signal.signal(s, h)
+        _restore(previous)
     summary["link"] = dict(client.counters)  # the client's thread has stopped: a stable copy
     flog.record("summary", **summary)
     flog.close()
     summary["fieldlog_dropped"] = flog.dropped
-    if summary_json is not None:
-        Path(summary_json).parent.mkdir(parents=True, exist_ok=True)
-        Path(summary_json).write_text(json.dumps(summary, indent=2) + "\n")
-    out.write(_summary_text(summary))
+    out.write(_summary_text(summary))  # first: an unwritable --summary-json must not lose it
     out.flush()
+    if summary_json is not None:
+        try:
+            Path(summary_json).parent.mkdir(parents=True, exist_ok=True)
+            Path(summary_json).write_text(json.dumps(summary, indent=2) + "\n")
+        except OSError as err:
+            raise UserError(f"--summary-json {summary_json}: cannot write it ({err.strerror or err})") from None
     return exit_code
 
 
-class EstopLatch:
-    """An e-stop survives a restart: the file exists from the e-stop until the operator's
-    `ys3am-edge bridge resume` removes it; while it exists no target is sent."""
-
-    def __init__(self, path: Path):
-        self.path = path
-        self.was_set = path.exists()
-
-    def latched(self) -> bool:
-        return self.path.exists()
-
-    def set(self, why: str) -> None:
-        try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self.path.write_text(f"{time.strftime('%Y-%m-%dT%H:%M:%S')} {why}\n")
-            self.was_set = True
-        except OSError as err:
-            _log(f"cannot write the e-stop latch {self.path}: {err}")
+def _restore(previous: dict) -> None:
+    for s, h in previous.items():
+        signal.signal(s, h)
 
 
 def _close_quickly(frames) -> None:

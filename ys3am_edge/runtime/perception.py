@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ys3am_edge.config import CONFIDENCE_FALLBACK
 from ys3am_edge.errors import UserError
 from ys3am_edge.perception.detector import Detector
 from ys3am_edge.perception.segmenter import Segmenter
@@ -34,13 +35,28 @@ class Perception:
         self.detector = detector
         self.segmenter = segmenter
         self.max_spears = max_spears
+        self.confidence_source = "given"
+
+    @property
+    def card(self) -> dict | None:
+        """The detector's model card (its `operating_threshold` sets defaults, see perception/operating.py)."""
+        return self.detector.session.card
 
     @classmethod
     def from_config(cls, m) -> Perception:
-        det = Detector.open(resolve_model(m.detector), m.provider, m.detector_threads, True, m.confidence,
-                            m.iou)
+        """Models from `[models]`; the detector's confidence is `m.confidence` when set, else the
+        card's operating threshold, else CONFIDENCE_FALLBACK."""
+        from ys3am_edge.perception.operating import resolve
+
+        path = resolve_model(m.detector)
+        det = Detector.open(path, m.provider, m.detector_threads, True, CONFIDENCE_FALLBACK, m.iou)
+        det.conf, source = resolve(m.confidence, det.session.card, CONFIDENCE_FALLBACK,
+                                   f"detector model card {path.with_suffix('.json').name}")
         seg = Segmenter.open(resolve_model(m.segmenter), m.provider, m.segmenter_threads, True)
-        return cls(det, seg, m.max_spears)
+        _check_roles(det, seg)
+        p = cls(det, seg, m.max_spears)
+        p.confidence_source = source
+        return p
 
     def detect(self, rgb: np.ndarray) -> list[Detection]:
         dets = sorted(self.detector(rgb), key=lambda d: -d.score)
@@ -56,3 +72,12 @@ class Perception:
         for k in range(len(dets) - 1, -1, -1):  # least confident first, so the most confident wins
             labels[masks[k]] = k + 1
         return labels
+
+
+def _check_roles(det, seg) -> None:
+    """Each model fits its role's contract (a segmenter configured as the detector is one line at
+    start-up, not a READY service that fails every frame)."""
+    from ys3am_edge.perception.session import check_contract
+
+    check_contract(det.session, "detector")
+    check_contract(seg.session, "segmenter")

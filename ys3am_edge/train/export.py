@@ -151,7 +151,8 @@ def postprocess_tail(model_path: Path) -> list[str]:
     return [n.name for n in g.node if n.op_type != "Conv" and not feeds_conv(n)]
 
 
-def quantize_segmenter_int8(fp32: Path, out: Path, calib_data: str, n: int, crop: int = 64) -> int:
+def quantize_segmenter_int8(fp32: Path, out: Path, calib_data: str, n: int, crop: int = 64,
+                            context: bool = False) -> int:
     """The segmenter, calibrated on crops of labelled instances. Returns how many crops."""
     import random
 
@@ -159,7 +160,7 @@ def quantize_segmenter_int8(fp32: Path, out: Path, calib_data: str, n: int, crop
     from ys3am_edge.train.segmenter import _instances
 
     crops = []
-    for x, _ in _instances(read_any(calib_data).samples, random.Random(0), 0.05, {}, crop):
+    for x, _ in _instances(read_any(calib_data).samples, random.Random(0), 0.05, {}, crop, context):
         crops.append(x[None])
         if len(crops) >= n:
             break

@@ -29,9 +29,10 @@ def _cbh(cin, cout):
 
 
 class BoxSegmenter(nn.Module):
-    def __init__(self, c: int = 16):
+    def __init__(self, c: int = 16, cin: int = 4):
         super().__init__()
-        self.e1, self.e2, self.e3 = _cbh(4, c), _cbh(c, 2 * c), _cbh(2 * c, 4 * c)
+        self.cin = cin
+        self.e1, self.e2, self.e3 = _cbh(cin, c), _cbh(c, 2 * c), _cbh(2 * c, 4 * c)
         self.d2, self.d1 = _cbh(6 * c, 2 * c), _cbh(3 * c, c)
         self.out = nn.Conv2d(c, 1, 1)
 
@@ -64,10 +65,12 @@ class SegConfig:
     jitter: float = 0.1
     crop: int = 48  # input side in pixels (a multiple of 4); 48 measured as good as 64, twice as fast
     channels: int = 10  # width of the first level (the U-Net doubles it twice)
+    context: bool = False  # a fifth input channel with the frame's other boxes (touching spears)
 
 
-def _instances(samples, rng: random.Random, jitter: float, cache: dict, crop: int = CROP):
-    """(crop input, crop mask) pairs for every instance of the samples, boxes jittered."""
+def _instances(samples, rng: random.Random, jitter: float, cache: dict, crop: int = CROP, context: bool = False):
+    """(crop input, crop mask) pairs for every instance of the samples, boxes jittered; with
+    `context` the other labelled boxes of the image, jittered too, fill the fifth channel."""
     for s in samples:
         if not s.instances:
             continue
@@ -78,7 +81,8 @@ def _instances(samples, rng: random.Random, jitter: float, cache: dict, crop: in
                 continue
             img = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
         h, w = img.shape[:2]
-        for inst in s.instances:
+        allboxes = np.array([i.box for i in s.instances], float).reshape(-1, 4) * [w, h, w, h]
+        for k, inst in enumerate(s.instances):
             poly = np.round(inst.polygon * [w, h]).astype(np.int32)
             mask = np.zeros((h, w), np.uint8)
             cv2.fillPoly(mask, [poly], 1)
@@ -86,7 +90,11 @@ def _instances(samples, rng: random.Random, jitter: float, cache: dict, crop: in
             bw, bh = x1 - x0, y1 - y0
             j = [rng.uniform(-jitter, jitter) for _ in range(4)]
             box = np.array([[x0 + j[0] * bw, y0 + j[1] * bh, x1 + j[2] * bw, y1 + j[3] * bh]])
-            x, win = crop_boxes(img, box, crop)
+            others = np.delete(allboxes, k, axis=0)
+            if len(others):
+                ow = np.maximum(others[:, 2:] - others[:, :2], 1.0)
+                others = others + np.array([rng.uniform(-jitter, jitter) for _ in range(4)]) * np.tile(ow, 2)
+            x, win = crop_boxes(img, box, crop, context=context, others=others)
             wx0, wy0, wx1, wy1 = win[0]
             if wx1 - wx0 < 2 or wy1 - wy0 < 2:
                 continue
@@ -107,7 +115,7 @@ def _batches(samples, cfg: SegConfig, rng, augment: bool):
     if augment:
         rng.shuffle(order)
     xs, ys = [], []
-    for x, y in _instances(order, rng, cfg.jitter if augment else 0.05, {}, cfg.crop):
+    for x, y in _instances(order, rng, cfg.jitter if augment else 0.05, {}, cfg.crop, cfg.context):
         if augment and rng.random() < 0.5:
             x, y = x[:, :, ::-1].copy(), y[:, :, ::-1].copy()
         xs.append(x)
@@ -129,7 +137,7 @@ def train_segmenter(data: str, out: Path, cfg: SegConfig, resume: bool = True) -
     if not ds.n_instances:
         raise UserError(f"--data {data}: no labelled instances")
     train, val = split_by_blocks(ds.samples, 0.1, seed=cfg.seed)
-    model = BoxSegmenter(cfg.channels)
+    model = BoxSegmenter(cfg.channels, 5 if cfg.context else 4)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=1e-4)
     start, step = 0, 0
     last = out / "last.pt"
@@ -182,15 +190,22 @@ def validate(model, samples, cfg: SegConfig) -> dict:
     return {"val_instances": len(ious), "crop_miou": float(np.mean(ious)) if ious else float("nan")}
 
 
-def export_segmenter(checkpoint: Path, out: Path) -> Path:
+def export_segmenter(checkpoint: Path, out: Path, int8_friendly: bool = False) -> Path:
+    """ONNX with a dynamic batch; `int8_friendly` writes HardSwish as Add/Clip/Mul (the graph the
+    int8 copy is quantized from, see `model.HardSwishQ`)."""
     ck = torch.load(checkpoint, weights_only=False)
     cfg = ck.get("config", {})
     crop = cfg.get("crop", 64)  # checkpoints from before crop was configurable used 64
-    m = BoxSegmenter(cfg.get("channels", 16))
+    cin = 5 if cfg.get("context") else 4
+    m = BoxSegmenter(cfg.get("channels", 16), cin)
     m.load_state_dict(ck["model"])
     m.eval()
+    if int8_friendly:
+        from ys3am_edge.train.model import int8_friendly_activations
+
+        int8_friendly_activations(m)
     out.parent.mkdir(parents=True, exist_ok=True)
-    torch.onnx.export(Probabilities(m), (torch.zeros(1, 4, crop, crop),), str(out), input_names=["crops"],
+    torch.onnx.export(Probabilities(m), (torch.zeros(1, cin, crop, crop),), str(out), input_names=["crops"],
                       output_names=["masks"], opset_version=17,
                       dynamic_axes={"crops": {0: "boxes"}, "masks": {0: "boxes"}}, dynamo=False)
     return out

@@ -1,0 +1,47 @@
+"""Label-corrected precision: reviewed false positives that are unlabelled spears count as correct,
+unreviewed ones stay errors; the review file is checked."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ys3am_edge.data import Dataset, Sample
+from ys3am_edge.errors import UserError
+from ys3am_edge.eval.corrections import corrected_precision, false_positive_list, read_corrections
+from ys3am_edge.eval.detect import DetectRun, ImageResult
+
+
+def _run():
+    ds = Dataset([Sample(Path("a.jpg")), Sample(Path("b.jpg"))], [], "test")
+    gt = np.array([[10, 10, 20, 90]], float)
+    boxes = np.array([[10, 10, 20, 90], [40, 10, 50, 90], [70, 10, 80, 90]], float)  # one TP, two FP
+    a = ImageResult(0, 100, 100, boxes, np.array([0.9, 0.8, 0.7]), gt)
+    b = ImageResult(1, 100, 100, np.array([[0, 0, 5, 5]], float), np.array([0.6]), np.zeros((0, 4)))
+    return DetectRun(ds, [a, b])
+
+
+def test_listed_false_positives_are_reviewable_and_counted():
+    run = _run()
+    fps = false_positive_list(run, 0.5, 0.5)
+    assert [(f["image"], f["verdict"]) for f in fps] == [("a.jpg", None), ("a.jpg", None), ("b.jpg", None)]
+    fps[0]["verdict"] = "spear"  # the box at x 40..50 is an unlabelled spear
+    fps[1]["verdict"] = "not_spear"
+    res = corrected_precision(run, fps, 0.5, 0.5)
+    assert res["fp_unlabelled_spears"] == 1 and res["fp_remaining"] == 2 and res["detections"] == 4
+    assert res["corrected_precision"] == pytest.approx(2 / 4)
+    only_a = [f for f in fps if f["image"] == "a.jpg"]
+    assert corrected_precision(run, only_a, 0.5, 0.5)["fp_in_unreviewed_images"] == 1  # b.jpg not reviewed
+    # A higher threshold drops the unlabelled-spear detection (0.8) and the rest: 1 of 1 correct.
+    assert corrected_precision(run, fps, 0.5, 0.85)["corrected_precision"] == 1.0
+
+
+def test_bad_corrections_file_is_one_clear_error(tmp_path):
+    p = tmp_path / "c.json"
+    p.write_text(json.dumps({"false_positives": [{"image": "a.jpg", "box": [0, 0, 1], "verdict": "spear"}]}))
+    with pytest.raises(UserError, match="entry 0"):
+        read_corrections(p)
+    p.write_text("[1, 2]")
+    with pytest.raises(UserError, match="expected"):
+        read_corrections(p)

@@ -1,0 +1,96 @@
+"""The model contract (issue 11 item 4): a model that does not fit its role is one line at load, in
+`run` and in `doctor`; doctor loads and runs each model and refuses the placeholder hand-eye for a
+real controller."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+
+from ys3am_edge.cli import main
+from ys3am_edge.errors import UserError
+from ys3am_edge.perception.session import open_session, sha256_of
+
+MODELS = Path(__file__).resolve().parents[1] / "models"
+DET, SEG = MODELS / "ys3am-lite-320-int8.onnx", MODELS / "ys3am-seg-48-int8.onnx"
+
+
+def _copy(model: Path, tmp_path: Path, **card_changes) -> Path:
+    dst = tmp_path / model.name
+    shutil.copy(model, dst)
+    card = json.loads(model.with_suffix(".json").read_text())
+    card.update(card_changes)
+    dst.with_suffix(".json").write_text(json.dumps(card))
+    return dst
+
+
+def test_the_shipped_models_fit_their_roles():
+    assert open_session(DET, role="detector").input_shape == (1, 3, 320, 320)
+    assert open_session(SEG, role="segmenter").input_shape[1] == 4
+
+
+@pytest.mark.parametrize("model, role, needle", [(SEG, "detector", "is not [N, 3, H, W]"),
+                                                 (DET, "segmenter", "is not [N, 4 or 5, H, W]")])
+def test_a_model_in_the_wrong_role_is_one_line(model, role, needle):
+    with pytest.raises(UserError, match="not usable as the " + role) as err:
+        open_session(model, role=role)
+    assert needle in str(err.value) and "\n" not in str(err.value)
+
+
+def test_the_card_role_and_input_size_are_checked_against_the_graph(tmp_path):
+    with pytest.raises(UserError, match="its card says role 'segmenter'"):
+        open_session(_copy(DET, tmp_path, role="segmenter"), role="detector")
+    other = tmp_path / "other"
+    other.mkdir()
+    with pytest.raises(UserError, match="does not match the card's input_size 640"):
+        open_session(_copy(DET, other, input_size=640), role="detector")
+
+
+def _cfg(tmp_path: Path, models: str, extra: str = "") -> Path:
+    f = tmp_path / "c.toml"
+    f.write_text(f'[camera]\nsim_pool_frames = 2\n[run]\noutput_dir = "{tmp_path / "out"}"\n'
+                 f'[models]\n{models}\n{extra}')
+    return f
+
+
+def test_run_refuses_a_segmenter_configured_as_the_detector(tmp_path, capsys):
+    cfg = _cfg(tmp_path, f'detector = "{SEG}"')
+    assert main(["run", "--config", str(cfg), "--duration", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "not usable as the detector" in err[-1] and "Traceback" not in "\n".join(err)
+
+
+def test_doctor_loads_and_runs_each_model(tmp_path, capsys):
+    junk = tmp_path / "junk.onnx"
+    junk.write_bytes(os.urandom(4096))
+    junk.with_suffix(".json").write_text(json.dumps({"sha256": sha256_of(junk)}))  # a card fixed up to match
+    assert main(["doctor", "--config", str(_cfg(tmp_path, f'detector = "{SEG}"\nsegmenter = "{junk}"'))]) == 1
+    out = capsys.readouterr().out.splitlines()
+    assert any(ln.startswith("[FAIL] model detector") and "not usable as the detector" in ln for ln in out)
+    assert any(ln.startswith("[FAIL] model segmenter") and "onnxruntime cannot load it" in ln for ln in out)
+
+
+def test_doctor_passes_a_calibrated_hand_eye_for_a_real_controller(tmp_path, capsys):
+    cfg = tmp_path / "h.toml"
+    cfg.write_text('[camera]\nsource = "realsense"\n[bridge]\nsimulate_controller = false\n'
+                   '[hand_eye]\ntx_m = 0.12\ntz_m = 0.4\nroll_deg = 175.0\n')
+    main(["doctor", "--config", str(cfg)])
+    out = capsys.readouterr().out.splitlines()
+    assert any(ln.startswith("[ok  ] hand-eye: t = [0.12, 0, 0.4] m") for ln in out), out
+
+
+@pytest.mark.parametrize("card_bytes, needle", [(b"[1, 2]", "must be a JSON object"),
+                                                (b"\xff\xfe{not utf-8", "not valid JSON")])
+def test_a_card_that_is_a_list_or_not_utf8_is_one_line_in_run_and_doctor(tmp_path, capsys, card_bytes, needle):
+    model = _copy(DET, tmp_path)
+    model.with_suffix(".json").write_bytes(card_bytes)
+    cfg = _cfg(tmp_path, f'detector = "{model}"')
+    assert main(["run", "--config", str(cfg), "--duration", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert needle in err[-1] and "Traceback" not in "\n".join(err)
+    assert main(["doctor", "--config", str(cfg)]) == 1
+    assert any(ln.startswith("[FAIL] model detector") and needle in ln for ln in capsys.readouterr().out.splitlines())

@@ -1,0 +1,114 @@
+"""The safety interlock: may this configuration talk to a real end-effector controller?
+
+The one place that decides, before any link opens (`decide`), and again on the bus itself before
+the in-process controller simulator starts (`check_bus_is_private`):
+
+- a real controller (`bridge.simulate_controller = false`) only with a live camera
+  (`camera.source = "realsense"`): synthetic (`sim`) or replayed (`recording`) scenes must never
+  reach a real arm as fresh targets;
+- the controller simulator only on a software bus (`can_interface = "virtual"` or
+  `"udp_multicast"`), never on a hardware interface or a serial port (the simulator enforces this
+  too, `firmware_bridge.simulator.ControllerSimulator`); a `virtual` bus is private to this process,
+  on any other bus the interlock listens first and refuses to start when another node is there
+  (a controller's heartbeat, CTRL_STATUS, above all): both would answer, and the real one would
+  act on what it hears.
+
+A refusal is one line (`InterlockRefused`, a `UserError`: exit status 2). `config check` and `run`
+apply the configuration rules the same way (`ys3am_edge.config_rules`). What is not covered: a
+real controller that joins a shared software bus after the start-up check, and a bench test of a
+real controller with a non-live source (no dry-run flag on the wire yet).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+from ys3am_edge.errors import UserError
+
+LIVE_SOURCES = ("realsense",)
+SOURCE_KINDS = {"realsense": "live", "recording": "replay", "sim": "synthetic"}
+PRIVATE_INTERFACES = ("virtual",)  # python-can's virtual bus exists only inside this process
+PROBE_S = 0.5  # how long to listen for other nodes: five periods of the controller's 10 Hz status
+
+
+class InterlockRefused(UserError):
+    pass
+
+
+@dataclass(frozen=True)
+class Decision:
+    source: str  # camera.source
+    source_kind: str  # live, replay or synthetic
+    controller: str  # "real" or "simulated"
+    bus: str  # what the link is, for people
+    probe: bool  # listen on the bus for other nodes before the simulator starts
+
+    def line(self) -> str:
+        probe = ", checked free of other nodes at start" if self.probe else ""
+        return f"{self.source_kind} source ({self.source}) -> {self.controller} controller on {self.bus}{probe}"
+
+
+def _bus(b) -> str:
+    return f"can:{b.can_interface}:{b.can_channel}" if b.transport == "can" else f"serial:{b.serial_url}"
+
+
+def static_refusal(cfg) -> str | None:
+    """Why the configuration alone breaks the interlock, or None. Depends on nothing but `cfg`."""
+    from firmware_bridge.transport import SOFTWARE_CAN_INTERFACES
+
+    source, b = cfg.camera.source, cfg.bridge
+    if source not in LIVE_SOURCES and not b.simulate_controller:
+        return (f"camera.source = {source!r} is not a live camera, and bridge.simulate_controller = false would "
+                f"send its {SOURCE_KINDS.get(source, 'non-live')} scenes to a real arm as fresh targets; a real "
+                "controller only with camera.source = 'realsense', otherwise set bridge.simulate_controller = true "
+                "(on a private bus)")
+    if b.simulate_controller and b.transport != "can":
+        return ("bridge.simulate_controller = true needs bridge.transport = 'can' on a software bus: the in-process "
+                "controller simulator never opens a serial port")
+    if b.simulate_controller and b.can_interface not in SOFTWARE_CAN_INTERFACES:
+        return (f"bridge.simulate_controller = true on can_interface {b.can_interface!r}: the controller simulator "
+                f"never opens a hardware interface (use {' or '.join(map(repr, SOFTWARE_CAN_INTERFACES))})")
+    return None
+
+
+def decide(cfg) -> Decision:
+    """The decision for `cfg`, before anything opens; `InterlockRefused` (one line) when it may not run."""
+    why = static_refusal(cfg)
+    if why is not None:
+        raise InterlockRefused(f"safety interlock: {why}")
+    b = cfg.bridge
+    sim = b.simulate_controller
+    return Decision(cfg.camera.source, SOURCE_KINDS.get(cfg.camera.source, "unknown"),
+                    "simulated" if sim else "real", _bus(b), probe=sim and b.can_interface not in PRIVATE_INTERFACES)
+
+
+def foreign_traffic(link, window_s: float = PROBE_S) -> str | None:
+    """Listen on `link` (opened, nothing sent yet) for `window_s`; a description of the first other
+    node heard — a controller's heartbeat above all — or None when the bus stayed quiet."""
+    from firmware_bridge.protocol import CTRL_STATUS, TARGET_REPLY, database
+
+    end = time.monotonic() + window_s
+    while (left := end - time.monotonic()) > 0:
+        frame = link.recv(min(left, 0.05))
+        if frame is None or frame.is_error:
+            continue
+        if frame.arbitration_id in (CTRL_STATUS, TARGET_REPLY):
+            what = "heartbeat, CTRL_STATUS" if frame.arbitration_id == CTRL_STATUS else "TARGET_REPLY"
+            return f"another controller is on {link.name} (its {what} was heard)"
+        try:
+            name = database().get_message_by_frame_id(frame.arbitration_id).name
+        except KeyError:
+            name = "unknown"
+        return f"another node is on {link.name} (frame 0x{frame.arbitration_id:03X} {name} was heard)"
+    return None
+
+
+def check_bus_is_private(link, decision: Decision, window_s: float = PROBE_S) -> None:
+    """For a simulated controller on a shared software bus: refuse (one line) if anyone else is on it."""
+    if not decision.probe:
+        return
+    other = foreign_traffic(link, window_s)
+    if other is not None:
+        raise InterlockRefused(f"safety interlock: {other}; the in-process controller simulator needs a bus of its "
+                               "own (refusing to start: both would answer, and a real arm would act on the targets)")
