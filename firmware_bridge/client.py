@@ -11,7 +11,11 @@ Rules it enforces (each one has a test):
   while it is down;
 - an e-stop (controller status or a reply with reason estop) latches: no target goes out until
   `resume()` is called, whatever the controller reports meanwhile;
-- replies for another target_id (late, duplicated or reordered) and frames with a repeated alive
+- a reply for a target it already gave up on (it came after the last try's `ack_timeout_s`, e.g. on
+  a slow bus) is not taken as the answer to another target, but it is what the controller did:
+  it is kept in `late_replies` (`take_late_replies()`), counted and reported as a `late_reply`
+  event, so a target logged `gave_up` that the controller accepted is then logged as accepted;
+- other replies for another target_id (duplicated or reordered) and frames with a repeated alive
   counter are ignored and counted; CRC failures are counted; error frames (bus errors, bus-off) and
   send failures are reported as events, never swallowed.
 Every frame in and out passes the link's taps (`link.add_tap`), which is how the field log sees them.
@@ -109,6 +113,16 @@ class TargetOutcome:
         return self.status == "acked"
 
 
+@dataclass(frozen=True)
+class LateReply:
+    """The controller's answer to a target the client had already given up on."""
+
+    wire_id: int
+    accepted: bool
+    reason: str  # the controller's reason ("none" when accepted)
+    after_s: float  # seconds after the client gave up
+
+
 class _Pending:
     def __init__(self, wire_id: int):
         self.wire_id = wire_id
@@ -139,6 +153,8 @@ class ControllerClient(LinkWorker):
         # Start at a random id so a restarted runtime does not reuse ids the controller still remembers.
         self._next_wire_id = random.randint(1, 0xFFFF)
         self._pending: _Pending | None = None
+        self._gave_up: dict[int, float] = {}  # wire_id -> when the client gave up on it (the last 256)
+        self.late_replies: deque = deque(maxlen=1000)  # LateReply, until take_late_replies()
         self._cond = threading.Condition()
         self._target_lock = threading.Lock()
         self._tx_lock = threading.Lock()  # the alive counters are shared by the worker and the caller
@@ -236,6 +252,8 @@ class ControllerClient(LinkWorker):
                 with self._cond:
                     self._cond.wait_for(lambda p=pending: p.reply is not None or self._estop, s.ack_timeout_s)
                     self._pending = None
+                    if pending.reply is None:  # unanswered: a reply from now on (no try waiting) is late
+                        self._gave_up[wire_id] = time.monotonic()
                 reply = pending.reply
                 if reply is None:
                     self.counters["ack_timeouts"] += 1
@@ -261,8 +279,24 @@ class ControllerClient(LinkWorker):
             return "out_of_reach"
         return None
 
+    def take_late_replies(self) -> list[LateReply]:
+        """The late replies that came since the last call (oldest first)."""
+        out = []
+        while True:
+            try:
+                out.append(self.late_replies.popleft())
+            except IndexError:
+                return out
+
     def _outcome(self, status: str, reason: str, wire_id: int, attempts: int, rtt: float | None = None,
                  detail: str = "") -> TargetOutcome:
+        with self._cond:
+            if status == "gave_up" and attempts > 0:  # on the bus: the controller may still answer it
+                self._gave_up[wire_id] = time.monotonic()
+                while len(self._gave_up) > 256:
+                    del self._gave_up[next(iter(self._gave_up))]
+            else:  # answered (or never sent): no reply to it is a late answer
+                self._gave_up.pop(wire_id, None)
         self.counters[f"targets_{status}"] += 1
         if status != "acked":
             self.counters[f"targets_{status}_{reason}"] += 1
@@ -378,4 +412,13 @@ class ControllerClient(LinkWorker):
                     p.reply = reply
                     self._cond.notify_all()
                     return
+                gave_up_at = self._gave_up.pop(reply.target_id, None) if reply.reason != "malformed" else None
+            if gave_up_at is not None:
+                late = LateReply(reply.target_id, reply.accepted, reply.reason, time.monotonic() - gave_up_at)
+                self.late_replies.append(late)
+                self.counters["late_replies_" + ("accepted" if reply.accepted else "rejected")] += 1
+                self._event("late_reply", f"target {reply.target_id} "
+                            f"{'accepted' if reply.accepted else 'rejected (' + reply.reason + ')'} by the "
+                            f"controller {late.after_s:.3f} s after this side gave up")
+                return
             self.counters["rx_unexpected_replies"] += 1

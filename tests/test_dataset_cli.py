@@ -30,7 +30,7 @@ def rendered(tmp_path_factory):
 def test_same_seed_same_bytes_whatever_the_workers(rendered, tmp_path):
     a, b = rendered
     da, db = _digests(a), _digests(b)
-    assert len(da) == 4 * 5 + 4 * 2 + 3 and da == db
+    assert len(da) == 4 * 6 + 4 * 2 + 3 and da == db
     assert main(["sim", "render", "--count", "1", "--seed", "10", "--out", str(tmp_path / "c")]) == 0
     assert _digests(tmp_path / "c")["frames/000000.color.png"] != da["frames/000000.color.png"]
 

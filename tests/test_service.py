@@ -211,8 +211,9 @@ def test_unit_security_exposure_is_low(tmp_path):
     assert r.returncode == 0, r.stderr
     line = next(ln for ln in r.stdout.splitlines() if "Overall exposure level" in ln)
     exposure = float(line.split(":")[1].split()[0])
-    assert exposure <= 2.5, line
-    for directive in ("NoNewPrivileges=", "ProtectSystem=", "PrivateTmp=", "RestrictAddressFamilies=~AF_PACKET"):
+    assert exposure <= 1.6, line  # 1.8 before issue 11 (PrivateMounts=yes since)
+    for directive in ("NoNewPrivileges=", "ProtectSystem=", "PrivateTmp=", "RestrictAddressFamilies=~AF_PACKET",
+                      "PrivateMounts="):
         row = next(ln for ln in r.stdout.splitlines() if ln.lstrip("✓✗ ").startswith(directive))
         assert row.lstrip().startswith("✓"), row
 

@@ -70,6 +70,11 @@ def _add_sim_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--augment-prob", type=_float_in(0.0, 1.0), help="probability of each augmentation")
     p.add_argument("--cut-height", type=_float_in(-0.05, 0.15), metavar="M",
                    help="true cut point height above the soil, metres (default: config harvest.cut_height_m)")
+    p.add_argument("--low-views", type=_float_in(0.0, 1.0), default=0.4, metavar="P",
+                   help="share of frames from the harvester's low camera (0.2-0.5 m over the ridge, "
+                        "10-40 deg down, sky in view; default 0.4); the rest are steep arm-camera views")
+    p.add_argument("--greenhouse", type=_float_in(0.0, 1.0), default=0.65, metavar="P",
+                   help="share of frames inside a film greenhouse (default 0.65; else open field)")
     p.add_argument("--config", type=Path, help="TOML config file (defaults fill the rest)")
 
 
@@ -130,6 +135,16 @@ def build_parser() -> argparse.ArgumentParser:
     preview = ssub.add_parser("preview", help="contact sheet of 12 frames (color, depth, truth overlay)")
     preview.add_argument("--out", type=_png_path, required=True, help="PNG file to write")
     _add_sim_options(preview)
+    paste = ssub.add_parser("paste", help="copy-paste augmentation: real spears (cut out with their polygons) "
+                            "pasted onto rendered frames, as a YOLO-seg dataset")
+    paste.add_argument("--real", required=True, help="real YOLO-seg/COCO dataset(s) to cut spears from")
+    paste.add_argument("--sim", type=Path, required=True, help="a `sim render` output folder (the backgrounds)")
+    paste.add_argument("--out", type=Path, required=True, help="output folder (images/, labels/, data.yaml)")
+    paste.add_argument("--count", type=_int_in(1, 1_000_000), required=True, help="number of images")
+    paste.add_argument("--seed", type=_int_in(0, 2**31 - 1), default=0, help="seed (default 0)")
+    paste.add_argument("--per-image", type=_int_in(1, 20), default=3, metavar="N",
+                       help="at most N real spears pasted per image (default 3)")
+    paste.add_argument("--overwrite", action="store_true", help="replace a previous paste output in --out")
     rec = ssub.add_parser("record", help="a RealSense recording (.db3) of simulated frames, for replay tests")
     rec.add_argument("--count", type=_int_in(1, 100_000), required=True, help="number of frames")
     rec.add_argument("--out", type=Path, required=True, help="the .db3 (or .bag) file to write")
@@ -164,6 +179,11 @@ def build_parser() -> argparse.ArgumentParser:
     ed.add_argument("--json", action="store_true")
     ed.add_argument("--report", type=Path, metavar="DIR", help="also write pr.png, worst-misses.png, "
                     "worst-false-positives.png, per-image.csv and report.md into DIR")
+    erv = esub.add_parser("review", help="contact sheets of the false positives in a false-positives.json, "
+                          "numbered, to set their verdicts by eye")
+    erv.add_argument("--fps", type=Path, required=True, help="false-positives.json from eval detect --report")
+    erv.add_argument("--data", required=True, help="the dataset the list was made on")
+    erv.add_argument("--out", type=Path, required=True, help="folder for review-NN.png")
     ed.add_argument("--corrections", type=Path, help="reviewed false positives (JSON, see "
                     "docs/label-corrections/): adds the label-corrected precision")
     ed.add_argument("--worst", type=_int_in(1, 100), default=12, help="images per overlay sheet of --report")
@@ -217,6 +237,7 @@ def build_parser() -> argparse.ArgumentParser:
     ts.add_argument("--context", action="store_true", help="a fifth input channel with the frame's other boxes "
                     "(separates touching spears)")
     ts.add_argument("--lr", dest="seg_lr", type=_float_in(1e-5, 1.0), default=3e-3, help="learning rate")
+    ts.add_argument("--init", dest="seg_init", type=Path, help="start from this checkpoint's weights (fine-tune)")
 
     ex = sub.add_parser("export", help="export a trained model to ONNX (fp32 and int8) with model cards")
     xsub = ex.add_subparsers(dest="export_command", metavar="MODEL")
@@ -289,7 +310,8 @@ def _sim_settings(args, cfg: Config):
         weather=args.weather or sim.weather, resolution=args.resolution or sim.resolution,
         cut_height_m=cfg.harvest.cut_height_m if args.cut_height is None else args.cut_height,
         augment=tuple(args.augment if args.augment is not None else sim.augment),
-        augment_prob=sim.augment_prob if args.augment_prob is None else args.augment_prob, depth=sim.depth)
+        augment_prob=sim.augment_prob if args.augment_prob is None else args.augment_prob, depth=sim.depth,
+        low_view_fraction=getattr(args, "low_views", 0.0), greenhouse_prob=getattr(args, "greenhouse", 0.65))
 
 
 def _cmd_config(args) -> int:
@@ -324,6 +346,12 @@ def _cmd_sim(args) -> int:
     from ys3am_edge.sim.dataset import LabelPolicy
     from ys3am_edge.sim.preview import render_preview
 
+    if args.sim_command == "paste":
+        from ys3am_edge.sim.paste import paste_dataset
+
+        print(json.dumps(paste_dataset(args.real, args.sim, args.out, args.count, args.seed, args.per_image,
+                                       args.overwrite)))
+        return 0
     cfg = load_config(args.config)
     settings = _sim_settings(args, cfg)
     seed = cfg.sim.seed if args.seed is None else args.seed
@@ -374,8 +402,11 @@ def _cmd_process(args) -> int:
         labels = perception.segment(color, perception.detect(color))
     geo = process_capture(color, depth, intr, labels, params_from_config(cfg))
     if args.overlay:
-        args.overlay.parent.mkdir(parents=True, exist_ok=True)
-        cv2_write(args.overlay, draw_overlay(color, geo, intr))
+        try:
+            args.overlay.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise UserError(f"--overlay {args.overlay}: cannot create its folder ({err.strerror or err})") from None
+        cv2_write(args.overlay, draw_overlay(color, geo, intr), "--overlay")
     if args.json:
         print(json.dumps(geo.to_json()))
     else:
@@ -392,11 +423,16 @@ def _cmd_process(args) -> int:
     return 0
 
 
-def cv2_write(path: Path, img) -> None:
+def cv2_write(path: Path, img, what: str = "") -> None:
     import cv2
 
-    if not cv2.imwrite(str(path), img):
-        raise UserError(f"{path}: cannot write")
+    try:
+        ok = cv2.imwrite(str(path), img)
+    except cv2.error as err:  # e.g. no encoder for the file's extension
+        raise UserError(f"{what + ' ' if what else ''}{path}: cannot write ({str(err).strip().splitlines()[-1]})") \
+            from None
+    if not ok:
+        raise UserError(f"{what + ' ' if what else ''}{path}: cannot write")
 
 
 def _cmd_train(args) -> int:
@@ -416,7 +452,8 @@ def _cmd_train(args) -> int:
         if args.crop % 4:
             raise UserError(f"train segmenter: --crop {args.crop} must be a multiple of 4")
         scfg = SegConfig(epochs=args.epochs, batch=args.batch, seed=args.seed, max_steps=args.max_steps,
-                         crop=args.crop, channels=args.channels, context=args.context, lr=args.seg_lr)
+                         crop=args.crop, channels=args.channels, context=args.context, lr=args.seg_lr,
+                         init=str(args.seg_init or ""))
         print(json.dumps(train_segmenter(args.data, args.out, scfg, resume=not args.no_resume)))
         return 0
     cfg = TrainConfig(size=args.size, epochs=args.epochs, batch=args.batch, seed=args.seed, max_steps=args.max_steps,
@@ -543,6 +580,12 @@ def _eval_conf(model: Path, conf: float | None) -> tuple[float, str]:
 
 
 def _cmd_eval(args) -> int:
+    if args.eval_command == "review":
+        from ys3am_edge.eval.corrections import review_sheets
+
+        for p in review_sheets(args.fps, args.data, args.out):
+            print(p)
+        return 0
     if args.eval_command == "detect":
         from ys3am_edge.eval.detect import run_detector, summarise
 

@@ -19,6 +19,22 @@ def _fault(text: str):
         raise argparse.ArgumentTypeError(str(err)) from None
 
 
+def _positive(kind: type):
+    """argparse type: a `kind` (int or float) above zero and finite, else a one-line error (exit 2)."""
+
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {'an integer' if kind is int else 'a number'}") \
+                from None
+        if not (v > 0 and v != float("inf")):
+            raise argparse.ArgumentTypeError(f"{text} must be above 0")
+        return v
+
+    return parse
+
+
 def _vector(text: str) -> tuple[float, float, float]:
     try:
         v = tuple(float(x) for x in text.split(","))
@@ -34,7 +50,7 @@ def _link_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--transport", choices=("can", "serial"), help="default: config bridge.transport")
     p.add_argument("--interface", help="python-can interface, e.g. socketcan, pcan, udp_multicast (default: config)")
     p.add_argument("--channel", help="python-can channel, e.g. can0 (default: config)")
-    p.add_argument("--bitrate", type=int, help="CAN bitrate in bit/s (default: config)")
+    p.add_argument("--bitrate", type=_positive(int), help="CAN bitrate in bit/s (default: config)")
     p.add_argument("--fd", action="store_true", default=None, help="send CAN FD frames")
     p.add_argument("--serial-url", help="pyserial URL, e.g. /dev/ttyACM0 (default: config)")
 
@@ -48,16 +64,16 @@ def add_parser(sub) -> None:
     _link_options(sim)
     sim.add_argument("--pty", action="store_true",
                      help="serial only: make a pty cable and print the path the host should open")
-    sim.add_argument("--cycle-time", type=float, help="seconds per cut (default: config, 3.44)")
+    sim.add_argument("--cycle-time", type=_positive(float), help="seconds per cut (default: config, 3.44)")
     sim.add_argument("--fault", type=_fault, action="append", default=[],
                      help="switch a fault on, e.g. drop=0.2, delay_s=0.1, corrupt_crc=0.1, duplicate=0.5, "
                           "reorder, silent, reject=busy, estop, bus_off (repeatable)")
-    sim.add_argument("--duration", type=float, help="stop after this many seconds (default: until Ctrl-C)")
+    sim.add_argument("--duration", type=_positive(float), help="stop after this many seconds (default: until Ctrl-C)")
 
     mon = bsub.add_parser("monitor", help="decode live traffic with the DBC, one line per frame")
     _link_options(mon)
-    mon.add_argument("--duration", type=float, help="stop after this many seconds")
-    mon.add_argument("--count", type=int, help="stop after this many frames")
+    mon.add_argument("--duration", type=_positive(float), help="stop after this many seconds")
+    mon.add_argument("--count", type=_positive(int), help="stop after this many frames")
 
     res = bsub.add_parser("resume", help="the operator's resume after an e-stop: clears the latch the running "
                           "service holds (it then sends RESUME to the controller)")
@@ -71,7 +87,7 @@ def add_parser(sub) -> None:
     send.add_argument("--approach", type=_vector, default=(0.0, 0.0, -1.0), help="direction, default 0,0,-1")
     send.add_argument("--radius", type=float, default=0.006, help="stem radius, metres")
     send.add_argument("--length", type=float, default=0.20, help="stem length, metres")
-    send.add_argument("--wait", type=float, default=2.0, help="seconds to wait for the controller's status")
+    send.add_argument("--wait", type=_positive(float), default=2.0, help="seconds to wait for the controller's status")
 
 
 def _settings(args):

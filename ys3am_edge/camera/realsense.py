@@ -5,7 +5,10 @@ and depth scale read from the device (or the file), optional librealsense post-p
 before alignment, and (live, D435i) the gravity direction from the accelerometer in the color
 optical frame. The live source reconnects through the base class; after `hardware_reset_after`
 failures in a row it hardware-resets the camera. Recordings play non-real-time, so every frame is
-processed in order (deterministic replay), and end with EndOfStream.
+processed in order (deterministic replay), and end with EndOfStream. A recording is played once:
+a playback that fails mid-file ends it (it is never restarted from the top, which would replay
+frames), and `RecordingSource.integrity` counts what played against what the file holds
+(camera/integrity.py).
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ys3am_edge.camera.base import EndOfStream, FrameSource, SourceError
+from ys3am_edge.camera.integrity import RecordingIntegrity
 from ys3am_edge.errors import UserError
 from ys3am_edge.types import Frame, Intrinsics
 
@@ -218,11 +222,16 @@ class RecordingSource(FrameSource):
         self.cam = cam
         self._pipe = None
         self._ended = False
+        self._started = False
         self._seq = 0
+        self.integrity = RecordingIntegrity.for_file(self.path)
 
     def _open(self) -> None:
         if self._ended:
             raise EndOfStream
+        if self._started:  # the base class reopens after a failure: a file would restart from its top
+            self.integrity.read_failures += 1
+            self._end()
         rs = _rs()
         try:
             cfg = rs.config()
@@ -235,8 +244,15 @@ class RecordingSource(FrameSource):
             self._playback.set_real_time(False)
             self._convert = _Converter.for_pipeline(rs, profile, self.cam.filters)
         except RuntimeError as err:  # a file cannot be reconnected: this is final
-            raise UserError(f"recording {self.path}: librealsense cannot play it ({err})") from None
+            damaged = f"damaged: {self.integrity.file_problem}; " if self.integrity.file_problem else ""
+            raise UserError(f"recording {self.path}: {damaged}librealsense cannot play it ({err})") from None
         self._pipe = pipe
+        self._started = True
+
+    def _end(self):
+        self._ended = True
+        self.integrity.ended = True
+        raise EndOfStream
 
     def read(self) -> Frame | None:
         try:
@@ -249,8 +265,12 @@ class RecordingSource(FrameSource):
         ok, fs = self._pipe.try_wait_for_frames(int(timeout * 1000))
         if not ok:
             if str(self._playback.current_status()).endswith("stopped"):
-                raise EndOfStream
+                self._end()
             raise TimeoutError()
+        color, depth = fs.get_color_frame(), fs.get_depth_frame()
+        if color and depth:
+            self.integrity.see((color.get_frame_number(), color.get_timestamp()),
+                               (depth.get_frame_number(), depth.get_timestamp()))
         self._seq += 1
         return self._convert(fs, self._seq, live=False)
 

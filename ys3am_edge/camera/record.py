@@ -5,6 +5,7 @@ tests and by `ys3am-edge sim record`."""
 
 from __future__ import annotations
 
+import itertools
 import time
 from pathlib import Path
 
@@ -21,11 +22,14 @@ def _rs_intrinsics(rs, it: Intrinsics):
     return i
 
 
-def record_frames(frames, path: Path, fps: int = 30, depth_intrinsics: Intrinsics | None = None) -> int:
+def record_frames(frames, path: Path, fps: int = 30, depth_intrinsics: Intrinsics | None = None,
+                  numbers=None) -> int:
     """Record an iterable of Frames (same intrinsics) to `path`; returns the number written.
     `depth_intrinsics` registers the depth stream with other intrinsics than color (as a D435i's
     unaligned depth is), so playback must align it. (A one-frame recording plays back empty:
-    librealsense's syncer waits for a second frame before it releases the first pair.)"""
+    librealsense's syncer waits for a second frame before it releases the first pair.)
+    `numbers`: the camera's frame number for each frame (default 1, 2, 3, ...; the timestamp is
+    number / fps) — a test writes gaps or a wrong order with it, as a camera that dropped frames would."""
     import pyrealsense2 as rs
 
     path = Path(path)
@@ -72,7 +76,8 @@ def record_frames(frames, path: Path, fps: int = 30, depth_intrinsics: Intrinsic
             sensor.on_video_frame(f)
         sync.wait_for_frames(2000)
 
-    for number, frame in enumerate([first, *it], start=1):
+    numbers = iter(numbers) if numbers is not None else itertools.count(1)
+    for number, frame in zip(numbers, [first, *it]):
         push(frame, number)
         n += 1
         # paced like a camera: the recorder writes on its own thread and drops what it cannot keep up with

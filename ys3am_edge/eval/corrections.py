@@ -89,3 +89,59 @@ def corrected_precision(run, corrections: list[dict], iou: float, conf: float, m
     n = tp + fp + fp_spear
     return {"corrected_precision": (tp + fp_spear) / n if n else None, "fp_unlabelled_spears": fp_spear,
             "fp_remaining": fp, "fp_in_unreviewed_images": fp_unreviewed, "detections": n}
+
+
+def review_sheets(fp_file: Path, data: str, out_dir: Path, per_sheet: int = 24) -> list[Path]:
+    """Contact sheets of every listed false positive, numbered as in the file: the detection's box
+    (amber) on a crop with context, the labelled boxes of that image (magenta) where they show. What
+    a person looks at to set the verdicts."""
+    import cv2
+
+    from ys3am_edge.data import read_any
+
+    try:
+        data_fps = json.loads(Path(fp_file).read_text())["false_positives"]
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise UserError(f"--fps {fp_file}: not a false-positives.json from eval detect --report ({err})") from None
+    by_name = {s.image.name: s for s in read_any(data).samples}
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tiles, written = [], []
+    tw, th = 160, 240
+
+    def flush():
+        if not tiles:
+            return
+        cols = 8
+        rows = [tiles[i:i + cols] for i in range(0, len(tiles), cols)]
+        rows[-1] = rows[-1] + [np.zeros_like(tiles[0])] * (cols - len(rows[-1]))
+        path = out_dir / f"review-{len(written):02d}.png"
+        cv2.imwrite(str(path), np.vstack([np.hstack(r) for r in rows]))
+        written.append(path)
+        tiles.clear()
+
+    for n, fp in enumerate(data_fps):
+        s = by_name.get(fp["image"])
+        img = cv2.imread(str(s.image)) if s is not None else None
+        tile = np.full((th, tw, 3), 40, np.uint8)
+        if img is not None:
+            h, w = img.shape[:2]
+            x0, y0, x1, y1 = np.array(fp["box"]) * [w, h, w, h]
+            for inst in s.instances:
+                b = (np.array(inst.box) * [w, h, w, h]).astype(int)
+                cv2.rectangle(img, tuple(b[:2]), tuple(b[2:]), (255, 0, 255), 2)
+            cv2.rectangle(img, (int(x0), int(y0)), (int(x1), int(y1)), (0, 191, 255), 2)
+            cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+            half = max(x1 - x0, (y1 - y0) * tw / th) * 0.8
+            hx, hy = max(half, 20), max(half * th / tw, 30)
+            cx0, cy0 = int(max(cx - hx, 0)), int(max(cy - hy, 0))
+            crop = img[cy0:int(min(cy + hy, h)), cx0:int(min(cx + hx, w))]
+            if crop.size:
+                tile = cv2.resize(crop, (tw, th))
+        cv2.putText(tile, f"#{n} {fp.get('score', 0):.2f}", (3, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3)
+        cv2.putText(tile, f"#{n} {fp.get('score', 0):.2f}", (3, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1)
+        tiles.append(tile)
+        if len(tiles) == per_sheet:
+            flush()
+    flush()
+    return written

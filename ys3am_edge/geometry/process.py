@@ -17,7 +17,12 @@ from ys3am_edge.types import Intrinsics
 def _read(path: Path, what: str, flags: int) -> np.ndarray:
     if not path.exists():
         raise UserError(f"{what} {path}: no such file")
-    data = np.fromfile(str(path), np.uint8)
+    if not path.is_file():
+        raise UserError(f"{what} {path}: not a file")
+    try:
+        data = np.fromfile(str(path), np.uint8)
+    except OSError as err:
+        raise UserError(f"{what} {path}: cannot read ({err.strerror or err})") from None
     img = cv2.imdecode(data, flags) if data.size else None
     if img is None:
         raise UserError(f"{what} {path}: not a readable image")
@@ -25,7 +30,12 @@ def _read(path: Path, what: str, flags: int) -> np.ndarray:
 
 
 def load_capture(color: Path, depth: Path, intrinsics: Path, labels: Path | None):
-    intr = Intrinsics.load_json(intrinsics)
+    if Path(intrinsics).exists() and not Path(intrinsics).is_file():
+        raise UserError(f"--intrinsics {intrinsics}: not a file")
+    try:
+        intr = Intrinsics.load_json(intrinsics)
+    except OSError as err:  # unreadable (permissions, I/O)
+        raise UserError(f"--intrinsics {intrinsics}: cannot read ({err.strerror or err})") from None
     col = _read(color, "--color", cv2.IMREAD_COLOR)
     dep = _read(depth, "--depth", cv2.IMREAD_UNCHANGED)
     if dep.dtype != np.uint16 or dep.ndim != 2:

@@ -3,6 +3,10 @@ name, one warm-up run before the session is handed out.
 
 A model file `M.onnx` has its card beside it as `M.json` (see models/README). A missing, truncated
 or altered file is one line naming it (UserError), never a half-loaded session.
+
+The model file is read once: its sha256 is computed from those bytes and ONNX Runtime is given the
+same bytes (`InferenceSession(bytes)`), never the path again, so a file swapped or rewritten after
+the check cannot be what runs.
 """
 
 from __future__ import annotations
@@ -32,10 +36,24 @@ def card_path(model: Path) -> Path:
     return Path(model).with_suffix(".json")
 
 
-def load_card(model: Path, require: bool = True) -> dict | None:
-    """The model card, after checking the model file against its sha256."""
+def read_model(model: Path) -> bytes:
+    """The model file's bytes (one read), or one line saying why not."""
     model = Path(model)
     if not model.exists():
+        raise UserError(f"model {model}: no such file")
+    if not model.is_file():
+        raise UserError(f"model {model}: not a regular file")
+    try:
+        return model.read_bytes()
+    except OSError as err:
+        raise UserError(f"model {model}: cannot read ({err.strerror or err})") from None
+
+
+def load_card(model: Path, require: bool = True, data: bytes | None = None) -> dict | None:
+    """The model card, after checking the model against its sha256: the bytes `data` where given (the
+    bytes that will be loaded), else the file."""
+    model = Path(model)
+    if data is None and not model.exists():
         raise UserError(f"model {model}: no such file")
     card_file = card_path(model)
     if not card_file.exists():
@@ -51,7 +69,7 @@ def load_card(model: Path, require: bool = True) -> dict | None:
     want = card.get("sha256")
     if not isinstance(want, str):
         raise UserError(f"model card {card_file}: no sha256")
-    got = sha256_of(model)
+    got = hashlib.sha256(data).hexdigest() if data is not None else sha256_of(model)
     if got != want:
         raise UserError(f"model {model}: sha256 {got[:12]}... does not match its card ({want[:12]}...); "
                         "the file is truncated or not the one the card describes")
@@ -78,7 +96,8 @@ def open_session(model: Path, provider: str = "cpu", threads: int = 2, require_c
     returns (`check_contract`), before the warm-up run."""
     import onnxruntime as ort
 
-    card = load_card(model, require=require_card)
+    data = read_model(model)
+    card = load_card(model, require=require_card, data=data)  # hashed: these bytes, and only these, are loaded
     if provider not in PROVIDERS:
         raise UserError(f"provider {provider!r}: expected one of {', '.join(PROVIDERS)}")
     available = ort.get_available_providers()
@@ -93,7 +112,7 @@ def open_session(model: Path, provider: str = "cpu", threads: int = 2, require_c
     opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
     try:
         chain = [PROVIDERS[provider]] + (["CPUExecutionProvider"] if provider != "cpu" else [])
-        sess = ort.InferenceSession(str(model), opts, providers=chain)
+        sess = ort.InferenceSession(data, opts, providers=chain)
     except Exception as err:  # ORT raises its own exception types for unreadable models
         raise UserError(f"model {model}: onnxruntime cannot load it ({str(err).splitlines()[0]})") from None
     inp = sess.get_inputs()[0]

@@ -72,6 +72,8 @@ class HarvestLoop:
         self.targets_held = 0
         self.targets_deferred = 0  # frames whose targets waited for a full controller queue
         self._busy_at_depth: int | None = None
+        self._gave_up: dict[int, object] = {}  # wire_id -> target, for a late reply (the last 256)
+        self.targets_late_acked = 0  # logged gave_up, then the controller's late reply said accepted
         self.rate = RateKeeper()
         self.last_step_end = time.monotonic()
 
@@ -108,7 +110,26 @@ class HarvestLoop:
         if self.fieldlog is not None:
             self.fieldlog.record("event", kind="error", reason=reason, detail=detail, sequence=sequence)
 
+    def take_late_replies(self) -> None:
+        """The controller's answers that came after the client gave up on a target: the field log gets
+        the target again with its real outcome (`late: true`), the counters move from gave_up to it."""
+        if self.client is None or not hasattr(self.client, "take_late_replies"):
+            return
+        for late in self.client.take_late_replies():
+            target = self._gave_up.pop(late.wire_id, None)
+            if target is None:
+                continue  # not one this loop logged as gave_up
+            if late.accepted:
+                self.targets_acked += 1
+                self.targets_late_acked += 1
+            else:
+                self.targets_rejected += 1
+            self._log_target(target, late.wire_id, "acked" if late.accepted else "rejected",
+                             "none" if late.accepted else late.reason, None, None, late=True,
+                             after_give_up_ms=round(late.after_s * 1e3, 3))
+
     def process(self, frame: Frame) -> StepResult:
+        self.take_late_replies()
         stage_ms: dict[str, float] = {}
         rgb = frame.color
         res = StepResult(frame.sequence, 0.0, stage_ms, 0, 0, 0)
@@ -178,21 +199,28 @@ class HarvestLoop:
             # acked, or sent and unanswered (its reply may be what was lost): either way the
             # controller may hold it, so the same spear is not sent again under a new id
             self.selector.accepted(target)
+        if outcome.status == "gave_up" and outcome.attempts > 0:
+            self._gave_up[outcome.wire_id] = target
+            while len(self._gave_up) > 256:
+                del self._gave_up[next(iter(self._gave_up))]
         if outcome.acked:
             self.targets_acked += 1
         elif outcome.status == "rejected":
             self.targets_rejected += 1
         elif outcome.status == "not_sent":
             self.targets_held += 1
+        self._log_target(target, outcome.wire_id, outcome.status, outcome.reason, outcome.attempts,
+                         None if outcome.round_trip_s is None else round(outcome.round_trip_s * 1e3, 3))
+        return outcome
+
+    def _log_target(self, target, wire_id, status, reason, attempts, rtt_ms, **extra) -> None:
         if self.fieldlog is not None:
             self.fieldlog.record("target", source=self.source[0], source_kind=self.source[1],
-                                 target_id=target.target_id, wire_id=outcome.wire_id,
+                                 target_id=target.target_id, wire_id=wire_id,
                                  frame=target.frame_sequence, position_m=[round(x, 5) for x in target.position_m],
                                  approach=[round(x, 4) for x in target.approach], radius_m=round(target.radius_m, 5),
                                  length_m=round(target.length_m, 4), confidence=round(target.confidence, 3),
-                                 status=outcome.status, reason=outcome.reason, attempts=outcome.attempts,
-                                 rtt_ms=None if outcome.round_trip_s is None else round(outcome.round_trip_s * 1e3, 3))
-        return outcome
+                                 status=status, reason=reason, attempts=attempts, rtt_ms=rtt_ms, **extra)
 
     def _finish(self, frame: Frame, res: StepResult) -> None:
         res.latency_ms = self.rate.done(frame.timestamp)
@@ -202,6 +230,8 @@ class HarvestLoop:
         self.frames_done += 1
 
     def summary(self, elapsed_s: float) -> dict:
+        self.take_late_replies()
+
         def pct(values, q):
             return round(float(np.percentile(values, q)), 3) if values else None
 
@@ -213,6 +243,7 @@ class HarvestLoop:
             "stage_ms": {k: {"p50": pct(v, 50), "p95": pct(v, 95)} for k, v in self.stage_ms.items()},
             "stems": self.stems_ok, "targets_sent": self.targets_sent, "targets_acked": self.targets_acked,
             "targets_rejected": self.targets_rejected, "targets_held_back": self.targets_held,
+            "targets_late_acked": self.targets_late_acked,
             "frames_waiting_for_controller": self.targets_deferred,
             "errors": dict(self.errors),
         }

@@ -152,7 +152,8 @@ def run(cfg: Config, duration_s: float | None = None, summary_json: Path | None 
                            source=(decision.source, decision.source_kind))
         if cfg.run.metrics_port:
             try:
-                metrics = MetricsServer(cfg.run.metrics_port, lambda: _metrics(loop, client))
+                metrics = MetricsServer(cfg.run.metrics_port, lambda: _metrics(loop, client),
+                                        period_s=cfg.run.status_interval_s)
             except OSError as err:
                 raise UserError(f"run.metrics_port {cfg.run.metrics_port}: cannot listen on 127.0.0.1 "
                                 f"({err.strerror or err})") from None
@@ -184,6 +185,8 @@ def run(cfg: Config, duration_s: float | None = None, summary_json: Path | None 
             text = status.maybe(loop, client, time.monotonic() - t_start, stalled)
             if text:
                 notifier.status(text)
+            if metrics is not None:
+                metrics.publish_due()  # here, once per period: requests only send the last snapshot
         elapsed = time.monotonic() - t_start
         client.stopping()  # the heartbeat says so at once
         status.end()
@@ -193,6 +196,13 @@ def run(cfg: Config, duration_s: float | None = None, summary_json: Path | None 
         summary["interlock"] = decision.line()
         summary["estop_latched"] = estop.latched
         summary["source"] = source.stats.to_json()
+        integrity = getattr(source, "integrity", None)  # a recording: what played against what it holds
+        if integrity is not None:
+            summary["recording"] = integrity.to_json()
+            summary["errors"].update(integrity.problems())
+            _log(f"recording {source.path}: {integrity.line()}")
+            if integrity.damaged:
+                exit_code = exit_code or 1  # a replay that did not play its file is not a success
         summary["fieldlog"] = str(flog.dir)
     except BaseException:
         flog.close()
@@ -289,22 +299,24 @@ def _summary_text(s: dict) -> str:
             f"         stopped by {s['stopped_by']}; field log {s['fieldlog']}\n")
 
 
+METRICS_P95_FRAMES = 1000  # ys3am_latency_p95_ms: over the last this many frames (about 35 s at 28 fps)
+
+
 def _metrics(loop, client) -> dict:
-    for _ in range(3):  # the loop appends to the windows meanwhile; a copy can race once
-        try:
-            s = loop.summary(1.0)
-            break
-        except RuntimeError:
-            continue
-    else:
-        s = {"latency_ms": {"p95": None}}
+    """The metrics snapshot. Called on the loop's thread, once per period (MetricsServer.publish_due),
+    so the windows are not being appended to meanwhile; the p95 is over the recent frames only."""
+    import itertools
+
+    import numpy as np
+
+    recent = list(itertools.islice(reversed(loop.latency_ms), METRICS_P95_FRAMES))
     m = {"ys3am_frames_total": loop.frames_done, "ys3am_frames_skipped_total": loop.frames_skipped,
          "ys3am_stems_total": loop.stems_ok, "ys3am_targets_sent_total": loop.targets_sent,
          "ys3am_targets_acked_total": loop.targets_acked, "ys3am_targets_rejected_total": loop.targets_rejected,
          "ys3am_link_up": int(client.link_up), "ys3am_estop_latched": int(client.estop_latched),
          "ys3am_lag_ms": round(loop.rate.lag_ms, 3)}
-    if s["latency_ms"]["p95"] is not None:
-        m["ys3am_latency_p95_ms"] = s["latency_ms"]["p95"]
+    if recent:
+        m["ys3am_latency_p95_ms"] = round(float(np.percentile(recent, 95)), 3)
     for reason, n in loop.errors.items():
         m[f'ys3am_errors_total{{reason="{reason}"}}'] = n
     return m

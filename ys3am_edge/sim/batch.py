@@ -56,7 +56,11 @@ def render_dataset(out: Path, seed: int, count: int, settings: RenderSettings, p
             records.append(_one(i))
             progress.update()
     else:
-        ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+        # forkserver, not fork: a fork copies whatever lock another thread of this process holds at
+        # that moment (OpenCV's thread pool after frames were rendered here) into the child, which
+        # then hangs. The forkserver process starts clean and forks the workers.
+        methods = mp.get_all_start_methods()
+        ctx = mp.get_context("forkserver" if "forkserver" in methods else "spawn")
         with ctx.Pool(workers, initializer=_init, initargs=(job,)) as pool:
             for rec in pool.imap_unordered(_one, range(count), chunksize=1):
                 records.append(rec)

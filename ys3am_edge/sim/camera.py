@@ -54,9 +54,8 @@ class CameraPose:
         return np.array([*n_c, d_c])
 
 
-def look_at_pose(target_w: np.ndarray, distance_m: float, pitch_rad: float, yaw_rad: float,
-                 roll_rad: float) -> CameraPose:
-    """A camera `distance_m` from `target_w`, its optical axis pitched down by `pitch_rad`."""
+def _rotation(pitch_rad: float, yaw_rad: float, roll_rad: float) -> np.ndarray:
+    """world_from_camera of an optical axis pitched down by `pitch_rad`, heading `yaw_rad`."""
     cp, sp = np.cos(pitch_rad), np.sin(pitch_rad)
     forward = np.array([cp * np.cos(yaw_rad), cp * np.sin(yaw_rad), -sp])
     right = np.cross(forward, [0.0, 0.0, 1.0])
@@ -64,10 +63,61 @@ def look_at_pose(target_w: np.ndarray, distance_m: float, pitch_rad: float, yaw_
     down = np.cross(forward, right)
     cr, sr = np.cos(roll_rad), np.sin(roll_rad)
     right, down = cr * right + sr * down, -sr * right + cr * down
-    rot = np.stack([right, down, forward], axis=1)
-    position = np.asarray(target_w, float) - distance_m * forward
+    return np.stack([right, down, forward], axis=1)
+
+
+def look_at_pose(target_w: np.ndarray, distance_m: float, pitch_rad: float, yaw_rad: float,
+                 roll_rad: float) -> CameraPose:
+    """A camera `distance_m` from `target_w`, its optical axis pitched down by `pitch_rad`."""
+    rot = _rotation(pitch_rad, yaw_rad, roll_rad)
+    position = np.asarray(target_w, float) - distance_m * rot[:, 2]
     return CameraPose(rotation=rot, position=position, pitch_rad=float(pitch_rad),
                       distance_m=float(distance_m))
+
+
+VIEWS = ("steep", "low")
+
+
+def steep_pose(target_w: np.ndarray, rng: np.random.Generator) -> CameraPose:
+    """The arm camera over the spears: 30-80 cm from the cluster, pitched down 35-75 deg, any
+    heading, +-4 deg roll."""
+    return look_at_pose(target_w + np.array([0, 0, rng.uniform(-0.03, 0.05)]),
+                        distance_m=rng.uniform(0.3, 0.8), pitch_rad=np.deg2rad(rng.uniform(35, 75)),
+                        yaw_rad=rng.uniform(0, 2 * np.pi), roll_rad=np.deg2rad(rng.uniform(-4, 4)))
+
+
+def low_pose(target_w: np.ndarray, rng: np.random.Generator, half_fov_v_rad: float) -> CameraPose:
+    """The harvester's camera: 0.2-0.5 m above the ridge top, looking across the ridge (half the
+    views), along it (three in ten) or obliquely, near-horizontal and pitched 10-40 deg down, the
+    cluster somewhere in the picture (not necessarily on the optical axis). Where the optical axis
+    rises above the horizon the sky, the greenhouse and the people in it come into view."""
+    target = np.asarray(target_w, float)
+    mode = rng.random()
+    if mode < 0.5:  # across the ridge, from the furrow
+        yaw = rng.choice([-0.5, 0.5]) * np.pi + np.deg2rad(rng.uniform(-20, 20))
+        d_range = (0.35, 0.95)
+    elif mode < 0.8:  # along the ridge
+        yaw = rng.choice([0.0, 1.0]) * np.pi + np.deg2rad(rng.uniform(-15, 15))
+        d_range = (0.35, 1.5)
+    else:
+        yaw = rng.uniform(0, 2 * np.pi)
+        d_range = (0.35, 1.1)
+    height = rng.uniform(0.2, 0.5)
+    limit = half_fov_v_rad - np.deg2rad(6.0)  # keep the cluster this far inside the picture
+    for _ in range(64):
+        pitch = np.deg2rad(rng.uniform(10, 40))
+        dist = rng.uniform(*d_range)
+        depression = np.arctan2(height - target[2], dist)
+        if abs(depression - pitch) < limit:
+            break
+    else:  # aim at the cluster from the last distance drawn
+        pitch = float(np.clip(depression, np.deg2rad(10), np.deg2rad(40)))
+    # The cluster need not sit in the middle across the picture either.
+    yaw_view = yaw + np.deg2rad(rng.uniform(-12, 12))
+    position = np.array([target[0] - dist * np.cos(yaw), target[1] - dist * np.sin(yaw), height])
+    rot = _rotation(pitch, yaw_view, np.deg2rad(rng.uniform(-4, 4)))
+    return CameraPose(rotation=rot, position=position, pitch_rad=float(pitch),
+                      distance_m=float(np.linalg.norm(target - position)))
 
 
 def pixel_rays(intr: Intrinsics) -> np.ndarray:

@@ -7,8 +7,10 @@ gives the same bytes):
     intrinsics.json            the color intrinsics (RealSense fields), shared by all frames
     frames/NNNNNN.color.png    RGB (stored as PNG, 8-bit)
     frames/NNNNNN.depth.png    uint16, 1 mm units: what a D435i would deliver (0 = invalid)
-    frames/NNNNNN.depth_true.png  uint16, 0.1 mm units: noise-free depth (0 = nothing)
+    frames/NNNNNN.depth_true.png  uint16, 0.1 mm units: noise-free depth (0 = sky, or beyond 6.55 m)
     frames/NNNNNN.labels.png   uint16 instance labels: 0 background, k = spear k
+    frames/NNNNNN.negatives.png  uint16 labels of the explicit negatives: k = truth["negatives"][k-1]
+                               (mother stalks); never exported as spears
     frames/NNNNNN.json         ground truth (camera optical frame, metres; see README)
     yolo/images/NNNNNN.png     hard link to the color frame
     yolo/labels/NNNNNN.txt     `0 x1 y1 x2 y2 ...` polygons normalised to [0, 1]
@@ -120,12 +122,17 @@ def write_frame(out: Path, frame: SimFrame, policy: LabelPolicy) -> dict:
     _write_png(color_path, cv2.cvtColor(frame.color, cv2.COLOR_RGB2BGR))
     _write_png(fdir / f"{stem}.depth.png", frame.depth)
     z = frame.depth_true
-    true_units = np.where(np.isfinite(z), np.clip(np.round(z / DEPTH_TRUE_SCALE), 0, 65535), 0)
+    units = np.round(np.where(np.isfinite(z), z, 0.0) / DEPTH_TRUE_SCALE)
+    # Farther than the 16-bit range (far soil and film in low views) is written as 0, not clipped.
+    true_units = np.where(np.isfinite(z) & (units <= 65535), units, 0)
     _write_png(fdir / f"{stem}.depth_true.png", true_units.astype(np.uint16))
     _write_png(fdir / f"{stem}.labels.png", frame.labels)
+    negatives = frame.negatives if frame.negatives is not None else np.zeros_like(frame.labels)
+    _write_png(fdir / f"{stem}.negatives.png", negatives)
     truth = dict(frame.truth)
     truth["files"] = {"color": f"frames/{stem}.color.png", "depth": f"frames/{stem}.depth.png",
-                      "depth_true": f"frames/{stem}.depth_true.png", "labels": f"frames/{stem}.labels.png"}
+                      "depth_true": f"frames/{stem}.depth_true.png", "labels": f"frames/{stem}.labels.png",
+                      "negatives": f"frames/{stem}.negatives.png"}
     tmp = fdir / f"{stem}.json.tmp"
     tmp.write_text(json.dumps(truth, indent=1, sort_keys=True))
     os.replace(tmp, fdir / f"{stem}.json")
@@ -157,9 +164,10 @@ def write_frame(out: Path, frame: SimFrame, policy: LabelPolicy) -> dict:
     tmp.write_text("".join(line + "\n" for line in yolo_lines))
     os.replace(tmp, out / "yolo" / "labels" / f"{stem}.txt")
     image = {"id": frame.index + 1, "file_name": f"frames/{stem}.color.png", "width": w, "height": h,
-             "weather": frame.weather}
+             "weather": frame.weather, "view": frame.view}
     return {"image": image, "annotations": annotations, "spears": len(frame.truth["spears"]),
-            "labelled": len(annotations)}
+            "labelled": len(annotations), "negatives": len(frame.truth.get("negatives", [])),
+            "low_view": frame.view == "low"}
 
 
 def _xywh(box):
@@ -187,5 +195,9 @@ def write_index(out: Path, seed: int, count: int, settings: RenderSettings, poli
     manifest = {"generator": GENERATOR, "version": __version__, "seed": seed, "count": count,
                 "settings": settings_d, "label_policy": asdict(policy),
                 "spears": sum(r["spears"] for r in per_frame),
-                "labelled_instances": len(annotations)}
+                "labelled_instances": len(annotations),
+                "negatives": sum(r.get("negatives", 0) for r in per_frame),
+                "negatives_policy": "mother stalks are listed in each frame's truth (negatives) and "
+                                    "frames/NNNNNN.negatives.png; YOLO and COCO hold spears only (class 0)",
+                "low_view_frames": sum(1 for r in per_frame if r.get("low_view"))}
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")

@@ -38,10 +38,11 @@ def occlusion_band(z: np.ndarray, fx_color: float, baseline_m: float, tol_px: fl
 
 def apply_d435i(z_true: np.ndarray, radius: np.ndarray, object_id: np.ndarray, saturated: np.ndarray,
                 sunny: bool, fx_color: float, cfg: DepthSensorConfig, rng: np.random.Generator,
-                depth_scale: float = 0.001) -> np.ndarray:
+                depth_scale: float = 0.001, textureless: np.ndarray | None = None) -> np.ndarray:
     """uint16 depth from true z (m, inf where nothing). `radius` (m) of the thin object seen at each
     pixel (0 for soil); `object_id` (int32, -1 soil) marks object boundaries, where flying pixels
-    and edge dropouts happen."""
+    and edge dropouts happen. `textureless` marks surfaces stereo matching mostly fails on (the
+    greenhouse film): they keep depth only in scattered blotches."""
     h, w = z_true.shape
     valid = np.isfinite(z_true)
     z = np.where(valid, z_true, 0.0).astype(np.float32)
@@ -76,6 +77,8 @@ def apply_d435i(z_true: np.ndarray, radius: np.ndarray, object_id: np.ndarray, s
     if sunny and saturated.any():
         sat = cv2.dilate(saturated.astype(np.uint8), kernel, iterations=2).astype(bool)
         invalid |= sat & (noisebank.uniform(rng, (h, w), 3.0) < 0.75)
+    if textureless is not None:
+        invalid |= textureless & (noisebank.uniform(rng, (h, w), 6.0) < 0.85)
     invalid |= (noisy < cfg.min_z_m) | (noisy > cfg.max_z_m)
     units = np.round(noisy / depth_scale)
     units = np.where(invalid, 0, np.clip(units, 0, 65535))

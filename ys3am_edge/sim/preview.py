@@ -1,6 +1,8 @@
 """Contact sheet of simulated frames, for a person to judge whether it looks like an asparagus bed:
-per frame the color image, the D435i depth colour-mapped (black = no depth), and the color with
-the instance masks, true axes, base points and cut points drawn over it."""
+per frame the color image (captioned with its view: the steep arm camera or the harvester's low
+camera), the D435i depth colour-mapped (black = no depth, as for the sky), and the color with the
+spear instance masks, true axes, base and cut points drawn over it, and the mother stalks (the
+explicit negatives) tinted magenta with their boxes."""
 
 from __future__ import annotations
 
@@ -42,6 +44,14 @@ def overlay_truth(frame: SimFrame) -> np.ndarray:
         if m.any():
             col = np.array(_palette(k), np.float32)
             out[m] = (0.45 * out[m] + 0.55 * col).astype(np.uint8)
+    if frame.negatives is not None:
+        neg = frame.negatives > 0
+        if neg.any():
+            out[neg] = (0.5 * out[neg] + 0.5 * np.array([200, 0, 200], np.float32)).astype(np.uint8)
+        for ng in frame.truth.get("negatives", []):
+            if ng["visible_box"] and ng["visible_pixels"] >= 40:
+                x0, y0, x1, y1 = (int(v) for v in ng["visible_box"])
+                cv2.rectangle(out, (x0, y0), (x1 - 1, y1 - 1), (255, 0, 255), 1)
     intr = Intrinsics.from_dict(frame.truth["intrinsics"])
     for spear in frame.truth["spears"]:
         pts = project(np.array(spear["axis_m"]), intr)
@@ -65,9 +75,11 @@ def frame_strip(frame: SimFrame) -> np.ndarray:
                        interpolation=cv2.INTER_NEAREST)
     over = cv2.resize(overlay_truth(frame), TILE, interpolation=cv2.INTER_AREA)
     n = len(frame.truth["spears"])
-    _caption(color, f"#{frame.index} {frame.weather}  {n} spears")
-    _caption(depth, f"depth, {100 * float((frame.depth == 0).mean()):.0f}% invalid")
-    _caption(over, "masks, true axes, base o, cut x")
+    where = "greenhouse" if frame.truth.get("environment", {}).get("greenhouse") else "field"
+    _caption(color, f"#{frame.index} {frame.view} {frame.weather} {where}  {n} spears")
+    sky = 100.0 * frame.truth.get("sky_pixels", 0) / frame.depth.size
+    _caption(depth, f"depth, {100 * float((frame.depth == 0).mean()):.0f}% invalid, sky {sky:.0f}%")
+    _caption(over, f"masks, axes, base o, cut x; {len(frame.truth.get('negatives', []))} stalks (magenta)")
     strip = np.hstack([color, depth, over])
     cv2.rectangle(strip, (0, 0), (strip.shape[1] - 1, strip.shape[0] - 1), (40, 40, 40), 1)
     return strip

@@ -8,7 +8,7 @@ spawned from (seed, index) for the scene, the light, the sensors and the augment
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -16,10 +16,10 @@ import numpy as np
 from ys3am_edge.config import WEATHERS, DepthSensorConfig
 from ys3am_edge.sim import scene as scn
 from ys3am_edge.sim.augment import augment
-from ys3am_edge.sim.camera import CameraPose, d435i_color_intrinsics, look_at_pose, pixel_rays, project
+from ys3am_edge.sim.camera import CameraPose, d435i_color_intrinsics, pixel_rays, project
 from ys3am_edge.sim.depth_model import apply_d435i
-from ys3am_edge.sim.raycast import cast_orthographic, cast_perspective, split_long
-from ys3am_edge.sim.shading import irradiance, make_lighting, sensor, shade, spear_albedo
+from ys3am_edge.sim.raycast import Capsules, cast_orthographic, cast_perspective, split_long
+from ys3am_edge.sim.shading import irradiance, make_lighting, sensor, shade, spear_albedo, stalk_albedo
 from ys3am_edge.types import Intrinsics
 
 DEPTH_TRUE_SCALE = 1e-4  # metres per unit of the noise-free depth PNG (0.1 mm, up to 6.5 m)
@@ -34,6 +34,10 @@ class RenderSettings:
     augment: tuple[str, ...] = ()
     augment_prob: float = 0.5
     depth: DepthSensorConfig = field(default_factory=DepthSensorConfig)
+    # Share of frames seen by the harvester's low camera (0.2-0.5 m over the ridge, 10-40 deg down,
+    # sky in view); the rest are the steep arm-camera views. The CLI's default is 0.4.
+    low_view_fraction: float = 0.0
+    greenhouse_prob: float = 0.65  # share of frames inside a film greenhouse (else open field)
 
     def weather_of(self, index: int) -> str:
         return WEATHERS[index % len(WEATHERS)] if self.weather == "mixed" else self.weather
@@ -52,10 +56,39 @@ class SimFrame:
     labels: np.ndarray  # uint16 HxW, 0 background, k = spear k (1-based)
     truth: dict  # JSON-ready ground truth, camera frame
     timing_ms: dict
+    negatives: np.ndarray | None = None  # uint16 HxW, 0 none, k = truth["negatives"][k-1] (mother stalks)
+    view: str = "steep"
+
+
+T_FAR = 25.0  # low views: the soil is followed this far (m); beyond it a flat far ground
+Z_FAR = -0.09  # its height: between ridge top and furrow floor
 
 
 def _camera_frame_caps(scene: scn.Scene, pose: CameraPose):
     return scene.capsules.transformed(pose.rotation.T, -pose.position @ pose.rotation)
+
+
+def _backlight(light, pose: CameraPose, rng: np.random.Generator):
+    """The sun ahead of a low camera, low in the sky: the harvester looking into the light."""
+    fwd = pose.rotation[:, 2]
+    yaw = np.arctan2(fwd[1], fwd[0]) + np.deg2rad(rng.uniform(-35, 35))
+    lo, hi = (3.0, 14.0) if light.weather == "low-light" else (5.0, 30.0)
+    el = np.deg2rad(rng.uniform(lo, hi))
+    return replace(light, sun_dir_w=np.array([np.cos(el) * np.cos(yaw), np.cos(el) * np.sin(yaw), np.sin(el)]))
+
+
+def _axis_angle(n: np.ndarray, D: np.ndarray, R32: np.ndarray) -> np.ndarray:
+    """Angle of surface normals about their segment's axis (for patterns that go round a stem)."""
+    axis_dir = D / np.sqrt(np.einsum("ij,ij->i", D, D))[:, None]
+    ref = np.cross(axis_dir, R32.T @ np.array([1.0, 0.0, 0.0], np.float32))
+    ref /= np.sqrt(np.einsum("ij,ij->i", ref, ref))[:, None] + np.float32(1e-12)
+    ref2 = np.cross(axis_dir, ref)
+    return np.arctan2(np.einsum("ij,ij->i", n, ref2), np.einsum("ij,ij->i", n, ref))
+
+
+_SPEAR_KEYS = ("head_start", "length", "bract_phase", "purple", "pale", "bract_pitch", "white")
+_SPEAR_DEFAULTS = {"pale": 0.03, "bract_pitch": 0.05, "white": 0.0}
+_STALK_KEYS = ("top_r", "top_g", "top_b", "fade", "bract_phase", "bract_pitch", "purple")
 
 
 def render_frame(seed: int, index: int, settings: RenderSettings = RenderSettings()) -> SimFrame:
@@ -69,21 +102,47 @@ def render_frame(seed: int, index: int, settings: RenderSettings = RenderSetting
         t0 = t1
 
     ss = np.random.SeedSequence([int(seed), int(index)])
-    rng_scene, rng_light, rng_sensor, rng_aug = (np.random.default_rng(s) for s in ss.spawn(4))
+    rng_scene, rng_light, rng_sensor, rng_aug, rng_view = (np.random.default_rng(s) for s in ss.spawn(5))
     weather = settings.weather_of(index)
     intr = d435i_color_intrinsics(settings.resolution)
     W, H = intr.width, intr.height
-    scene = scn.generate_scene(rng_scene, settings.cut_height_m)
-    centroid = np.mean([sp.axis[len(sp.axis) // 2] for sp in scene.spears], axis=0)
-    pose = look_at_pose(centroid + np.array([0, 0, rng_scene.uniform(-0.03, 0.05)]),
-                        distance_m=rng_scene.uniform(0.3, 0.8), pitch_rad=np.deg2rad(rng_scene.uniform(35, 75)),
-                        yaw_rad=rng_scene.uniform(0, 2 * np.pi), roll_rad=np.deg2rad(rng_scene.uniform(-4, 4)))
+    view = "low" if rng_view.random() < settings.low_view_fraction else "steep"
+    half_fov_v = float(np.arctan(min(intr.ppy, H - intr.ppy) / intr.fy))
+    scene = scn.generate_scene(rng_scene, settings.cut_height_m, view, rng_view, weather,
+                               settings.greenhouse_prob, half_fov_v)
+    pose = scene.pose
+    env = scene.environment
     lap("scene")
 
-    # -- geometry: soil by Newton on the heightfield, capsules exactly -----------------------
+    # -- geometry: soil by Newton on the heightfield, capsules exactly, the greenhouse film
+    # analytically ----------------------------------------------------------------------------
     rays_c = pixel_rays(intr)
     rays_w = (rays_c.reshape(-1, 3) @ pose.rotation.T.astype(np.float32)).reshape(H, W, 3)
-    t_soil, soil_normal_half = scene.terrain.intersect(pose.position, rays_w)
+    if view == "low":
+        t_env, env_surf = env.exit(pose.position, rays_w)
+        t_soil, soil_normal_half = scene.terrain.intersect_grazing(pose.position, rays_w,
+                                                                   np.minimum(t_env, np.float32(T_FAR)))
+        dz = rays_w[..., 2]
+        with np.errstate(divide="ignore"):
+            t_plane = np.where(dz < -1e-4, (np.float32(Z_FAR) - np.float32(pose.position[2])) / dz, np.inf)
+        far = ~np.isfinite(t_soil) & (t_plane >= np.float32(T_FAR)) & (t_plane < t_env)
+        t_soil = np.where(far, t_plane, t_soil).astype(np.float32)
+        far_half = far[::2, ::2]
+        soil_normal_half[far_half] = np.array([0.0, 0.0, 1.0], np.float32)
+    else:
+        t_soil, soil_normal_half = scene.terrain.intersect(pose.position, rays_w)
+        # The envelope is convex and holds the camera: only rays that miss the soil, or meet it
+        # outside the greenhouse, can meet the film first.
+        t_env = np.full((H, W), np.inf, np.float32)
+        env_surf = np.zeros((H, W), np.uint8)
+        if env.greenhouse:
+            P = rays_w * np.where(np.isfinite(t_soil), t_soil, 0.0)[..., None] + pose.position.astype(np.float32)
+            need = ~np.isfinite(t_soil) | (np.abs(P[..., 1] - np.float32(env.yc)) > np.float32(env.half_width)) | \
+                (P[..., 0] < np.float32(env.x_lo)) | (P[..., 0] > np.float32(env.x_hi))
+            if need.any():
+                t_env[need], env_surf[need] = env.exit(pose.position, rays_w[need])
+    soil_hit = t_soil < t_env
+    t_bg = np.where(soil_hit, t_soil, t_env).astype(np.float32)
     lap("soil")
     caps_c = _camera_frame_caps(scene, pose)
     pieces, parent, w0, ws = split_long(caps_c, MAX_PIECE_M)
@@ -91,8 +150,8 @@ def render_frame(seed: int, index: int, settings: RenderSettings = RenderSetting
     lap("capsules")
 
     t_caps = cast.t.reshape(H, W)
-    front = t_caps < t_soil
-    z_true = np.where(front, t_caps, t_soil).astype(np.float32)
+    front = t_caps < t_bg
+    z_true = np.where(front, t_caps, t_bg).astype(np.float32)
     flat_front = front.reshape(-1)
     ci = np.flatnonzero(flat_front)  # pixels where a capsule is the nearest surface
     piece = cast.seg[ci]
@@ -104,17 +163,29 @@ def render_frame(seed: int, index: int, settings: RenderSettings = RenderSetting
     kinds = np.array([o.kind for o in scene.objects])
     spear_of = np.array([o.spear for o in scene.objects] + [-1])
     labels = (spear_of[obj] + 1).astype(np.uint16).reshape(H, W)
+    negative_of = np.array([o.negative for o in scene.objects] + [-1])
+    neg_labels = (negative_of[obj] + 1).astype(np.uint16).reshape(H, W)
+    env_pix = ~flat_front & ~soil_hit.reshape(-1)  # only sky or film behind
 
     # -- shading: soil light at half resolution (it varies slowly; the albedo carries the detail),
     # capsules at full resolution ------------------------------------------------------------
     light = make_lighting(weather, rng_light)
+    if view == "low" and rng_light.random() < 0.5:
+        light = _backlight(light, pose, rng_light)
+    light = env.filter_light(light)
     R32 = pose.rotation.astype(np.float32)
     cam = pose.position.astype(np.float32)
-    sky = ~np.isfinite(z_true.reshape(-1))
     z_img = np.where(np.isfinite(z_true), z_true, 0.0).astype(np.float32)
     P_w_img = rays_w * z_img[..., None] + cam
-    albedo = scene.terrain.albedo_at(P_w_img[..., 0], P_w_img[..., 1])
-    shadows = ShadowMap(scene, light.sun_dir_w)
+    footprint = None
+    if view == "low":
+        # Metres of soil one pixel covers: distance over focal length, stretched where the ray grazes.
+        ray_len = np.sqrt(np.einsum("ijk,ijk->ij", rays_w, rays_w))
+        graze = np.maximum(np.abs(rays_w[..., 2]) / ray_len, np.float32(0.06))
+        footprint = z_img * ray_len / np.float32(intr.fx) / graze
+    albedo = scene.terrain.albedo_at(P_w_img[..., 0], P_w_img[..., 1], footprint)
+    shadow_mask = np.array([o.shadow for o in scene.objects] + [False])[caps_obj] if len(caps_obj) else None
+    shadows = ShadowMap(scene, light.sun_dir_w, casters=shadow_mask)
     t_half = t_soil[::2, ::2]
     P_half = (rays_w[::2, ::2] * np.where(np.isfinite(t_half), t_half, 0)[..., None] + cam).reshape(-1, 3)
     n_half = soil_normal_half.reshape(-1, 3)
@@ -141,32 +212,49 @@ def render_frame(seed: int, index: int, settings: RenderSettings = RenderSetting
         alb = np.array([o.color for o in scene.objects], np.float32)[objs]
         gloss = np.array([o.gloss for o in scene.objects], np.float32)[objs]
         is_spear = kinds[objs] == scn.SPEAR
+        s_arc = (scene.capsules.s0[cs] + cw * scene.capsules.length[cs]).astype(np.float32)
         if is_spear.any():
-            sseg = cs[is_spear]
-            s_arc = (scene.capsules.s0[sseg] + cw[is_spear] * scene.capsules.length[sseg]).astype(np.float32)
-            axis_dir = D[is_spear] / np.sqrt(np.einsum("ij,ij->i", D[is_spear], D[is_spear]))[:, None]
-            ref = np.cross(axis_dir, R32.T @ np.array([1.0, 0.0, 0.0], np.float32))
-            ref /= np.sqrt(np.einsum("ij,ij->i", ref, ref))[:, None] + np.float32(1e-12)
-            ref2 = np.cross(axis_dir, ref)
-            nk = n[is_spear]
-            theta = np.arctan2(np.einsum("ij,ij->i", nk, ref2), np.einsum("ij,ij->i", nk, ref))
-            params = np.array([[o.params.get(key, 0.0) for key in ("head_start", "length", "bract_phase", "purple")]
+            theta = _axis_angle(n[is_spear], D[is_spear], R32)
+            params = np.array([[o.params.get(key, _SPEAR_DEFAULTS.get(key, 0.0)) for key in _SPEAR_KEYS]
                                for o in scene.objects], np.float32)[objs[is_spear]]
-            alb[is_spear] = spear_albedo(alb[is_spear], s_arc, theta, *params.T)
-        other = ~is_spear
-        if other.any():  # a little variation so distractors are not flat paint
-            alb[other] *= (1.0 + 0.08 * np.sin(P_c[other, 1] * np.float32(900.0)))[:, None]
+            alb[is_spear] = spear_albedo(alb[is_spear], s_arc[is_spear], theta, *params.T)
+        is_stalk = kinds[objs] == scn.FERN
+        if is_stalk.any():
+            theta = _axis_angle(n[is_stalk], D[is_stalk], R32)
+            params = np.array([[o.params.get(key, 0.0) for key in _STALK_KEYS] for o in scene.objects],
+                              np.float32)[objs[is_stalk]]
+            top = params[:, :3]
+            fade, phase, pitch, purple = params[:, 3], params[:, 4], np.maximum(params[:, 5], 0.02), params[:, 6]
+            alb[is_stalk] = stalk_albedo(alb[is_stalk], s_arc[is_stalk], theta, top, np.maximum(fade, 0.05),
+                                         phase, pitch, purple)
+        other = ~is_spear & ~is_stalk
+        if other.any():  # a little variation along each object so distractors are not flat paint
+            phase = (objs[other] % 7).astype(np.float32)
+            alb[other] *= (1.0 + 0.06 * np.sin(s_arc[other] * np.float32(60.0) + phase) *
+                           np.sin(s_arc[other] * np.float32(230.0) + np.float32(2.3) * phase))[:, None]
         n_w = n @ R32.T
         P_w = P_w_img.reshape(-1, 3)[ci]
         rad[ci] = shade(alb, n_w, gloss, _soften(shadows.lit(P_w, n_w), light), light, P_w, cam)
     lap("shadows")
-    rad[sky] = np.array([0.75, 0.82, 1.0], np.float32) * light.sky_rgb.astype(np.float32) * 1.5
+    sky = env_pix & ~np.isfinite(t_env.reshape(-1))
+    if env_pix.any():
+        e = np.flatnonzero(env_pix)
+        rad[e] = env.radiance(rays_w.reshape(-1, 3)[e], t_env.reshape(-1)[e], env_surf.reshape(-1)[e], cam, light)
+        # Auto-exposure meters part of the bright sky: the more it does, the darker the foreground.
+        lum = rad @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+        fg = float(np.mean(np.minimum(lum[~env_pix], 4.0))) if (~env_pix).any() else 0.2
+        whole = float(np.mean(np.minimum(lum, 4.0)))
+        weight = float(rng_light.uniform(0.0, 1.0))
+        factor = float(np.clip(fg / max(weight * fg + (1 - weight) * whole, 1e-6), 0.3, 1.0))
+        light = replace(light, exposure=light.exposure * factor)
     color, saturated = sensor(rad.reshape(H, W, 3), light, rng_sensor)
     lap("shading")
 
     z_inf = z_true
+    film = (env_pix & np.isfinite(t_env.reshape(-1))).reshape(H, W)
     depth = apply_d435i(z_inf, radius.reshape(H, W), obj.reshape(H, W).astype(np.int32), saturated, weather == "sunny",
-                        intr.fx, settings.depth, rng_sensor, intr.depth_scale)
+                        intr.fx, settings.depth, rng_sensor, intr.depth_scale,
+                        textureless=film if film.any() else None)
     lap("depth")
     applied = []
     if settings.augment:
@@ -174,9 +262,57 @@ def render_frame(seed: int, index: int, settings: RenderSettings = RenderSetting
     lap("augment")
     truth = _truth(scene, pose, intr, labels, cast, parent, w0, ws, weather, seed, index, light, applied,
                    settings)
+    truth["view"] = view
+    truth["environment"] = env.summary()
+    truth["soil"] = scene.terrain.soil
+    truth["sky_pixels"] = int(sky.sum())
+    truth["film_pixels"] = int(film.sum())
+    truth["negatives"] = _negatives_truth(scene, pose, intr, neg_labels, kinds, obj)
     lap("truth")
     return SimFrame(index=index, seed=seed, weather=weather, intrinsics=intr, pose=pose, color=color, depth=depth,
-                    depth_true=z_inf, labels=labels, truth=truth, timing_ms=timing)
+                    depth_true=z_inf, labels=labels, truth=truth, timing_ms=timing, negatives=neg_labels,
+                    view=view)
+
+
+def _label_boxes(labels: np.ndarray, n: int, mask: np.ndarray | None = None):
+    """Boxes [x0, y0, x1, y1] (exclusive ends; None if empty) and pixel counts of labels 1..n."""
+    lab = labels.reshape(-1).astype(np.int64)
+    sel = np.flatnonzero(lab if mask is None else lab * mask.reshape(-1))
+    k = lab[sel] - 1
+    W = labels.shape[1]
+    u, v = sel % W, sel // W
+    counts = np.bincount(k, minlength=n)
+    lo_u = np.full(n, 1 << 30)
+    lo_v = np.full(n, 1 << 30)
+    hi_u = np.full(n, -1)
+    hi_v = np.full(n, -1)
+    np.minimum.at(lo_u, k, u)
+    np.minimum.at(lo_v, k, v)
+    np.maximum.at(hi_u, k, u)
+    np.maximum.at(hi_v, k, v)
+    boxes = [None if counts[i] == 0 else [float(lo_u[i]), float(lo_v[i]), float(hi_u[i] + 1), float(hi_v[i] + 1)]
+             for i in range(n)]
+    return boxes, counts
+
+
+def _negatives_truth(scene, pose, intr, neg_labels, kinds, obj) -> list[dict]:
+    n = len(scene.negatives)
+    if n == 0:
+        return []
+    boxes, counts = _label_boxes(neg_labels, n)
+    stem_obj = np.append(kinds == scn.FERN, False)
+    stem_boxes, stem_counts = _label_boxes(neg_labels, n, stem_obj[obj].reshape(neg_labels.shape))
+    out = []
+    for k, ng in enumerate(scene.negatives):
+        base_c = pose.to_camera(ng.base[None])[0]
+        uv = project(base_c[None], intr)[0]
+        out.append({"id": k + 1, "kind": ng.kind, "visible_box": boxes[k], "visible_pixels": int(counts[k]),
+                    "stem_visible_box": stem_boxes[k], "stem_visible_pixels": int(stem_counts[k]),
+                    "base_m": _r(base_c), "top_m": _r(pose.to_camera(ng.top[None])[0]),
+                    "height_m": round(ng.height, 6), "base_radius_m": round(ng.base_radius, 6),
+                    "age": round(ng.age, 3),
+                    "base_visible": bool(base_c[2] > 0 and _seen_near(neg_labels, uv, k + 1))})
+    return out
 
 
 def _soften(lit: np.ndarray, light) -> np.ndarray:
@@ -191,7 +327,8 @@ class ShadowMap:
     TEXEL = 0.003  # 3 mm: sharp enough for sun shadows at 0.3-0.8 m, and cheap
     FAR = 2.5  # the map plane sits this far towards the sun from the scene centre
 
-    def __init__(self, scene: scn.Scene, sun_w: np.ndarray, half_extent: float = 0.7):
+    def __init__(self, scene: scn.Scene, sun_w: np.ndarray, half_extent: float = 0.7,
+                 casters: np.ndarray | None = None):
         L = sun_w / np.linalg.norm(sun_w)
         e1 = np.cross(L, [0.0, 0.0, 1.0])
         e1 = e1 / np.linalg.norm(e1) if np.linalg.norm(e1) > 1e-6 else np.array([1.0, 0.0, 0.0])
@@ -200,6 +337,9 @@ class ShadowMap:
         self.centre = np.array([*scene.cluster_centres[:, :2].mean(axis=0), 0.0])
         self.basis = np.stack([e1, e2, L], axis=1).astype(np.float32)  # columns
         caps = scene.capsules
+        if casters is not None:
+            caps = Capsules(caps.a[casters], caps.b[casters], caps.r[casters], caps.obj[casters],
+                            caps.s0[casters], caps.length[casters])
         self.occ = None
         if len(caps) == 0:
             return

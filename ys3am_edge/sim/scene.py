@@ -9,6 +9,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ys3am_edge.sim import plants, structures
+from ys3am_edge.sim.camera import CameraPose, low_pose, steep_pose
+from ys3am_edge.sim.environment import Environment, make_environment
 from ys3am_edge.sim.raycast import Capsules, chain
 from ys3am_edge.sim.terrain import Terrain, make_terrain
 
@@ -16,6 +19,8 @@ UP = np.array([0.0, 0.0, 1.0])
 
 # Object kinds; the material decides the colour model in shading.py.
 SPEAR, WEED, ROD, FERN, HOSE = "spear", "weed", "steel_rod", "mother_stem", "drip_hose"
+MOTHER_FERN = "mother_fern"  # branches, branchlets and cladophylls of a mother stalk
+NEGATIVE_KINDS = ("mother_stalk",)  # labelled as explicit negatives in the truth
 
 
 @dataclass
@@ -25,6 +30,8 @@ class SceneObject:
     spear: int = -1  # index into Scene.spears, -1 for distractors
     gloss: float = 0.0  # specular strength
     params: dict = field(default_factory=dict)
+    negative: int = -1  # index into Scene.negatives (a mother stalk), -1 otherwise
+    shadow: bool = True  # whether it casts a sun shadow (background structures do not)
 
 
 @dataclass
@@ -48,6 +55,18 @@ class SpearTruth:
 
 
 @dataclass
+class NegativeTruth:
+    """A labelled non-spear (a mother stalk), world frame."""
+
+    kind: str
+    base: np.ndarray
+    top: np.ndarray
+    height: float
+    base_radius: float
+    age: float  # 0 fresh green .. 1 dry straw
+
+
+@dataclass
 class Scene:
     terrain: Terrain
     capsules: Capsules
@@ -55,6 +74,10 @@ class Scene:
     spears: list[SpearTruth]
     cluster_centres: np.ndarray  # (C,3)
     cut_height: float
+    pose: CameraPose | None = None
+    view: str = "steep"
+    environment: Environment | None = None
+    negatives: list[NegativeTruth] = field(default_factory=list)
 
 
 def _cross(a, b) -> np.ndarray:
@@ -151,7 +174,56 @@ def make_spear(rng: np.random.Generator, base_xy: np.ndarray, terrain: Terrain, 
     return truth, pts, seg_r
 
 
-def generate_scene(rng: np.random.Generator, cut_height: float) -> Scene:
+class _Builder:
+    """Collects objects and their capsules. Anything but a spear is dropped whole if one of its
+    capsules would come within `clearance` of the camera (no branch grows through the lens)."""
+
+    def __init__(self):
+        self.objects: list[SceneObject] = []
+        self.parts: list[Capsules] = []
+        self.camera: np.ndarray | None = None
+        self.clearance = 0.1
+        self.dropped = 0
+
+    def add(self, kind, color, pts, radii, gloss=0.0, s_start=0.0, **params) -> int:
+        obj = len(self.objects)
+        self.objects.append(SceneObject(kind, np.asarray(color, float), gloss=gloss, params=params))
+        self.parts.append(chain(pts, radii, obj, s_start=s_start))
+        return obj
+
+    def clear_of_camera(self, a: np.ndarray, b: np.ndarray, r: np.ndarray) -> bool:
+        if self.camera is None or len(a) == 0:
+            return True
+        ab = b - a
+        ll = np.einsum("ij,ij->i", ab, ab) + 1e-12
+        k = np.clip(np.einsum("ij,ij->i", self.camera - a, ab) / ll, 0, 1)
+        d = np.linalg.norm(a + k[:, None] * ab - self.camera, axis=1) - r
+        return bool(d.min() > self.clearance)
+
+    def add_parts(self, items: list[plants.Part], negative: int = -1, shadow: bool = True) -> bool:
+        """Add a group of parts (one plant, one person) all together, or none of it."""
+        if not items or not all(self.clear_of_camera(p.a, p.b, np.asarray(p.r, float)) for p in items):
+            self.dropped += 1
+            return False
+        for p in items:
+            obj = len(self.objects)
+            params = dict(p.params)
+            self.objects.append(SceneObject(p.kind, np.asarray(p.color, float), gloss=p.gloss, params=params,
+                                            negative=negative, shadow=shadow))
+            a, b = np.asarray(p.a, float), np.asarray(p.b, float)
+            length = np.linalg.norm(b - a, axis=1)
+            s0 = p.s0 if p.s0 is not None else np.zeros(len(a))
+            self.parts.append(Capsules(a, b, np.asarray(p.r, float), np.full(len(a), obj, int), s0, length))
+        return True
+
+
+def generate_scene(rng: np.random.Generator, cut_height: float, view: str = "steep",
+                   rng_view: np.random.Generator | None = None, weather: str = "sunny",
+                   greenhouse_prob: float = 0.65, half_fov_v_rad: float = 0.37) -> Scene:
+    """A random bed: spear clusters on a ridge, the camera (`view` "steep": the arm camera over
+    the spears; "low": the harvester's camera looking across or along the ridge), the sky and
+    greenhouse, and the distractors (weeds, rods, mother stalks, poles, hoses, people)."""
+    rng_view = rng_view if rng_view is not None else rng
     n_clusters = int(rng.choice([1, 1, 2, 2, 3]))
     centres = []
     while len(centres) < n_clusters:
@@ -169,23 +241,29 @@ def generate_scene(rng: np.random.Generator, cut_height: float) -> Scene:
                 bases.append(p)
                 clusters.append(ci)
     bases = np.array(bases)
-    terrain = make_terrain(rng, keep_clear=bases)
-    objects: list[SceneObject] = []
-    parts: list[Capsules] = []
+    terrain = make_terrain(rng, keep_clear=bases, far=view == "low")
+    build = _Builder()
     spears: list[SpearTruth] = []
     for p, ci in zip(bases, clusters):
         truth, pts, seg_r = make_spear(rng, p, terrain, p - centres[ci], ci, cut_height)
-        obj = len(objects)
-        objects.append(SceneObject(SPEAR, _spear_color(rng), spear=len(spears), gloss=rng.uniform(0.15, 0.35),
-                                   params={"head_start": truth.head_start, "length": truth.length,
-                                           "bract_phase": float(rng.uniform(0, 2 * np.pi)),
-                                           "purple": float(rng.uniform(0.0, 1.0))}))
-        parts.append(chain(pts, seg_r, obj, s_start=-0.025))
+        obj = build.add(SPEAR, _spear_color(rng), pts, seg_r, gloss=rng.uniform(0.2, 0.55), s_start=-0.025,
+                        head_start=truth.head_start, length=truth.length,
+                        bract_phase=float(rng.uniform(0, 2 * np.pi)), purple=float(rng.uniform(0.0, 1.0)),
+                        pale=float(rng.uniform(0.02, 0.12)), bract_pitch=float(rng.uniform(0.03, 0.06)),
+                        white=float(rng.uniform(0.0, 1.0)))
+        build.objects[obj].spear = len(spears)
         spears.append(truth)
+    centroid = np.mean([sp.axis[len(sp.axis) // 2] for sp in spears], axis=0)
+    pose = low_pose(centroid, rng_view, half_fov_v_rad) if view == "low" else steep_pose(centroid, rng_view)
+    build.camera = pose.position
+    env = make_environment(rng_view, weather, float(pose.position[1]), greenhouse_prob)
     centres3 = np.array([[c[0], c[1], 0.0] for c in centres])
-    _add_distractors(rng, terrain, centres3, bases, objects, parts)
-    return Scene(terrain=terrain, capsules=Capsules.concat(parts), objects=objects, spears=spears,
-                 cluster_centres=centres3, cut_height=cut_height)
+    negatives: list[NegativeTruth] = []
+    _add_distractors(rng, terrain, centres3, bases, build)
+    _add_field(rng, terrain, centres3, bases, build, pose, env, view, negatives)
+    return Scene(terrain=terrain, capsules=Capsules.concat(build.parts), objects=build.objects, spears=spears,
+                 cluster_centres=centres3, cut_height=cut_height, pose=pose, view=view, environment=env,
+                 negatives=negatives)
 
 
 def _on_soil(terrain: Terrain, xy: np.ndarray, lift: float = 0.0) -> np.ndarray:
@@ -194,11 +272,12 @@ def _on_soil(terrain: Terrain, xy: np.ndarray, lift: float = 0.0) -> np.ndarray:
     return np.column_stack([xy, h + lift])
 
 
-def _add_distractors(rng, terrain, centres, bases, objects, parts) -> None:
+def _add_distractors(rng, terrain, centres, bases, build: _Builder) -> None:
     def add(kind, color, pts, radii, gloss=0.0, **params):
-        obj = len(objects)
-        objects.append(SceneObject(kind, np.asarray(color, float), gloss=gloss, params=params))
-        parts.append(chain(pts, radii, obj))
+        pts = np.asarray(pts, float)
+        r = np.broadcast_to(np.asarray(radii, float), (len(pts) - 1,))
+        if build.clear_of_camera(pts[:-1], pts[1:], r):
+            build.add(kind, color, pts, radii, gloss=gloss, **params)
 
     near = centres[rng.integers(len(centres))][:2]
     # Grass tufts, often right at a cluster so they hide spear bases.
@@ -246,37 +325,7 @@ def _add_distractors(rng, terrain, centres, bases, objects, parts) -> None:
             rust = rng.uniform(0, 1)
             col = np.array([0.3, 0.3, 0.31]) * (1 - rust) + np.array([0.28, 0.13, 0.06]) * rust
             add(ROD, col, pts, [r, r], gloss=0.9 * (1 - rust) + 0.15)
-    # Fern-like mother stems: tall stalks with thin branches and branchlets.
-    if rng.random() < 0.5:
-        for _ in range(int(rng.integers(1, 3))):
-            c = centres[rng.integers(len(centres))][:2]
-            ang = rng.uniform(0, 2 * np.pi)
-            p = c + rng.uniform(0.05, 0.2) * np.array([np.cos(ang), np.sin(ang)])
-            p0 = _on_soil(terrain, p, -0.01)[0]
-            tilt, az = np.deg2rad(rng.uniform(0, 15)), rng.uniform(0, 2 * np.pi)
-            d = np.array([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)])
-            h = rng.uniform(0.5, 1.0)
-            st = np.linspace(0, h, 5)
-            stem = bent_polyline(p0, d, h, _perpendicular(d, rng), np.deg2rad(rng.uniform(0, 10)), st)
-            rs = rng.uniform(0.003, 0.005)
-            col = np.array([rng.uniform(0.05, 0.1), rng.uniform(0.13, 0.2), rng.uniform(0.04, 0.07)])
-            add(FERN, col, stem, np.full(4, rs), gloss=0.15)
-            s = rng.uniform(0.15, 0.3)
-            while s < h - 0.05:
-                k = min(int(s / h * 4), 3)
-                f = s / h * 4 - k
-                q = stem[k] + f * (stem[k + 1] - stem[k])
-                baz = rng.uniform(0, 2 * np.pi)
-                bd = _unit(np.array([np.cos(baz), np.sin(baz), rng.uniform(0.3, 1.2)]))
-                bl = rng.uniform(0.05, 0.15)
-                bpts = bent_polyline(q, bd, bl, _unit(_cross(bd, UP)), np.deg2rad(30), np.linspace(0, bl, 3))
-                add(FERN, col * 1.1, bpts, [0.0011, 0.0008])
-                for j in range(int(rng.integers(2, 5))):
-                    qq = bpts[1] + (bpts[2] - bpts[1]) * (j / 4)
-                    sd = _unit(bd + rng.normal(0, 0.6, 3))
-                    add(FERN, col * 1.25, np.array([qq, qq + sd * rng.uniform(0.015, 0.04)]), [0.0005])
-                s += rng.uniform(0.03, 0.07)
-    # Drip irrigation hose lying along the ridge.
+    # Drip irrigation tape lying along the ridge.
     if rng.random() < 0.5:
         y0 = rng.uniform(-0.15, 0.15)
         if not np.any(np.abs(centres[:, 1] - y0) < 0.03):
@@ -285,3 +334,79 @@ def _add_distractors(rng, terrain, centres, bases, objects, parts) -> None:
             r = 0.008
             pts = _on_soil(terrain, np.column_stack([xs, ys]), r)
             add(HOSE, [0.025, 0.025, 0.027], pts, np.full(len(xs) - 1, r), gloss=0.5)
+
+
+def _add_field(rng, terrain, centres, bases, build: _Builder, pose: CameraPose, env: Environment, view: str,
+               negatives: list[NegativeTruth]) -> None:
+    """Mother stalks (near the spears and, in mother-stalk cultivation, in rows along every ridge),
+    the greenhouse frame, poles and strings, hoses in the furrows and people."""
+    cam = pose.position
+    fwd = pose.rotation[:, 2].copy()
+    fwd[2] = 0.0
+    fwd = fwd / max(np.linalg.norm(fwd), 1e-9)
+    # What the camera can see along the ridge: a few metres around it, more ahead.
+    x_ahead = cam[0] + fwd[0] * 6.0
+    x_range = (min(cam[0], x_ahead) - 1.5, max(cam[0], x_ahead) + 1.5)
+    if view == "steep":
+        x_range = (cam[0] - 2.0, cam[0] + 2.0)
+
+    def stalk(xy, tall=(0.5, 1.9)):
+        base = _on_soil(terrain, xy, 0.0)[0]
+        dist = float(np.linalg.norm(base - cam))
+        lod = 2 if dist < 1.3 else (1 if dist < 3.0 else 0)
+        parts, info = plants.mother_stalk(rng, base, lod, tall)
+        k = len(negatives)
+        if build.add_parts(parts, negative=k, shadow=dist < 2.5):
+            negatives.append(NegativeTruth("mother_stalk", info["base"], info["top"], info["height"],
+                                           info["base_radius"], info["age"]))
+
+    def clear_of_spears(xy, d=0.025):
+        return len(bases) == 0 or float(np.min(np.linalg.norm(bases - xy, axis=1))) > d
+
+    # Mother stalks among the spears: the false alarm a harvester meets most.
+    if rng.random() < 0.85:
+        for _ in range(int(rng.integers(1, 5))):
+            c = centres[rng.integers(len(centres))][:2]
+            for _ in range(10):
+                ang = rng.uniform(0, 2 * np.pi)
+                xy = c + rng.uniform(0.03, 0.25) * np.array([np.cos(ang), np.sin(ang)])
+                if clear_of_spears(xy):
+                    stalk(xy)
+                    break
+    rows_y = [k * structures.RIDGE_PITCH for k in range(-3, 4)]
+    furrows_y = [(k + 0.5) * structures.RIDGE_PITCH for k in range(-3, 3)]
+    if env.greenhouse:
+        lo, hi = env.yc - env.half_width + 0.3, env.yc + env.half_width - 0.3
+        rows_y = [y for y in rows_y if lo < y < hi]
+        furrows_y = [y for y in furrows_y if lo < y < hi]
+    else:
+        rows_y = [y for y in rows_y if abs(y - cam[1]) < 3.0]
+        furrows_y = [y for y in furrows_y if abs(y - cam[1]) < 3.0]
+    # Mother-stalk cultivation: a row of stalks along every ridge.
+    if rng.random() < 0.45:
+        spacing = rng.uniform(0.25, 0.5)
+        for y_row in rows_y:
+            for x in np.arange(x_range[0] + rng.uniform(0, spacing), x_range[1], spacing):
+                xy = np.array([x + rng.normal(0, 0.05), y_row + rng.normal(0, 0.06)])
+                if abs(y_row) < 0.01 and (abs(xy[0]) < 0.3 or not clear_of_spears(xy, 0.05)):
+                    continue  # near the clusters the stalks drawn above stand
+                if (xy - cam[:2]) @ fwd[:2] < -0.3:
+                    continue  # behind the camera
+                stalk(xy, (0.8, 1.9))
+    if env.greenhouse:
+        build.add_parts(structures.greenhouse_frame(rng, env, x_range), shadow=False)
+    if rng.random() < 0.55:
+        for part in structures.support_poles(rng, terrain, rows_y, x_range, bases):
+            build.add_parts([part], shadow=False)
+    for part in structures.furrow_hoses(rng, terrain, x_range, furrows_y):
+        build.add_parts([part], shadow=False)
+    # People standing in a furrow ahead of the camera.
+    if furrows_y and rng.random() < (0.45 if view == "low" else 0.12):
+        for _ in range(int(rng.integers(1, 3))):
+            yaw = np.arctan2(fwd[1], fwd[0]) + np.deg2rad(rng.uniform(-28, 28))
+            d = rng.uniform(1.2, 5.0)
+            p = cam[:2] + d * np.array([np.cos(yaw), np.sin(yaw)])
+            p[1] = min(furrows_y, key=lambda y: abs(y - p[1])) + rng.uniform(-0.1, 0.1)
+            if np.linalg.norm(p - cam[:2]) < 0.9 or np.linalg.norm(p - centres[0][:2]) < 0.5:
+                continue
+            build.add_parts(structures.person(rng, terrain, p, rng.uniform(0, 2 * np.pi)), shadow=False)

@@ -52,27 +52,40 @@ def make_lighting(weather: str, rng: np.random.Generator) -> Lighting:
 
 
 def spear_albedo(base: np.ndarray, s: np.ndarray, theta: np.ndarray, head_start: np.ndarray,
-                 length: np.ndarray, phase: np.ndarray, purple: np.ndarray) -> np.ndarray:
+                 length: np.ndarray, phase: np.ndarray, purple: np.ndarray, pale: np.ndarray | None = None,
+                 bract_pitch: np.ndarray | None = None, white: np.ndarray | None = None) -> np.ndarray:
     """Albedo of spear surface points from arc length s (m) and angle theta around the axis.
 
-    Pale, sometimes purple-tinged near the soil; faint longitudinal ribs; a few small triangular
-    bracts along the stem; the head covered in overlapping bract scales, tinged purple.
+    Ribs and fine striation along the stem; a gradient from green to white or purple over the
+    lowest `pale` metres; triangular bract scales every `bract_pitch` along the stem (purplish,
+    darker rims); the head covered in overlapping bract scales, tinged purple.
     """
+    n = len(s)
+    pale = np.full(n, 0.03, np.float32) if pale is None else pale
+    bract_pitch = np.full(n, 0.05, np.float32) if bract_pitch is None else bract_pitch
+    white = np.zeros(n, np.float32) if white is None else white
     col = base.copy()
-    rib = 1.0 + 0.05 * np.sin(theta * 9.0 + phase)
+    rib = 1.0 + 0.05 * np.sin(theta * 9.0 + phase) + 0.025 * np.sin(theta * 23.0 + 2.0 * phase)
     col *= rib[:, None]
-    # Near the soil the stem is paler and often purple.
-    low = np.clip(1.0 - s / 0.03, 0.0, 1.0)[:, None]
-    pale = np.array([0.32, 0.3, 0.22]) * (1 - purple[:, None] * 0.5) + np.array([0.25, 0.12, 0.2]) * \
-        (purple[:, None] * 0.5)
-    col = col * (1 - 0.7 * low) + pale * 0.7 * low
-    # Small triangular bracts every ~5 cm along the stem.
-    pitch = 0.05
-    k = np.floor(s / pitch)
-    v = s / pitch - k  # 0..1 within a bract row
+    # Greener and a little darker up the stem, paler towards the soil: white, or purple.
+    up = np.clip(s / np.maximum(length, 1e-3), 0.0, 1.0)
+    col *= (0.9 + 0.12 * up)[:, None]
+    low = np.clip(1.0 - s / np.maximum(pale, 1e-3), 0.0, 1.0)[:, None] ** 0.8
+    whitish = np.array([0.34, 0.32, 0.22]) + np.array([0.12, 0.12, 0.1]) * white[:, None]
+    pale_rgb = whitish * (1 - purple[:, None] * 0.55) + np.array([0.27, 0.12, 0.2]) * (purple[:, None] * 0.55)
+    col = col * (1 - 0.75 * low) + pale_rgb * 0.75 * low
+    # Triangular bracts along the stem, one row every bract_pitch, turning about the stem.
+    k = np.floor(s / bract_pitch)
+    v = s / bract_pitch - k  # 0..1 within a bract row
     ang = np.mod(theta - phase - k * 2.4, 2 * np.pi) - np.pi
-    tri = (v > 0.82) & (np.abs(ang) < (1.0 - v) * 6.0 + 0.05) & (s < head_start) & (s > 0.02)
-    col[tri] *= np.array([0.75, 0.7, 0.7])
+    half_w = (1.0 - v) * 4.0 + 0.05
+    tri = (v > 0.75) & (np.abs(ang) < half_w) & (s < head_start) & (s > 0.012)
+    if tri.any():
+        rim = tri & (np.abs(ang) > 0.7 * half_w)
+        tint = np.array([0.92, 0.78, 0.86]) * (1 - purple[:, None] * 0.3) + \
+            np.array([0.95, 0.6, 0.85]) * (purple[:, None] * 0.3)
+        col[tri] *= tint[tri]
+        col[rim] *= 0.7
     # The head: rows of scales, staggered, with darker rims and a purple tinge towards the tip.
     head = s >= head_start
     if head.any():
@@ -89,6 +102,24 @@ def spear_albedo(base: np.ndarray, s: np.ndarray, theta: np.ndarray, head_start:
         hcol = hcol * (1 - mix) + tint * mix
         hcol[edge] *= 0.62
         col[head] = hcol
+    return col
+
+
+def stalk_albedo(base: np.ndarray, s: np.ndarray, theta: np.ndarray, top: np.ndarray, fade: np.ndarray,
+                 phase: np.ndarray, pitch: np.ndarray, purple: np.ndarray) -> np.ndarray:
+    """A mother stalk's main stem: spear-like near the soil (ribbed, bract scales, a pale foot),
+    turning to the plant's top colour (brownish-green, straw) above `fade` metres."""
+    w = np.clip((s - 0.5 * fade) / np.maximum(fade, 1e-3), 0.0, 1.0)[:, None]
+    col = base * (1 - w) + top * w
+    col = col * (1.0 + 0.06 * np.sin(theta * 9.0 + phase))[:, None]
+    low = np.clip(1.0 - s / 0.02, 0.0, 1.0)[:, None]
+    col = col * (1 - 0.6 * low) + (np.array([0.3, 0.28, 0.2]) * (1 - purple[:, None]) +
+                                   np.array([0.25, 0.12, 0.18]) * purple[:, None]) * 0.6 * low
+    k = np.floor(s / pitch)
+    v = s / pitch - k
+    ang = np.mod(theta - phase - k * 2.4, 2 * np.pi) - np.pi
+    tri = (v > 0.72) & (np.abs(ang) < (1.0 - v) * 4.5 + 0.05) & (s > 0.01)
+    col[tri] *= np.array([0.72, 0.62, 0.55])
     return col
 
 
@@ -120,9 +151,15 @@ def shade(albedo: np.ndarray, normal: np.ndarray, gloss: np.ndarray, shadow: np.
         spec *= spec  # ^16
         spec = spec * spec * spec  # ^48
         # A broad sheen helps waxy stems read as round even in flat light.
-        sheen = np.clip(np.einsum("ij,ij->i", ng, vg), f32(0.0), f32(1.0)) ** 4
-        rad[g] += (gloss[g] * spec * shadow[g] * f32(0.35))[:, None] * light.sun_rgb.astype(f32) + \
-            (gloss[g] * f32(0.08) * sheen)[:, None] * light.sky_rgb.astype(f32)
+        nv = np.clip(np.einsum("ij,ij->i", ng, vg), f32(0.0), f32(1.0))
+        sheen = nv ** 4
+        # Backlight: a waxy surface seen at grazing angles with the sun behind it lights up at its
+        # rims (Fresnel), so a spear against a low sun shows a bright outline.
+        graze = (f32(1.0) - nv) ** 4
+        behind = np.clip(ng @ sun, f32(0.0), f32(1.0)) * np.clip(-(vg @ sun), f32(0.0), f32(1.0))
+        rad[g] += (gloss[g] * (spec * f32(0.35) + graze * behind * f32(0.5)) * shadow[g])[:, None] * \
+            light.sun_rgb.astype(f32) + (gloss[g] * (f32(0.08) * sheen + f32(0.1) * graze))[:, None] * \
+            light.sky_rgb.astype(f32)
     return rad
 
 
@@ -145,7 +182,19 @@ def sensor(radiance: np.ndarray, light: Lighting, rng: np.random.Generator) -> t
     h, w, _ = radiance.shape
     x = cv2.GaussianBlur(radiance.astype(np.float32) * np.float32(light.exposure), (0, 0), 0.6)
     x *= _vignette(h, w)
-    saturated = np.maximum(np.maximum(x[..., 0], x[..., 1]), x[..., 2]) >= 1.0
+    peak = np.maximum(np.maximum(x[..., 0], x[..., 1]), x[..., 2])
+    excess = np.maximum(peak - np.float32(1.0), np.float32(0.0))
+    if float(excess.mean()) > 1e-4:
+        # Over-exposure blooms: light scattered in the lens and sensor spreads round whatever
+        # clips (a bright sky, the sun), washing out the edges of dark things in front of it.
+        small = cv2.resize(np.minimum(excess, np.float32(30.0)), (max(w // 4, 1), max(h // 4, 1)),
+                           interpolation=cv2.INTER_AREA)
+        glare = cv2.GaussianBlur(small, (0, 0), 2.0) * np.float32(0.3) + \
+            cv2.GaussianBlur(small, (0, 0), 10.0) * np.float32(0.35)
+        glare = cv2.resize(glare, (w, h), interpolation=cv2.INTER_LINEAR) + np.float32(0.03) * excess.mean()
+        x += glare[..., None] * np.array([1.0, 0.97, 0.92], np.float32)
+        peak = np.maximum(np.maximum(x[..., 0], x[..., 1]), x[..., 2])
+    saturated = peak >= 1.0
     sigma = np.sqrt(np.float32(light.read_noise ** 2) + np.float32(light.shot_noise ** 2) * np.clip(x, 0, 1))
     x += sigma * noisebank.gaussian(rng, x.shape)
     idx = (np.clip(x, 0.0, 1.0) * np.float32(4095.0) + np.float32(0.5)).astype(np.uint16)

@@ -21,6 +21,8 @@ def resume_state(path: Path, config: dict) -> dict | None:
     if not path.exists():
         return None
     ck = torch.load(path, weights_only=False)
-    if ck.get("config") != config:
+    saved = ck.get("config") or {}
+    # A setting added after the checkpoint was written counts as its default (the old behaviour).
+    if set(saved) - set(config) or any(saved.get(k, v) != v for k, v in config.items()):
         raise UserError(f"{path}: was trained with other settings; use another --out or delete it")
     return ck

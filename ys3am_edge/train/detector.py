@@ -41,6 +41,7 @@ class TrainConfig:
     init: str = ""  # a checkpoint (best.pt / last.pt) whose weights start this run (fine-tuning)
     act: str = "hardswish"  # or "relu6", the int8-friendly variant
     arch: str = "lite0"  # "lite0": pretrained EfficientNet-Lite0 backbone; "lite": YS3AM-lite from scratch
+    depth: int = 3  # lite0: backbone to stride 32 (3) or 16 (2: same speed on this CPU, a quarter of the weights)
     freeze_blocks: int = 3  # lite0: the stem and this many first blocks (strides 2 and 4) stay frozen
     backbone_lr: float = 0.3  # lite0: the backbone's learning rate as a fraction of --lr
     mosaic: float = 0.3  # probability of a 2x2 mosaic (four images at half scale: far, small spears)
@@ -260,7 +261,7 @@ def train_detector(data: str, out: Path, cfg: TrainConfig, resume: bool = True) 
         raise UserError(f"--data {data}: no images")
     train, val = split_by_blocks(ds.samples, cfg.val_fraction, seed=cfg.seed)
     ignore = read_ignore(cfg.ignore)
-    model = build_detector(cfg.arch, cfg.width, act=cfg.act, pretrained=not cfg.init)
+    model = build_detector(cfg.arch, cfg.width, act=cfg.act, pretrained=not cfg.init, depth=cfg.depth)
     if cfg.init:
         try:
             model.load_state_dict(torch.load(cfg.init, map_location="cpu", weights_only=False)["model"])

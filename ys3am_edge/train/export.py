@@ -47,7 +47,8 @@ CONTRACT = {"input": "RGB, letterboxed to size x size (aspect kept, centred, gre
 def load_checkpoint(path: Path) -> tuple[torch.nn.Module, dict]:
     ck = torch.load(path, weights_only=False)
     cfg = ck["config"]
-    model = build_detector(cfg.get("arch", "lite"), cfg["width"], act=cfg.get("act", "hardswish"), pretrained=False)
+    model = build_detector(cfg.get("arch", "lite"), cfg["width"], act=cfg.get("act", "hardswish"), pretrained=False,
+                          depth=cfg.get("depth", 3))
     model.load_state_dict(ck["model"])
     return model.eval(), cfg
 

@@ -198,7 +198,7 @@ class YS3AMLite0(nn.Module):
     STRIDE = 8
 
     def __init__(self, width: float = 1.0, num_classes: int = 1, act: str = "hardswish", pretrained: bool = True,
-                 depth: int = 2):
+                 depth: int = 3):
         super().__init__()
         from ys3am_edge.train.backbone import EfficientNetLite0
 
@@ -242,7 +242,7 @@ ARCHS = ("lite0", "lite")  # lite0: pretrained EfficientNet-Lite0 backbone; lite
 
 
 def build_detector(arch: str = "lite0", width: float = 1.0, act: str = "hardswish", pretrained: bool = True,
-                   depth: int = 2):
+                   depth: int = 3):
     if arch == "lite0":
         return YS3AMLite0(width, act=act, pretrained=pretrained, depth=depth)
     if arch == "lite":

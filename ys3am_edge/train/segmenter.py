@@ -66,6 +66,7 @@ class SegConfig:
     crop: int = 48  # input side in pixels (a multiple of 4); 48 measured as good as 64, twice as fast
     channels: int = 10  # width of the first level (the U-Net doubles it twice)
     context: bool = False  # a fifth input channel with the frame's other boxes (touching spears)
+    init: str = ""  # start from this checkpoint's weights (e.g. fine-tune a sim+real model on real crops)
 
 
 def _instances(samples, rng: random.Random, jitter: float, cache: dict, crop: int = CROP, context: bool = False):
@@ -138,6 +139,11 @@ def train_segmenter(data: str, out: Path, cfg: SegConfig, resume: bool = True) -
         raise UserError(f"--data {data}: no labelled instances")
     train, val = split_by_blocks(ds.samples, 0.1, seed=cfg.seed)
     model = BoxSegmenter(cfg.channels, 5 if cfg.context else 4)
+    if cfg.init:
+        try:
+            model.load_state_dict(torch.load(cfg.init, map_location="cpu", weights_only=False)["model"])
+        except (OSError, KeyError, RuntimeError) as err:
+            raise UserError(f"--init {cfg.init}: not a segmenter checkpoint of these channels ({err})") from None
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=1e-4)
     start, step = 0, 0
     last = out / "last.pt"
