@@ -1,28 +1,37 @@
 #!/usr/bin/env bash
-# Regenerate the detection figures in docs/detection.md: a held-out simulator set (fixed seed 900,
-# never used for training), the real valid split, fp32 vs int8, and the speed benchmarks.
-# Usage: bash scripts/eval_models.sh [OUT.md]   (run after setup; takes a few minutes)
+# Regenerate the detection figures in docs/detection.md for the shipped models: the real valid split
+# (raw and label-corrected precision), a held-out simulator set with the new views (seed 901, never
+# used for training), int8 against fp32 where an fp32 file is given, and the speed benchmarks.
+# Usage: bash scripts/eval_models.sh [OUT.md] [FP32_DETECTOR.onnx]   (after setup; ~10 min on 2 cores)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:-docs/detection.md}
+fp32=${2:-}
 bin=.venv/bin/ys3am-edge
+det=models/ys3am-lite0-320-int8.onnx
+seg=models/ys3am-seg5-48-int8.onnx
 tmp=$(mktemp -d)
-$bin sim render --count 150 --seed 900 --out "$tmp/simval" --workers 0 >/dev/null
+$bin sim render --count 150 --seed 901 --out "$tmp/simval" --workers 2 >/dev/null 2>&1
 real=../shared/datasets/asparagus-rgb/valid
+corr=docs/label-corrections/asparagus-rgb-valid.json
 {
   echo "# Detection and segmentation figures"
   echo
   echo "Produced by \`bash scripts/eval_models.sh\` on $(date -u +%Y-%m-%d) ($(nproc) cores)."
-  echo "Held-out simulator set: \`ys3am-edge sim render --count 150 --seed 900\` (training used seed 100)."
-  echo "Real set: \`$real\` (labels incomplete in clusters: precision there is a lower bound)."
+  echo "Held-out simulator set: \`ys3am-edge sim render --count 150 --seed 901\` (40 % low views; training used seeds 100 and 200)."
+  echo "Real set: \`$real\` (labels incomplete in clusters: raw precision is a lower bound; the label-corrected"
+  echo "precision counts the false positives judged unlabelled spears in \`$corr\`)."
+  echo "Confidence: the detector card's operating threshold unless a line says otherwise."
   echo
-  for data in "$tmp/simval/yolo" "$real"; do
-    for p in fp32 int8; do
-      echo "## $(basename "$(dirname "$data")")/$(basename "$data"), $p"
+  for data in "$real" "$tmp/simval/yolo"; do
+    name=$(basename "$(dirname "$data")")/$(basename "$data")
+    models=("$det"); [ -n "$fp32" ] && models+=("$fp32")
+    for m in "${models[@]}"; do
+      echo "## $name, $(basename "$m")"
       echo
       echo '```'
-      $bin eval detect --data "$data" --model models/ys3am-lite-320-$p.onnx --segmenter models/ys3am-seg-48-$p.onnx 2>/dev/null
-      $bin eval detect --data "$data" --model models/ys3am-lite-320-$p.onnx --conf 0.3 2>/dev/null | head -1 | sed 's/^/at conf 0.3: /'
+      extra=(); [ "$data" = "$real" ] && [ -e "$corr" ] && extra=(--corrections "$corr")
+      $bin eval detect --data "$data" --model "$m" --segmenter "$seg" "${extra[@]}" 2>/dev/null
       echo '```'
       echo
     done
@@ -30,8 +39,9 @@ real=../shared/datasets/asparagus-rgb/valid
   echo "## Speed (2 threads)"
   echo
   echo '```'
-  $bin bench detect --model models/ys3am-lite-320-fp32.onnx --model models/ys3am-lite-320-int8.onnx --ops 2>/dev/null
-  $bin bench segment --model models/ys3am-seg-48-fp32.onnx --model models/ys3am-seg-48-int8.onnx 2>/dev/null
+  if [ -n "$fp32" ]; then $bin bench detect --model "$fp32" --model "$det" --ops 2>/dev/null
+  else $bin bench detect --model "$det" --ops 2>/dev/null; fi
+  $bin bench segment --model models/ys3am-seg5-48-fp32.onnx --model "$seg" 2>/dev/null
   echo '```'
 } > "$out"
 rm -rf "$tmp"

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -13,8 +12,7 @@ from firmware_bridge.client import Workspace
 from ys3am_edge.config import HandEyeConfig
 from ys3am_edge.errors import UserError
 from ys3am_edge.harvest.handeye import HandEye
-from ys3am_edge.harvest.select import SelectionRules, TargetSelector
-from ys3am_edge.types import StemModel
+from ys3am_edge.harvest.select import Grade, SelectionRules, TargetSelector
 
 
 def test_default_hand_eye_is_a_camera_looking_down():
@@ -38,34 +36,65 @@ def test_hand_eye_rejects_a_matrix_that_is_not_a_rotation():
         HandEye(np.eye(3), np.array([0.0, math.nan, 0.0]))
 
 
-def stem(k, cut=(0.0, 0.0, 0.5), length=0.2, unc=0.005, status="ok"):
-    return StemModel(k, status, length_m=length, cut_point_m=cut, approach=(0.0, 0.0, 1.0), cut_radius_m=0.006,
-                     cut_uncertainty_m=unc)
+def test_selection_applies_every_rule_and_orders_leaving_first():
+    from tests.spears import instance, spear
 
-
-def test_selection_applies_every_rule_and_orders_nearest_first():
-    sel = TargetSelector(SelectionRules(min_length_m=0.14, max_cut_uncertainty_m=0.02, min_confidence=0.4),
+    sel = TargetSelector(SelectionRules(grade=Grade("processing", 0.14, 0.21, 0.008), confirm_frames=1),
                          HandEye.from_config(HandEyeConfig()), Workspace())
-    stems = [stem(1, cut=(0.2, 0.0, 0.5)), stem(2, length=0.1), stem(3, unc=0.05), stem(4, status="touches_border"),
-             stem(5, cut=(0.0, 0.0, 1.5)), stem(6, cut=(0.05, 0.0, 0.5)), stem(7)]
-    choice = sel.choose(stems, {7: 0.2}, time.monotonic(), 9)
-    assert [t.extras["stem_id"] for t in choice.targets] == [6, 1]
-    assert choice.skipped == {"too_short_to_harvest": 1, "uncertain_cut_point": 1, "model:touches_border": 1,
-                              "out_of_reach": 1, "low_confidence": 1}
+    insts = [instance(1, spear(x=0.2)), instance(2, spear(length=0.1)), instance(3, spear(unc=0.05)),
+             instance(4, spear(status="touches_border")), instance(5, spear(z=1.5)), instance(6, spear(x=-0.05)),
+             instance(7, spear(), score=0.2), instance(8, spear(x=0.1), detection=False)]
+    choice = sel.choose(insts, time.monotonic(), 9)
+    assert [t.extras["stem_id"] for t in choice.targets] == [6, 1]  # smallest robot x leaves first
+    assert choice.skipped == {"too_short_to_harvest": 1, "uncertain_cut_point": 1, "touches_border": 1,
+                              "out_of_reach": 1, "low_score": 1, "no_detection": 1}
     t = choice.targets[0]
-    assert t.frame_sequence == 9 and np.allclose(t.position_m, (0.05, 0.0, -0.5))
+    assert t.frame_sequence == 9 and np.allclose(t.position_m, (-0.05, -0.28, -0.5))
+    assert t.confidence == 0.9 and t.extras["mask_pixels"] == 2000 and t.extras["box"] == [10.0, 20.0, 30.0, 200.0]
 
 
-def test_an_accepted_spear_is_not_chosen_again_until_it_expires():
-    sel = TargetSelector(SelectionRules(resend_radius_m=0.02, resend_after_s=0.2), HandEye.from_config(HandEyeConfig()),
+def test_nearest_order_is_still_choosable():
+    from tests.spears import instance, spear
+
+    sel = TargetSelector(SelectionRules(confirm_frames=1, order="nearest"), HandEye.from_config(HandEyeConfig()),
                          Workspace())
-    first = sel.choose([stem(1)], {}, time.monotonic(), 1).targets
+    choice = sel.choose([instance(1, spear(x=-0.2)), instance(2, spear(x=0.05))], time.monotonic(), 1)
+    assert [t.extras["stem_id"] for t in choice.targets] == [2, 1]
+
+
+def test_an_accepted_spear_is_never_chosen_again_however_long_the_run():
+    from tests.spears import instance, spear
+
+    sel = TargetSelector(SelectionRules(confirm_frames=1), HandEye.from_config(HandEyeConfig()), Workspace())
+    first = sel.choose([instance(1, spear())], time.monotonic(), 1).targets
     sel.accepted(first[0])
-    again = sel.choose([stem(1, cut=(0.01, 0.0, 0.5))], {}, time.monotonic(), 2)
-    assert again.targets == [] and again.skipped == {"already_sent": 1}
-    time.sleep(0.25)
-    assert len(sel.choose([stem(1)], {}, time.monotonic(), 3).targets) == 1
-    assert replace(first[0]).target_id != sel.choose([stem(1)], {}, time.monotonic(), 4).targets[0].target_id
+    # 2000 frames later (over a minute at 30 fps: the old memory expired after 10 s), 5 mm off
+    for k in range(2000):
+        again = sel.choose([instance(1, spear(x=0.005 * (k % 2)))], time.monotonic(), 2 + k)
+        assert again.targets == [] and again.skipped == {"already_sent": 1}
+
+
+def test_grades_are_the_papers_windows_and_a_set_value_wins():
+    from ys3am_edge.config import HarvestConfig
+
+    assert Grade.from_config(HarvestConfig()) == Grade("processing", 0.14, 0.21, 0.008)
+    assert Grade.from_config(HarvestConfig(grade="domestic")) == Grade("domestic", 0.25, 0.28, 0.010)
+    assert Grade.from_config(HarvestConfig(grade="winter")) == Grade("winter", 0.30, 0.35, 0.010)
+    g = Grade.from_config(HarvestConfig(grade="custom", min_length_m=0.18, max_length_m=0.5, min_base_diameter_m=0.0))
+    assert g == Grade("custom", 0.18, 0.5, 0.0)
+    assert Grade.from_config(HarvestConfig(grade="winter", min_length_m=0.28)).min_length_m == 0.28
+
+
+def test_a_grade_cuts_its_window_and_reports_longer_spears_over_ripe():
+    from tests.spears import instance, spear
+
+    sel = TargetSelector(SelectionRules(grade=Grade("domestic", 0.25, 0.28, 0.010), confirm_frames=1),
+                         HandEye.from_config(HandEyeConfig()), Workspace())
+    insts = [instance(1, spear(length=0.20, x=-0.2)), instance(2, spear(length=0.26, x=-0.1)),
+             instance(3, spear(length=0.33, x=0.0)), instance(4, spear(length=0.26, x=0.1, radii=(0.0045,) * 4))]
+    choice = sel.choose(insts, time.monotonic(), 1)
+    assert [(t.extras["stem_id"], t.extras["over_ripe"]) for t in choice.targets] == [(2, False), (3, True)]
+    assert choice.over_ripe == 1 and choice.skipped == {"too_short_to_harvest": 1, "thin_base": 1}
 
 
 def test_metrics_text_is_prometheus_format():

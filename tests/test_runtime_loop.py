@@ -19,7 +19,7 @@ from ys3am_edge.config import Config
 from ys3am_edge.fieldlog import FieldLog, read_records
 from ys3am_edge.geometry.stem import params_from_config
 from ys3am_edge.harvest.handeye import HandEye
-from ys3am_edge.harvest.select import SelectionRules, TargetSelector
+from ys3am_edge.harvest.select import Grade, SelectionRules, TargetSelector
 from ys3am_edge.runtime.bridge import workspace
 from ys3am_edge.runtime.loop import HarvestLoop
 from ys3am_edge.runtime.perception import Perception
@@ -69,9 +69,11 @@ def bus():
     sim.close()
 
 
-def make_loop(source, perception, client, fieldlog=None, max_targets=4):
-    selector = TargetSelector(replace(SelectionRules.from_config(CFG.harvest), min_length_m=0.0),
-                              HandEye.from_config(CFG.hand_eye), workspace(CFG.bridge))
+def make_loop(source, perception, client, fieldlog=None, max_targets=4, confirm_frames=1):
+    # every length cut; each test frame is its own scene, so one frame confirms a spear unless asked
+    rules = replace(SelectionRules.from_config(CFG.harvest), grade=Grade("custom", 0.0, 1.0, 0.0),
+                    confirm_frames=confirm_frames)
+    selector = TargetSelector(rules, HandEye.from_config(CFG.hand_eye), workspace(CFG.bridge))
     return HarvestLoop(source, perception, params_from_config(CFG), selector, client, fieldlog,
                        max_targets_per_frame=max_targets)
 
@@ -120,10 +122,17 @@ def test_the_same_spear_is_not_sent_twice(perception, sim_frames, bus):
     sim, client = bus
     dry = run_to_end(make_loop(ListSource(sim_frames), perception, None))
     frame = sim_frames[next(k for k, r in enumerate(dry) if r.targets > 0)]
-    loop = make_loop(ListSource([frame, replace(frame, sequence=1), replace(frame, sequence=2)]), perception, client)
+    # a harvester standing still (no odometry: field frame = robot frame) over the same spears for
+    # 40 frames: confirmed after 3 frames, sent then, never again
+    loop = make_loop(ListSource([replace(frame, sequence=k) for k in range(40)]), perception, client,
+                     confirm_frames=3)
     results = run_to_end(loop)
-    assert results[0].targets > 0
-    assert results[1].targets == 0 and results[2].targets == 0  # already accepted: remembered
+    assert results[0].targets == 0 and results[1].targets == 0  # seen, not yet confirmed
+    assert results[2].targets > 0
+    sent = [t.extras["track_id"] for r in results for t, _ in r.outcomes]
+    assert len(sent) == len(set(sent)) == loop.targets_acked  # each spear once, all acknowledged
+    assert all(r.targets == 0 for r in results[10:])  # already accepted: remembered
+    assert results[-1].choice.skipped.get("already_sent") == len(sent)
 
 
 def test_link_down_mid_run_holds_targets_back_and_never_queues_them(perception, sim_frames, bus):

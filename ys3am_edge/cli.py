@@ -131,6 +131,14 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--out", type=Path, required=True, help="output folder")
     render.add_argument("--workers", type=_int_in(0, 64), help="processes (0: one per core; default config)")
     render.add_argument("--overwrite", action="store_true", help="replace a previous simulator output in --out")
+    render.add_argument("--sequence", action="store_true",
+                        help="driving sequences: one scene per sequence, the harvester's camera moving along the "
+                             "ridge (--count frames each, at 30 fps), truth with each spear's id across frames, "
+                             "the camera and vehicle pose per frame, and the odometry apart from the truth")
+    render.add_argument("--speed", type=_float_in(0.0, 0.5), default=0.2, metavar="V",
+                        help="with --sequence: driving speed, m/s (default 0.2)")
+    render.add_argument("--sequences", type=_int_in(1, 100_000), default=1, metavar="S",
+                        help="with --sequence: how many sequences (default 1)")
     _add_sim_options(render)
     preview = ssub.add_parser("preview", help="contact sheet of 12 frames (color, depth, truth overlay)")
     preview.add_argument("--out", type=_png_path, required=True, help="PNG file to write")
@@ -371,7 +379,13 @@ def _cmd_sim(args) -> int:
     if args.sim_command == "render":
         policy = LabelPolicy(cfg.sim.min_visible_fraction, cfg.sim.min_visible_pixels)
         workers = cfg.run.workers if args.workers is None else args.workers
-        summary = render_dataset(args.out, seed, args.count, settings, policy, workers, args.overwrite)
+        sequence = None
+        if args.sequence:
+            from ys3am_edge.sim.sequence import SequenceSettings
+
+            sequence = SequenceSettings(count=args.count, speed_mps=args.speed)
+        summary = render_dataset(args.out, seed, args.count, settings, policy, workers, args.overwrite,
+                                 sequence=sequence, sequences=args.sequences)
         print(json.dumps(summary))
         return 0
     path = render_preview(args.out, seed, settings)

@@ -80,22 +80,78 @@ class SimConfig:
     depth: DepthSensorConfig = _f(None, "depth sensor model", factory=DepthSensorConfig)
 
 
+# Harvest grades (paper: processing 14-21 cm, domestic market 25-28 cm, northern winter market
+# 30-35 cm): the length window and the thinnest base diameter cut. A spear longer than the window is
+# still cut (it is over-ripe, counted as such); "custom" takes min_length_m/max_length_m as set.
+GRADES = {"processing": (0.14, 0.21, 0.008), "domestic": (0.25, 0.28, 0.010), "winter": (0.30, 0.35, 0.010),
+          "custom": (0.14, 1.0, 0.0)}
+
+
+@dataclass
+class HarvestGatesConfig:
+    """Plausibility gates: a modelled stem becomes a target only with a spear's shape (each failed
+    gate is a reason code counted in the summary)."""
+
+    min_radius_m: float = _f(0.004, "section radius at least this (weed blades, fern needles are thinner)",
+                             range=(0.0, 0.05))
+    max_radius_m: float = _f(0.013, "section radius at most this", range=(0.001, 0.1))
+    max_tip_growth: float = _f(1.15, "the upper half's mean radius at most this times the lower half's, "
+                               "plus radius_noise_m (two spears merged in a V grow toward the top)",
+                               range=(1.0, 10.0))
+    radius_noise_m: float = _f(0.0012, "radius noise allowed by the tip-growth gate", range=(0.0, 0.02))
+    max_taper: float = _f(0.10, "(base radius - radius below the head) / length at most this",
+                          range=(0.0, 1.0))
+    max_bend: float = _f(0.08, "largest offset of the section centres from the base-top chord, per metre "
+                         "of length (spears bend up to ~12 deg)", range=(0.0, 1.0))
+    bend_floor_m: float = _f(0.006, "...plus this on any spear (depth noise)", range=(0.0, 0.1))
+    min_mask_pixels: int = _f(120, "a mask with fewer pixels is too little to trust", range=(0, 1000000))
+    min_mask_in_box: float = _f(0.9, "share of the mask inside its detection's box at least this",
+                                range=(0.0, 1.0))
+    max_two_ridges: float = _f(0.25, "share of the mask's bins showing two ridges at most this, else `merged`",
+                               range=(0.0, 1.0))
+    max_base_gap_m: float = _f(0.04, "the modelled base at most this below the lowest seen point",
+                               range=(0.0, 0.5))
+    max_base_height_m: float = _f(0.04, "the modelled base at most this from the frame's soil plane",
+                                  range=(0.0, 0.5))
+    max_tilt_deg: float = _f(35.0, "spears grow within this of vertical (IMU gravity, else the soil normal)",
+                             range=(0.0, 90.0))
+    max_soil_tilt_deg: float = _f(30.0, "the soil plane's normal within this of gravity, else the frame's "
+                                  "stems are rejected (soil_not_level)", range=(0.0, 90.0))
+
+
 @dataclass
 class HarvestConfig:
     """Where and what to cut."""
 
     cut_height_m: float = _f(0.02, "cut point height above the soil along the stem (negative: below)",
                              range=(-0.05, 0.15))
-    min_length_m: float = _f(0.14, "harvest spears at least this long (paper: 14-21 cm for processing, "
-                             "25-28 cm for the domestic market)", range=(0.0, 1.0))
+    grade: str = _f("processing", "harvest grade: processing 14-21 cm (base >= 8 mm), domestic 25-28 cm "
+                    "(>= 10 mm), winter 30-35 cm (>= 10 mm), or custom (min_length_m/max_length_m); longer "
+                    "than the window is still cut and reported over-ripe", choices=tuple(GRADES))
+    min_length_m: float | None = _f(None, "harvest spears at least this long", range=(0.0, 1.0),
+                                    unset="the grade's lower bound")
+    max_length_m: float | None = _f(None, "longer than this is over-ripe (still cut, reported)",
+                                    range=(0.0, 2.0), unset="the grade's upper bound")
+    min_base_diameter_m: float | None = _f(None, "thinner spears (diameter at the cut) are not cut",
+                                           range=(0.0, 0.05), unset="the grade's")
     max_cut_uncertainty_m: float = _f(0.02, "skip spears whose cut point is less certain than this",
                                       range=(0.001, 0.5))
     min_confidence: float | None = _f(
         None, "skip spears the detector is less sure of", range=(0.0, 1.0),
         unset=f"the detector model card's operating_threshold.conf, else {MIN_CONFIDENCE_FALLBACK}")
-    resend_radius_m: float = _f(0.02, "a spear within this of one already accepted by the controller is "
-                                "the same spear: not sent again", range=(0.0, 0.5))
-    resend_after_s: float = _f(10.0, "...unless that acceptance is older than this", range=(0.0, 3600.0))
+    confirm_frames: int = _f(3, "a tracked spear becomes a target only after this many consistent frames",
+                             range=(1, 100))
+    track_radius_m: float = _f(0.03, "a stem whose base (field frame) is within this of a track's is that "
+                               "spear", range=(0.001, 0.5))
+    track_axis_deg: float = _f(25.0, "...and whose axis is within this angle of the track's", range=(0.0, 180.0))
+    track_length_tolerance_m: float = _f(0.04, "lengths of one spear across frames agree within this, else "
+                                         "inconsistent_length", range=(0.0, 1.0))
+    track_forget_frames: int = _f(45, "a track not seen for this many frames ends (a sent one is kept "
+                                  "for the whole run)", range=(1, 100000))
+    order: str = _f("leaving_first", "target order: leaving_first (smallest robot x first: the harvester "
+                    "drives along +x, those leave the workspace first) or nearest (to the workspace centre)",
+                    choices=("leaving_first", "nearest"))
+    gates: HarvestGatesConfig = _f(None, "plausibility gates", factory=HarvestGatesConfig)
 
 
 @dataclass

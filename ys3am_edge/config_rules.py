@@ -14,6 +14,7 @@ ORDERED = (
     ("bridge.workspace", "y_min_m", "y_max_m", True),
     ("bridge.workspace", "z_min_m", "z_max_m", True),
     ("geometry", "min_sections", "max_sections", False),
+    ("harvest.gates", "min_radius_m", "max_radius_m", True),
     ("camera", "reconnect_backoff_s", "reconnect_backoff_max_s", False),
 )
 CONTROLLER_STATUS_PERIOD_S = 0.1  # the controller's heartbeat (CTRL_STATUS) runs at 10 Hz

@@ -116,6 +116,8 @@ class Frame:
     timestamp: float  # seconds, capture time on the host monotonic clock
     sequence: int  # frame number from the source, strictly increasing
     gravity: tuple[float, float, float] | None = None  # unit vector in the camera frame (D435i IMU), if known
+    # field_from_robot as (x, y, yaw) from the harvester's odometry (metres, radians), if known
+    odometry: tuple[float, float, float] | None = None
 
     def __post_init__(self) -> None:
         h, w = self.intrinsics.height, self.intrinsics.width
@@ -169,6 +171,7 @@ class StemModel:
     approach: tuple[float, float, float] = (float("nan"),) * 3  # unit, from the camera side onto the stem
     cut_radius_m: float = float("nan")
     cut_uncertainty_m: float = float("nan")
+    base_gap_m: float = float("nan")  # from the lowest visible axis point down to the modelled base
 
     @property
     def ok(self) -> bool:
@@ -191,7 +194,7 @@ class StemModel:
                 "top_m": r(self.top_m), "bottom_m": r(self.bottom_m), "base_seen": self.base_seen,
                 "cut_point_m": r(self.cut_point_m), "approach": r(self.approach),
                 "radius_m": n(self.cut_radius_m), "uncertainty_m": n(self.cut_uncertainty_m),
-                "n_sections": self.n_sections, "max_rmse_m": n(self.max_rmse_m),
+                "n_sections": self.n_sections, "max_rmse_m": n(self.max_rmse_m), "base_gap_m": n(self.base_gap_m),
                 "sections": [{"center_m": r(sec.center_m), "radius_m": n(sec.radius_m),
                               "length_m": n(sec.length_m), "rmse_m": n(sec.rmse_m)} for sec in self.sections]}
 

@@ -441,4 +441,4 @@ def model_stem_pixels(stem_id: int, us: np.ndarray, vs: np.ndarray, depth_m: np.
     return StemModel(stem_id=stem_id, status="ok", top_m=tuple(map(float, top)), bottom_m=tuple(map(float, bottom)),
                      base_seen=bool(base_seen), sections=sections, max_rmse_m=max_rmse, length_m=length,
                      cut_point_m=tuple(map(float, cut)), approach=tuple(map(float, approach)),
-                     cut_radius_m=float(rad[sec_k]), cut_uncertainty_m=uncertainty)
+                     cut_radius_m=float(rad[sec_k]), cut_uncertainty_m=uncertainty, base_gap_m=float(gap))

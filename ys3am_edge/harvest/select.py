@@ -1,30 +1,61 @@
-"""Which modelled spears become cut targets, in what order, and which were already sent.
+"""Which spear instances become cut targets, in what order, each once.
 
-A spear is a target when its model is ok, it is long enough to harvest, the detector was sure
-enough, its cut point is certain enough and inside the arm's workspace. Spears the controller
-already accepted are remembered by their cut point in the robot frame (the robot drives slowly
-along the ridge between frames, the spear stays where it is) so the same spear is not sent again
-within `resend_after_s`. Nearest cut point to the arm's centre first.
+Per frame, each `Instance` (detection + mask + stem model, one identity) goes through, in order:
+the plausibility gates (gates.py: a spear's shape, a detector score above the floor, a mask of
+quality, the base on the soil, upright), the harvest grade (long enough; longer than the grade's
+window is still cut and marked over-ripe; thick enough at the base), a certain enough cut point,
+the arm's workspace, then the field-frame tracker (track.py): only a spear seen consistently in
+`confirm_frames` frames is a target, and a spear once sent is never sent again. Each stop is a
+`Reason`, counted in `Choice.skipped` by its value.
+
+Order: `leaving_first` (the harvester drives along robot +x, so the spear with the smallest x
+leaves the workspace first and is cut first), or `nearest` to the workspace centre.
 """
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from ys3am_edge.harvest.gates import GateParams, Reason, check, soil_reason
 from ys3am_edge.harvest.handeye import HandEye
-from ys3am_edge.types import CutTarget, StemModel
+from ys3am_edge.harvest.instance import Instance
+from ys3am_edge.harvest.track import FieldTracker, Observation, field_from_robot, levelling
+from ys3am_edge.types import CutTarget
+
+
+@dataclass(frozen=True)
+class Grade:
+    name: str
+    min_length_m: float
+    max_length_m: float  # longer: over-ripe, still cut
+    min_base_diameter_m: float
+
+    @classmethod
+    def from_config(cls, h) -> Grade:
+        from ys3am_edge.config import GRADES
+
+        lo, hi, diam = GRADES[h.grade]
+        pick = lambda v, d: d if v is None else float(v)  # noqa: E731
+        return cls(h.grade, pick(h.min_length_m, lo), pick(h.max_length_m, hi), pick(h.min_base_diameter_m, diam))
 
 
 @dataclass(frozen=True)
 class SelectionRules:
-    min_length_m: float = 0.14
+    grade: Grade = Grade("processing", 0.14, 0.21, 0.008)
     max_cut_uncertainty_m: float = 0.02
-    min_confidence: float = 0.4
-    resend_radius_m: float = 0.02
-    resend_after_s: float = 10.0
+    gates: GateParams = GateParams()
+    confirm_frames: int = 3
+    track_radius_m: float = 0.03
+    track_axis_deg: float = 25.0
+    track_length_tolerance_m: float = 0.04
+    track_forget_frames: int = 45
+    order: str = "leaving_first"
+
+    @property
+    def min_confidence(self) -> float:
+        return self.gates.min_score
 
     @classmethod
     def from_config(cls, h, detector_card: dict | None = None) -> SelectionRules:
@@ -34,13 +65,17 @@ class SelectionRules:
         from ys3am_edge.perception.operating import resolve
 
         conf, _ = resolve(h.min_confidence, detector_card, MIN_CONFIDENCE_FALLBACK)
-        return cls(h.min_length_m, h.max_cut_uncertainty_m, conf, h.resend_radius_m, h.resend_after_s)
+        return cls(Grade.from_config(h), h.max_cut_uncertainty_m, GateParams.from_config(h.gates, conf),
+                   h.confirm_frames, h.track_radius_m, h.track_axis_deg, h.track_length_tolerance_m,
+                   h.track_forget_frames, h.order)
 
 
 @dataclass
 class Choice:
     targets: list[CutTarget]
-    skipped: dict[str, int] = field(default_factory=dict)  # reason -> spears
+    skipped: dict[str, int] = field(default_factory=dict)  # Reason value -> spears
+    reasons: dict[int, Reason] = field(default_factory=dict)  # instance label -> why it is not a target
+    over_ripe: int = 0
 
 
 class TargetSelector:
@@ -48,51 +83,86 @@ class TargetSelector:
         self.rules = rules
         self.hand_eye = hand_eye
         self.workspace = workspace
-        self._sent: list[tuple[float, np.ndarray]] = []  # (time accepted, robot-frame cut point)
+        r = rules
+        self.tracker = FieldTracker(r.track_radius_m, r.track_axis_deg, r.confirm_frames,
+                                    r.track_length_tolerance_m, r.track_forget_frames)
         self._next_id = 1
         centre = [(workspace.x_min + workspace.x_max) / 2, (workspace.y_min + workspace.y_max) / 2,
                   (workspace.z_min + workspace.z_max) / 2]
         self._centre = np.array(centre)
 
-    def choose(self, stems: list[StemModel], scores: dict[int, float], capture_time: float,
-               frame_sequence: int) -> Choice:
+    def choose(self, instances: list[Instance], capture_time: float, frame_sequence: int,
+               soil_plane=None, gravity=None, odometry=None) -> Choice:
+        """Targets among one frame's instances. `soil_plane` (camera frame), `gravity` (IMU, camera
+        frame), `odometry` (field_from_robot as x, y, yaw) as the frame carries them."""
         r = self.rules
-        now = time.monotonic()
-        self._sent = [(t, p) for t, p in self._sent if now - t <= r.resend_after_s]
-        skipped: dict[str, int] = {}
-        out = []
+        choice = Choice([])
 
-        def skip(reason):
-            skipped[reason] = skipped.get(reason, 0) + 1
+        def skip(inst, reason: Reason):
+            choice.reasons[inst.label] = reason
+            choice.skipped[reason.value] = choice.skipped.get(reason.value, 0) + 1
 
-        for s in stems:
-            if not s.ok:
-                skip(f"model:{s.status}")
+        frame_reason = soil_reason(soil_plane, gravity, r.gates)
+        rot_f, t_f = field_from_robot(odometry)
+        # field frame: the machine's pitch and roll from the IMU's gravity, its heading and place from odometry
+        he_r, he_t = np.asarray(self.hand_eye.rotation, float), np.asarray(self.hand_eye.translation, float)
+        rot_f, t_f = rot_f @ he_r @ levelling(gravity, he_r), rot_f @ he_t + t_f  # camera -> field
+        candidates, observations = {}, []
+        for inst in instances:
+            why = check(inst, soil_plane, gravity, r.gates)
+            if why is None and frame_reason is not None and inst.stem is not None and inst.stem.ok:
+                why = frame_reason
+            if why is not None:
+                skip(inst, why)
                 continue
-            conf = scores.get(s.stem_id, 1.0)
-            if s.length_m < r.min_length_m:
-                skip("too_short_to_harvest")
+            s = inst.stem
+            if s.length_m < r.grade.min_length_m:
+                skip(inst, Reason.TOO_SHORT_TO_HARVEST)
                 continue
-            if conf < r.min_confidence:
-                skip("low_confidence")
+            if 2.0 * s.cut_radius_m < r.grade.min_base_diameter_m:
+                skip(inst, Reason.THIN_BASE)
                 continue
             if not (s.cut_uncertainty_m <= r.max_cut_uncertainty_m):
-                skip("uncertain_cut_point")
+                skip(inst, Reason.UNCERTAIN_CUT_POINT)
                 continue
             p = self.hand_eye.point(s.cut_point_m)
             if not self.workspace.contains(p):
-                skip("out_of_reach")
+                skip(inst, Reason.OUT_OF_REACH)
                 continue
-            pv = np.array(p)
-            if any(np.linalg.norm(pv - q) <= r.resend_radius_m for _, q in self._sent):
-                skip("already_sent")
+            base_f = rot_f @ np.asarray(s.bottom_m) + t_f
+            axis_f = rot_f @ np.subtract(s.top_m, s.bottom_m)
+            axis_f /= np.linalg.norm(axis_f) + 1e-15
+            candidates[inst.label] = (inst, p)
+            observations.append(Observation(inst.label, base_f, axis_f, float(s.length_m)))
+        states = self.tracker.update(observations)
+        out = []
+        for label, (inst, p) in candidates.items():
+            track, state = states[label]
+            if state == "already_sent":
+                skip(inst, Reason.ALREADY_SENT)
                 continue
+            if state == "inconsistent_length":
+                skip(inst, Reason.INCONSISTENT_LENGTH)
+                continue
+            if state == "not_confirmed":
+                skip(inst, Reason.NOT_CONFIRMED)
+                continue
+            s = inst.stem
+            over = bool(s.length_m > r.grade.max_length_m)
+            choice.over_ripe += over
             out.append(CutTarget(self._next_id, p, self.hand_eye.direction(s.approach), s.cut_radius_m, s.length_m,
-                                 conf, capture_time, frame_sequence, s.cut_uncertainty_m, {"stem_id": s.stem_id}))
+                                 float(inst.detection.score), capture_time, frame_sequence, s.cut_uncertainty_m,
+                                 {"stem_id": inst.label, "track_id": track.track_id, "over_ripe": over,
+                                  "box": [round(float(x), 1) for x in inst.detection.box_xyxy],
+                                  "mask_pixels": inst.mask.pixels, "grade": r.grade.name}))
             self._next_id += 1
-        out.sort(key=lambda t: float(np.linalg.norm(np.array(t.position_m) - self._centre)))
-        return Choice(out, skipped)
+        if r.order == "nearest":
+            out.sort(key=lambda t: float(np.linalg.norm(np.array(t.position_m) - self._centre)))
+        else:
+            out.sort(key=lambda t: t.position_m[0])
+        choice.targets = out
+        return choice
 
     def accepted(self, target: CutTarget) -> None:
-        """The controller queued it: remember where, so the same spear is not sent again."""
-        self._sent.append((time.monotonic(), np.array(target.position_m)))
+        """The controller has (or may have) it: its spear is never sent again."""
+        self.tracker.mark_sent(target.extras["track_id"])

@@ -17,6 +17,7 @@ import numpy as np
 from ys3am_edge.camera.base import CaptureDied, EndOfStream, LatestFrame
 from ys3am_edge.errors import UserError
 from ys3am_edge.geometry.frame import model_frame
+from ys3am_edge.harvest.instance import attach_stems
 from ys3am_edge.types import Frame
 
 STAGES = ("detect", "segment", "geometry", "select", "send")
@@ -32,6 +33,7 @@ class StepResult:
     targets: int
     outcomes: list = field(default_factory=list)
     error: str | None = None
+    choice: object = None  # the selector's Choice (targets, reasons per instance label)
 
 
 class RateKeeper:
@@ -74,6 +76,8 @@ class HarvestLoop:
         self._busy_at_depth: int | None = None
         self._gave_up: dict[int, object] = {}  # wire_id -> target, for a late reply (the last 256)
         self.targets_late_acked = 0  # logged gave_up, then the controller's late reply said accepted
+        self.rejections: Counter = Counter()  # Reason value -> stems not made targets, over the run
+        self.over_ripe = 0  # targets longer than the grade's window (cut all the same)
         self.rate = RateKeeper()
         self.last_step_end = time.monotonic()
 
@@ -144,10 +148,11 @@ class HarvestLoop:
         try:
             dets = timed("detect", self.perception.detect, rgb)
             res.detections = len(dets)
-            labels = timed("segment", self.perception.segment, rgb, dets)
+            labels, instances = timed("segment", self.perception.segment_instances, rgb, dets)
             geo = timed("geometry", model_frame, labels, frame.depth_m(), frame.intrinsics, self.params)
-            scores = {k + 1: d.score for k, d in enumerate(dets)}
-            choice = timed("select", self.selector.choose, geo.stems, scores, frame.timestamp, frame.sequence)
+            instances = attach_stems(instances, geo.stems)
+            choice = timed("select", self.selector.choose, instances, frame.timestamp, frame.sequence,
+                           geo.soil_plane, frame.gravity, frame.odometry)
         except Exception as err:  # noqa: BLE001 - a whole stage failed: skip this frame, say why
             failed = next(reversed(stage_ms))  # `timed` records a stage even when it raises
             res.error = f"stage:{failed}:{type(err).__name__}"
@@ -156,6 +161,9 @@ class HarvestLoop:
             return res
         res.stems_ok = sum(s.ok for s in geo.stems)
         self.stems_ok += res.stems_ok
+        self.rejections.update(choice.skipped)
+        self.over_ripe += choice.over_ripe
+        res.choice = choice
         t0 = time.perf_counter()
         for target in choice.targets[: self.max_targets_per_frame] if not self._controller_full() else []:
             outcome = self._send(target)
@@ -172,7 +180,10 @@ class HarvestLoop:
                 "frame", sequence=frame.sequence, capture_t=round(frame.timestamp, 6),
                 latency_ms=round(res.latency_ms, 3), stage_ms={k: round(v, 3) for k, v in stage_ms.items()},
                 detections=[{"box": [round(x, 1) for x in d.box_xyxy], "score": round(d.score, 3)} for d in dets],
-                stems=[s.to_json() for s in geo.stems], skipped=choice.skipped,
+                stems=[{**(i.stem.to_json() if i.stem is not None else {"id": i.label, "status": "no_model"}),
+                        "instance": i.to_json(),
+                        "reason": choice.reasons[i.label].value if i.label in choice.reasons else None}
+                       for i in instances], skipped=choice.skipped,
                 soil_plane=None if geo.soil_plane is None else [float(x) for x in geo.soil_plane])
             self.fieldlog.image(frame.sequence, frame.color, frame.depth)
         return res
@@ -245,5 +256,6 @@ class HarvestLoop:
             "targets_rejected": self.targets_rejected, "targets_held_back": self.targets_held,
             "targets_late_acked": self.targets_late_acked,
             "frames_waiting_for_controller": self.targets_deferred,
+            "rejections": dict(sorted(self.rejections.items())), "targets_over_ripe": self.over_ripe,
             "errors": dict(self.errors),
         }

@@ -73,6 +73,14 @@ class Perception:
             labels[masks[k]] = k + 1
         return labels
 
+    def segment_instances(self, rgb: np.ndarray, dets: list[Detection]) -> tuple[np.ndarray, list]:
+        """The label image and its `Instance`s: each carries the detection its mask was written
+        from, paired here, where the labels are written (harvest/instance.py)."""
+        from ys3am_edge.harvest.instance import instances_from_labels
+
+        labels = self.segment(rgb, dets)
+        return labels, instances_from_labels(labels, {k + 1: d for k, d in enumerate(dets)})
+
 
 def _check_roles(det, seg) -> None:
     """Each model fits its role's contract (a segmenter configured as the detector is one line at

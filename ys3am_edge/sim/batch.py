@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from ys3am_edge.progress import Progress
@@ -19,6 +19,7 @@ class _Job:
     seed: int
     settings: RenderSettings
     policy: LabelPolicy
+    sequence: object = None  # SequenceSettings: frame i is frame i % count of sequence i // count
 
 
 _JOB: _Job | None = None
@@ -34,20 +35,30 @@ def _init(job: _Job) -> None:
 
 def _one(index: int) -> dict:
     assert _JOB is not None
-    frame = render_frame(_JOB.seed, index, _JOB.settings)
+    if _JOB.sequence is not None:
+        from ys3am_edge.sim.sequence import render_sequence_frame
+
+        n = _JOB.sequence.count
+        frame = render_sequence_frame(_JOB.seed, index // n, index % n, _JOB.settings, _JOB.sequence)
+    else:
+        frame = render_frame(_JOB.seed, index, _JOB.settings)
     record = write_frame(_JOB.out, frame, _JOB.policy)
     record["render_ms"] = sum(frame.timing_ms.values())
     return record
 
 
 def render_dataset(out: Path, seed: int, count: int, settings: RenderSettings, policy: LabelPolicy,
-                   workers: int = 0, overwrite: bool = False, label: str = "rendering") -> dict:
-    """Render frames 0..count-1 of `seed` into `out`. Returns a summary for the CLI."""
+                   workers: int = 0, overwrite: bool = False, label: str = "rendering", sequence=None,
+                   sequences: int = 1) -> dict:
+    """Render frames 0..count-1 of `seed` into `out` (with `sequence`, a SequenceSettings: `sequences`
+    sequences of `sequence.count` frames each, frame files numbered on). Returns a summary for the CLI."""
     out = Path(out)
+    if sequence is not None:
+        count = sequence.count * sequences
     prepare_output(out, overwrite)
     workers = workers or os.cpu_count() or 1
     workers = max(1, min(workers, count))
-    job = _Job(out, seed, settings, policy)
+    job = _Job(out, seed, settings, policy, sequence)
     progress = Progress(count, label, "frames")
     records = []
     if workers == 1:
@@ -65,7 +76,8 @@ def render_dataset(out: Path, seed: int, count: int, settings: RenderSettings, p
             for rec in pool.imap_unordered(_one, range(count), chunksize=1):
                 records.append(rec)
                 progress.update()
-    write_index(out, seed, count, settings, policy, records, d435i_color_intrinsics(settings.resolution).to_dict())
+    write_index(out, seed, count, settings, policy, records, d435i_color_intrinsics(settings.resolution).to_dict(),
+                sequence=None if sequence is None else {**asdict(sequence), "sequences": sequences})
     return {"out": str(out), "frames": count, "spears": sum(r["spears"] for r in records),
             "labelled": sum(r["labelled"] for r in records), "seconds": round(progress.elapsed(), 2),
             "workers": workers}

@@ -175,7 +175,7 @@ def _xywh(box):
 
 
 def write_index(out: Path, seed: int, count: int, settings: RenderSettings, policy: LabelPolicy,
-                per_frame: list[dict], intrinsics: dict) -> None:
+                per_frame: list[dict], intrinsics: dict, sequence: dict | None = None) -> None:
     """manifest.json, intrinsics.json, yolo/data.yaml and coco.json, once all frames exist."""
     per_frame = sorted(per_frame, key=lambda r: r["image"]["id"])
     images, annotations = [], []
@@ -200,4 +200,6 @@ def write_index(out: Path, seed: int, count: int, settings: RenderSettings, poli
                 "negatives_policy": "mother stalks are listed in each frame's truth (negatives) and "
                                     "frames/NNNNNN.negatives.png; YOLO and COCO hold spears only (class 0)",
                 "low_view_frames": sum(1 for r in per_frame if r.get("low_view"))}
+    if sequence is not None:
+        manifest["sequence"] = sequence  # frames/NNNNNN: frame NNNNNN % count of sequence NNNNNN // count
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")

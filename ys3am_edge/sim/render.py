@@ -105,14 +105,31 @@ def render_frame(seed: int, index: int, settings: RenderSettings = RenderSetting
     rng_scene, rng_light, rng_sensor, rng_aug, rng_view = (np.random.default_rng(s) for s in ss.spawn(5))
     weather = settings.weather_of(index)
     intr = d435i_color_intrinsics(settings.resolution)
-    W, H = intr.width, intr.height
+    H = intr.height
     view = "low" if rng_view.random() < settings.low_view_fraction else "steep"
     half_fov_v = float(np.arctan(min(intr.ppy, H - intr.ppy) / intr.fy))
     scene = scn.generate_scene(rng_scene, settings.cut_height_m, view, rng_view, weather,
                                settings.greenhouse_prob, half_fov_v)
-    pose = scene.pose
-    env = scene.environment
     lap("scene")
+    return render_view(scene, scene.pose, view, intr, weather, rng_light, rng_sensor, rng_aug, settings, seed, index,
+                       timing)
+
+
+def render_view(scene: scn.Scene, pose: CameraPose, view: str, intr: Intrinsics, weather: str,
+                rng_light: np.random.Generator, rng_sensor: np.random.Generator, rng_aug: np.random.Generator,
+                settings: RenderSettings, seed: int, index: int, timing: dict | None = None) -> SimFrame:
+    """One frame of `scene` seen from `pose` (a sequence renders one scene from many poses)."""
+    timing = {} if timing is None else timing
+    t0 = time.perf_counter()
+
+    def lap(name):
+        nonlocal t0
+        t1 = time.perf_counter()
+        timing[name] = round((t1 - t0) * 1000.0, 3)
+        t0 = t1
+
+    W, H = intr.width, intr.height
+    env = scene.environment
 
     # -- geometry: soil by Newton on the heightfield, capsules exactly, the greenhouse film
     # analytically ----------------------------------------------------------------------------

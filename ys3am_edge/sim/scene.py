@@ -192,13 +192,17 @@ class _Builder:
         return obj
 
     def clear_of_camera(self, a: np.ndarray, b: np.ndarray, r: np.ndarray) -> bool:
+        """Clear of the camera position, or of every position of a moving camera's path ((K,3))."""
         if self.camera is None or len(a) == 0:
             return True
         ab = b - a
         ll = np.einsum("ij,ij->i", ab, ab) + 1e-12
-        k = np.clip(np.einsum("ij,ij->i", self.camera - a, ab) / ll, 0, 1)
-        d = np.linalg.norm(a + k[:, None] * ab - self.camera, axis=1) - r
-        return bool(d.min() > self.clearance)
+        for cam in np.atleast_2d(self.camera):
+            k = np.clip(np.einsum("ij,ij->i", cam - a, ab) / ll, 0, 1)
+            d = np.linalg.norm(a + k[:, None] * ab - cam, axis=1) - r
+            if not d.min() > self.clearance:
+                return False
+        return True
 
     def add_parts(self, items: list[plants.Part], negative: int = -1, shadow: bool = True) -> bool:
         """Add a group of parts (one plant, one person) all together, or none of it."""
@@ -219,10 +223,13 @@ class _Builder:
 
 def generate_scene(rng: np.random.Generator, cut_height: float, view: str = "steep",
                    rng_view: np.random.Generator | None = None, weather: str = "sunny",
-                   greenhouse_prob: float = 0.65, half_fov_v_rad: float = 0.37) -> Scene:
+                   greenhouse_prob: float = 0.65, half_fov_v_rad: float = 0.37,
+                   camera_path: list[CameraPose] | None = None) -> Scene:
     """A random bed: spear clusters on a ridge, the camera (`view` "steep": the arm camera over
     the spears; "low": the harvester's camera looking across or along the ridge), the sky and
-    greenhouse, and the distractors (weeds, rods, mother stalks, poles, hoses, people)."""
+    greenhouse, and the distractors (weeds, rods, mother stalks, poles, hoses, people).
+    `camera_path`: the poses of a moving camera (a sequence): the scene's pose is the middle one, and
+    nothing but spears is placed within reach of any of them."""
     rng_view = rng_view if rng_view is not None else rng
     n_clusters = int(rng.choice([1, 1, 2, 2, 3]))
     centres = []
@@ -256,6 +263,9 @@ def generate_scene(rng: np.random.Generator, cut_height: float, view: str = "ste
     centroid = np.mean([sp.axis[len(sp.axis) // 2] for sp in spears], axis=0)
     pose = low_pose(centroid, rng_view, half_fov_v_rad) if view == "low" else steep_pose(centroid, rng_view)
     build.camera = pose.position
+    if camera_path:
+        pose = camera_path[len(camera_path) // 2]
+        build.camera = np.array([p.position for p in camera_path])
     env = make_environment(rng_view, weather, float(pose.position[1]), greenhouse_prob)
     centres3 = np.array([[c[0], c[1], 0.0] for c in centres])
     negatives: list[NegativeTruth] = []

@@ -1,0 +1,133 @@
+"""Spears tracked across frames in a field frame, so that each becomes a target once.
+
+The robot frame moves with the harvester; the spears do not. Each frame's stems that passed the
+plausibility gates are placed in the field frame (`field_from_robot` from the harvester's
+odometry; without odometry the robot is taken as standing still) and associated with the tracks
+by base position (within `radius_m`) and axis direction (within `axis_deg`), nearest first. A
+track is confirmed after `k` frames whose lengths agree (within `length_tol_m` of the track's
+median); a sent track is kept for the whole run (bounded at `max_sent` tracks, far more than one
+run passes), so the same spear is never sent again, however long the run and whatever the time.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+def field_from_robot(odometry: tuple[float, float, float] | None):
+    """(R 3x3, t 3) of the field pose (x, y, yaw) of the robot base; identity without odometry."""
+    if odometry is None:
+        return np.eye(3), np.zeros(3)
+    x, y, yaw = odometry
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]), np.array([x, y, 0.0])
+
+
+def levelling(gravity_cam, robot_from_camera: np.ndarray) -> np.ndarray:
+    """The rotation (camera frame) that turns the IMU's measured gravity onto the gravity the nominal
+    mount predicts: the machine's pitch and roll as it drives (the arm is on the machine, so the
+    robot frame moves with it; the field frame does not). Identity without gravity."""
+    if gravity_cam is None:
+        return np.eye(3)
+    a = np.asarray(gravity_cam, float)
+    a = a / (np.linalg.norm(a) + 1e-15)
+    b = robot_from_camera.T @ np.array([0.0, 0.0, -1.0])
+    v, c = np.cross(a, b), float(a @ b)
+    if c < -0.999:  # upside down: not a harvester's camera; leave it
+        return np.eye(3)
+    vx = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    return np.eye(3) + vx + vx @ vx / (1.0 + c)
+
+
+@dataclass
+class Track:
+    track_id: int
+    base: np.ndarray  # field frame, mean of the consistent observations
+    axis: np.ndarray  # unit, bottom to top, field frame
+    lengths: list = field(default_factory=list)
+    hits: int = 0  # consistent observations
+    last_frame: int = 0
+    sent: bool = False
+
+    def length_ok(self, length: float, tol: float) -> bool:
+        return not self.lengths or abs(length - float(np.median(self.lengths))) <= tol
+
+    def add(self, base: np.ndarray, axis: np.ndarray, length: float, frame: int) -> None:
+        n = self.hits
+        self.base = (self.base * n + base) / (n + 1)
+        a = self.axis * n + axis
+        self.axis = a / (np.linalg.norm(a) + 1e-15)
+        self.lengths = (self.lengths + [length])[-15:]
+        self.hits += 1
+        self.last_frame = frame
+
+
+@dataclass(frozen=True)
+class Observation:
+    key: int  # the caller's handle (the instance label)
+    base: np.ndarray  # field frame
+    axis: np.ndarray  # unit, field frame
+    length: float
+
+
+class FieldTracker:
+    def __init__(self, radius_m: float = 0.03, axis_deg: float = 25.0, k: int = 3, length_tol_m: float = 0.04,
+                 forget_frames: int = 45, max_sent: int = 100_000):
+        self.radius_m, self.cos_axis = radius_m, math.cos(math.radians(axis_deg))
+        self.k, self.length_tol_m, self.forget_frames, self.max_sent = k, length_tol_m, forget_frames, max_sent
+        self.active: list[Track] = []
+        self.sent: list[Track] = []
+        self._next_id = 1
+        self.frame = 0
+
+    def update(self, observations: list[Observation]) -> dict[int, tuple[Track, str]]:
+        """Associate one frame's observations. Returns key -> (track, state), state one of
+        "confirmed" (seen consistently in >= k frames, not sent), "not_confirmed", "inconsistent_length"
+        (associated, its length disagrees: not counted), "already_sent"."""
+        self.frame += 1
+        f = self.frame
+        self.active = [t for t in self.active if f - t.last_frame <= self.forget_frames]
+        tracks = self.active + self.sent
+        pairs = []
+        for i, o in enumerate(observations):
+            for j, t in enumerate(tracks):
+                d = float(np.linalg.norm(o.base - t.base))
+                if d <= self.radius_m and float(o.axis @ t.axis) >= self.cos_axis:
+                    pairs.append((d, i, j))
+        pairs.sort()
+        used_o, used_t, out = set(), set(), {}
+        for _, i, j in pairs:
+            if i in used_o or j in used_t:
+                continue
+            used_o.add(i)
+            used_t.add(j)
+            o, t = observations[i], tracks[j]
+            if t.sent:
+                out[o.key] = (t, "already_sent")
+            elif not t.length_ok(o.length, self.length_tol_m):
+                t.last_frame = f
+                out[o.key] = (t, "inconsistent_length")
+            else:
+                t.add(o.base, o.axis, o.length, f)
+                out[o.key] = (t, "confirmed" if t.hits >= self.k else "not_confirmed")
+        for i, o in enumerate(observations):
+            if i in used_o:
+                continue
+            t = Track(self._next_id, o.base.copy(), o.axis.copy())
+            self._next_id += 1
+            t.add(o.base, o.axis, o.length, f)
+            self.active.append(t)
+            out[o.key] = (t, "confirmed" if t.hits >= self.k else "not_confirmed")
+        return out
+
+    def mark_sent(self, track_id: int) -> None:
+        for t in self.active:
+            if t.track_id == track_id:
+                t.sent = True
+                self.active.remove(t)
+                self.sent.append(t)
+                del self.sent[: max(len(self.sent) - self.max_sent, 0)]
+                return
