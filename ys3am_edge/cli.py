@@ -199,6 +199,21 @@ def build_parser() -> argparse.ArgumentParser:
     ec.add_argument("--frames", type=_int_in(1, 5000), default=20)
     ec.add_argument("--seed", type=_int_in(0, 2**31 - 1), default=7)
     ec.add_argument("--out", type=Path, help="also write the report (Markdown) here")
+    eh = esub.add_parser("harvest", help="the whole harvest loop (models, geometry, tracking, selection, the "
+                         "controller simulator on a virtual bus) over simulated driving sequences, scored "
+                         "against the truth")
+    eh.add_argument("--seed", type=_int_in(0, 2**31 - 1), default=2026)
+    eh.add_argument("--sequences", type=_int_in(1, 1000), default=3, help="driving sequences (default 3)")
+    eh.add_argument("--frames", type=_int_in(1, 1000), default=40, help="frames per sequence (default 40)")
+    eh.add_argument("--speed", type=_float_in(0.0, 0.5), default=0.2, metavar="V", help="m/s (default 0.2)")
+    eh.add_argument("--grade", choices=("processing", "domestic", "winter", "custom"),
+                    help="harvest grade (default: the config's)")
+    eh.add_argument("--true-masks", action="store_true", help="the truth's masks instead of the detector and "
+                    "segmenter (separates perception from the rest of the loop)")
+    eh.add_argument("--out", type=Path, metavar="REPORT.md", help="also write the report, a cut-error histogram "
+                    "and overlay frames of false targets (PNGs beside it)")
+    eh.add_argument("--json", action="store_true", help="print one JSON object")
+    eh.add_argument("--config", type=Path, help="TOML config file")
 
     tr = sub.add_parser("train", help="train models (needs the `train` extra: torch)")
     tsub = tr.add_subparsers(dest="train_command", metavar="MODEL")
@@ -640,6 +655,27 @@ def _cmd_eval(args) -> int:
                 print(f"  conf {row['conf']:.1f}: P {row['precision']:.4f} R {row['recall']:.4f} F1 {row['f1']:.4f}")
             if args.report is not None:
                 print(f"  report: {files['md']} (pr.png, worst-misses.png, worst-false-positives.png, per-image.csv)")
+        return 0
+    if args.eval_command == "harvest":
+        from ys3am_edge.eval import harvest
+
+        cfg = load_config(args.config)
+        if args.grade is not None:
+            cfg = replace(cfg, harvest=replace(cfg.harvest, grade=args.grade))
+        res, detail = harvest.run(cfg, args.seed, args.sequences, args.frames, args.speed, args.true_masks,
+                                  log=lambda m: sys.stderr.write(f"ys3am-edge: {m}\n"))
+        if args.out is not None:
+            cmd = " ".join(["ys3am-edge eval harvest", f"--seed {args.seed}", f"--sequences {args.sequences}",
+                            f"--frames {args.frames}", f"--speed {args.speed:g}"]
+                           + ([f"--grade {args.grade}"] if args.grade else [])
+                           + (["--true-masks"] if args.true_masks else [])
+                           + ([f"--config {args.config}"] if args.config else []) + [f"--out {args.out}"])
+            try:
+                files = harvest.write_report(args.out, res, detail, cmd)
+            except OSError as err:
+                raise UserError(f"--out {args.out}: cannot write the report ({err.strerror or err})") from None
+            res["report"] = [str(p) for p in files]
+        print(json.dumps(res) if args.json else harvest.text_summary(res))
         return 0
     if args.eval_command == "completion":
         from ys3am_edge.eval import completion

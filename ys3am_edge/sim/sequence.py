@@ -15,7 +15,7 @@ slow heading drift), never corrected by the truth.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -110,10 +110,30 @@ def _r(v, nd=6):
     return [round(float(x), nd) for x in np.ravel(v)]
 
 
+def cut_spears(scene: scn.Scene, spear_ids) -> scn.Scene:
+    """The scene after the harvester cut these spears (1-based truth ids): each loses everything
+    above its cut height (the stub below stays); the rest of the scene is unchanged."""
+    ids = {int(i) - 1 for i in spear_ids}
+    if not ids:
+        return scene
+    caps = scene.capsules
+    spear_of = np.array([o.spear for o in scene.objects])[caps.obj]
+    cut = np.isin(spear_of, sorted(ids))
+    top = scene.cut_height
+    keep = ~cut | (caps.s0 < top)
+    # the capsule across the cut height is shortened to end there
+    frac = np.where(cut & (caps.s0 + caps.length > top), (top - caps.s0) / np.maximum(caps.length, 1e-12), 1.0)
+    b = caps.a + (caps.b - caps.a) * np.clip(frac, 0.0, 1.0)[:, None]
+    new = type(caps)(caps.a[keep], b[keep], caps.r[keep], caps.obj[keep], caps.s0[keep],
+                     (caps.length * np.clip(frac, 0.0, 1.0))[keep])
+    return replace(scene, capsules=new)
+
+
 def render_sequence_frame(seed: int, q: int, k: int, settings: RenderSettings = RenderSettings(),
-                          seq: SequenceSettings = SequenceSettings()) -> SimFrame:
+                          seq: SequenceSettings = SequenceSettings(), cut=()) -> SimFrame:
     """Frame `k` of sequence `q` of `seed`: the same scene and light in every frame of the sequence,
-    the sensor noise and augmentations drawn per frame."""
+    the sensor noise and augmentations drawn per frame. `cut`: the spears (truth ids) the harvester
+    has cut before this frame (`cut_spears`); the truth still lists them, with what remains visible."""
     ss = np.random.SeedSequence([int(seed), int(q), 0x5E0])
     rng_scene, rng_light, rng_view = (np.random.default_rng(s) for s in ss.spawn(3))
     per_frame = np.random.SeedSequence([int(seed), int(q), int(k)])
@@ -124,6 +144,7 @@ def render_sequence_frame(seed: int, q: int, k: int, settings: RenderSettings = 
     traj = trajectory(seed, q, seq)
     scene = scn.generate_scene(rng_scene, settings.cut_height_m, "steep", rng_view, weather,
                                settings.greenhouse_prob, half_fov_v, camera_path=traj.poses)
+    scene = cut_spears(scene, cut)
     pose = traj.poses[k]
     frame = render_view(scene, pose, "steep", intr, weather, rng_light, rng_sensor, rng_aug, settings, seed,
                         q * seq.count + k)
@@ -133,6 +154,8 @@ def render_sequence_frame(seed: int, q: int, k: int, settings: RenderSettings = 
         t["cut_point_w"] = _r(sp.cut_point)
         t["tip_w"] = _r(sp.axis[-1])
     v = traj.vehicle[k]
+    for t in truth["spears"]:
+        t["cut"] = t["id"] in {int(i) for i in cut}
     truth["view"] = "sequence"
     truth["sequence"] = {"index": q, "frame": k, "frames": seq.count, "time_s": round(k / seq.fps, 6),
                          "fps": seq.fps, "speed_mps": seq.speed_mps}

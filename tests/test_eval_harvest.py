@@ -1,0 +1,92 @@
+"""`eval harvest`: the scoring on hand-made truth, and the whole loop on a tiny driving sequence
+with the truth's masks."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from ys3am_edge.config import Config
+from ys3am_edge.eval.harvest import TruthSpear, run, score_target, summarise
+
+KEYS = {"sequences", "frames", "harvestable", "targets", "true_targets", "wrong_spear", "immature", "not_a_spear",
+        "duplicates", "false_cut_rate", "harvest_recall", "cut_error_mm", "verified"}
+
+
+def _spear(sid, x, y=0.0, length=0.2):
+    base = np.array([x, y, -0.6])
+    axis = base + np.outer(np.linspace(0.0, 1.0, 5), [0.0, 0.0, length])
+    return TruthSpear(sid, base + [0.0, 0.0, 0.02], axis, length)
+
+
+SPEARS = [_spear(1, 0.30), _spear(2, 0.40, length=0.08), _spear(3, 0.30, 0.10)]
+
+
+def test_a_target_at_a_ripe_spears_cut_point_is_true():
+    v = score_target([0.304, 0.0, -0.58], SPEARS, 0.14)
+    assert v.kind == "true" and v.spear_id == 1 and v.error_m == pytest.approx(0.004, abs=1e-6)
+
+
+def test_a_target_off_every_spear_is_not_a_spear():
+    # 50 mm beside the axes of spears 1 and 3, far from spear 2: no axis within 30 mm
+    v = score_target([0.30, 0.05, -0.55], SPEARS, 0.14)
+    assert v.kind == "not_a_spear" and v.spear_id is None and v.error_m is None
+
+
+def test_a_target_on_a_too_short_spear_is_immature_and_off_the_cut_point_is_wrong_spear():
+    assert score_target([0.40, 0.0, -0.578], SPEARS, 0.14).kind == "immature"
+    # on spear 1's axis but 60 mm above its cut point: a cut in the wrong place
+    v = score_target([0.30, 0.0, -0.52], SPEARS, 0.14)
+    assert v.kind == "wrong_spear" and v.spear_id == 1
+    # the same place counts as true when the grade's minimum makes no spear too short and it is within 10 mm
+    assert score_target([0.40, 0.0, -0.575], SPEARS, 0.05).kind == "true"
+
+
+def test_the_summary_counts_duplicates_and_false_cuts():
+    rows = [{"sequence": 0, "spear_id": 1, "kind": "true", "error_m": 0.002},
+            {"sequence": 0, "spear_id": 1, "kind": "true", "error_m": 0.003},  # the same spear again
+            {"sequence": 0, "spear_id": None, "kind": "not_a_spear", "error_m": None},
+            {"sequence": 1, "spear_id": 1, "kind": "true", "error_m": 0.004}]  # another sequence's spear 1
+    s = summarise(rows, [{1, 3}, {1}], 2, 20)
+    assert KEYS <= set(s)
+    assert s["targets"] == 4 and s["true_targets"] == 3 and s["duplicates"] == 1 and s["not_a_spear"] == 1
+    assert s["false_cut_rate"] == 0.5 and s["harvestable"] == 3
+    assert s["harvest_recall"] == pytest.approx(2 / 3, abs=1e-4)
+
+
+@pytest.fixture(scope="module")
+def standing_true_masks():
+    """One standing sequence (speed 0): the same view every frame, the loop on the truth's masks."""
+    return run(Config(), seed=11, sequences=1, frames=8, speed_mps=0.0, true_masks=True)
+
+
+def test_with_true_masks_a_standing_sequence_gives_targets_within_10_mm_and_no_duplicates(standing_true_masks):
+    res, detail = standing_true_masks
+    assert KEYS <= set(res) and {"p50", "p95"} <= set(res["cut_error_mm"])
+    assert res["targets"] >= 1 and res["duplicates"] == 0
+    assert res["true_targets"] == res["targets"] and res["false_cut_rate"] == 0.0
+    assert all(t["error_m"] <= 0.010 for t in detail["targets"])
+    assert len({t["spear_id"] for t in detail["targets"]}) == res["targets"]
+    assert res["verified"] >= 1 and res["not_verified"] == 0  # cut spears are gone in the next frames
+
+
+def test_the_cli_prints_the_json_keys_and_writes_the_report(tmp_path):
+    out = tmp_path / "rep" / "REPORT.md"
+    r = subprocess.run([sys.executable, "-m", "ys3am_edge", "eval", "harvest", "--seed", "11", "--sequences", "1",
+                        "--frames", "5", "--speed", "0", "--true-masks", "--json", "--out", str(out)],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout)
+    assert KEYS <= set(res) and res["masks"] == "true" and res["frames"] == 5
+    assert out.exists() and (tmp_path / "rep" / "REPORT-errors.png").stat().st_size > 1000
+    assert "false_cut_rate" in out.read_text()
+
+
+def test_bad_arguments_are_one_line_and_status_2():
+    r = subprocess.run([sys.executable, "-m", "ys3am_edge", "eval", "harvest", "--grade", "premium"],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "--grade" in r.stderr

@@ -1,0 +1,492 @@
+"""`ys3am-edge eval harvest`: what the harvester cuts, measured end to end on simulated drives.
+
+Each sequence (`sim/sequence.py`: one scene, the harvester's camera driving along the ridge, the
+odometry it would report) is played frame by frame through the real harvest loop
+(`runtime/loop.py`: the configured detector and segmenter, or the truth's masks with
+`true_masks`; the geometry; the plausibility gates, grade, field-frame tracker and ordering of
+`harvest/select.py`) which sends its targets over a private virtual CAN bus to the controller
+simulator. An acknowledged target is cut: the next frames are rendered without that spear above its
+cut height, so a cut can be verified the way the harvester would, by the spear being gone.
+
+Every target that went onto the bus is scored against the truth of the frame it came from, in the
+robot frame (the camera is fixed on the machine, so the nominal mount maps the true camera-frame cut
+point into the arm's frame exactly): `score_target`.
+
+What is made non-binding, and why: the loop runs here slower than the camera (renders are ~0.3 s a
+frame), so the bridge's real-time limits (target age 0.25 s, 50 ms per answer, the controller's
+3.44 s per cut and 4-place queue) would measure this machine's speed, not the harvest decisions.
+They are relaxed to values nothing here reaches; `run` and `bench` measure them.
+
+The sequences' robot frame has its origin at the camera's nominal position; the configured
+workspace (sized for an arm under the camera) is placed with its x-middle under the point the
+optical axis meets the ridge (`eval_workspace`), its extents unchanged.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ys3am_edge.types import Detection, Frame
+
+KINDS = ("true", "wrong_spear", "immature", "not_a_spear")
+TRUE_TOLERANCE_M = 0.010  # a target within this of a ripe spear's true cut point is true
+SPEAR_TOLERANCE_M = 0.030  # no spear axis within this: the target is on no spear at all
+CUT_REACH_M = 0.015  # an acknowledged target cuts the spear whose axis passes this close
+# A cut is verified when, in the `confirm_frames` frames after it, no modelled stem longer than the
+# stub by STUB_MARGIN_M has its cut point within VERIFY_RADIUS_M of where the cut was (field frame).
+VERIFY_RADIUS_M = 0.015
+STUB_MARGIN_M = 0.03
+
+
+# --- scoring (pure: tested on hand-made truth) ------------------------------------------------
+
+@dataclass(frozen=True)
+class TruthSpear:
+    """One true spear as seen in one frame, robot frame."""
+
+    spear_id: int
+    cut_point: np.ndarray  # (3,)
+    axis: np.ndarray  # (M,3) polyline, base to tip
+    length_m: float
+
+
+@dataclass(frozen=True)
+class Verdict:
+    kind: str  # one of KINDS
+    spear_id: int | None  # the spear it is on (true), or nearest to (wrong_spear, immature)
+    error_m: float | None  # distance to that spear's true cut point
+
+
+def distance_to_polyline(p, poly) -> float:
+    p, poly = np.asarray(p, float), np.atleast_2d(np.asarray(poly, float))
+    if len(poly) == 1:
+        return float(np.linalg.norm(p - poly[0]))
+    a, b = poly[:-1], poly[1:]
+    ab = b - a
+    t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-18), 0.0, 1.0)
+    return float(np.min(np.linalg.norm(a + t[:, None] * ab - p, axis=1)))
+
+
+def score_target(p, spears: list[TruthSpear], min_length_m: float, true_tol_m: float = TRUE_TOLERANCE_M,
+                 spear_tol_m: float = SPEAR_TOLERANCE_M) -> Verdict:
+    """`true`: within `true_tol_m` of the true cut point of a spear at least `min_length_m` long
+    (the nearest such); else, among the spears whose axis passes within `spear_tol_m`, the one
+    whose cut point is nearest makes it `immature` (shorter than the grade's minimum) or
+    `wrong_spear` (a ripe spear, but not at its cut point: another spear, or the right one cut in the
+    wrong place); `not_a_spear` when no spear axis is within `spear_tol_m`."""
+    p = np.asarray(p, float)
+    d_cut = {s.spear_id: float(np.linalg.norm(p - s.cut_point)) for s in spears}
+    ripe = [s for s in spears if s.length_m >= min_length_m and d_cut[s.spear_id] <= true_tol_m]
+    if ripe:
+        s = min(ripe, key=lambda s: d_cut[s.spear_id])
+        return Verdict("true", s.spear_id, d_cut[s.spear_id])
+    # the cut point itself lies on the axis line below the seen part: the axis runs from the base
+    near = [s for s in spears if min(distance_to_polyline(p, s.axis), d_cut[s.spear_id]) <= spear_tol_m]
+    if not near:
+        return Verdict("not_a_spear", None, None)
+    s = min(near, key=lambda s: d_cut[s.spear_id])
+    return Verdict("immature" if s.length_m < min_length_m else "wrong_spear", s.spear_id, d_cut[s.spear_id])
+
+
+def summarise(targets: list[dict], harvestable: list[set], sequences: int, frames: int,
+              verified: int = 0, not_verified: int = 0) -> dict:
+    """The figures from the scored targets of all sequences. `targets`: dicts with `sequence`,
+    `kind`, `spear_id`, `error_m` (as `score_target` gives, in sending order); `harvestable`: per
+    sequence, the harvestable spear ids. A duplicate is a target on a spear (the one its verdict
+    names) that already had one in that sequence; a false cut is a target that is not `true` or is a
+    duplicate."""
+    counts = {k: 0 for k in KINDS}
+    seen: set = set()
+    duplicates = false_cuts = 0
+    true_spears: set = set()
+    errors, errors_true = [], []
+    for t in targets:
+        counts[t["kind"]] += 1
+        key = (t["sequence"], t["spear_id"])
+        dup = t["spear_id"] is not None and key in seen
+        if t["spear_id"] is not None:
+            seen.add(key)
+        duplicates += dup
+        false_cuts += dup or t["kind"] != "true"
+        if t["kind"] == "true" and not dup:
+            true_spears.add(key)
+        if t["error_m"] is not None:
+            errors.append(t["error_m"] * 1e3)
+            if t["kind"] == "true":
+                errors_true.append(t["error_m"] * 1e3)
+    n_harv = sum(len(h) for h in harvestable)
+    hit = sum(1 for q, h in enumerate(harvestable) for s in h if (q, s) in true_spears)
+
+    def pct(v, q):
+        return round(float(np.percentile(v, q)), 2) if v else None
+
+    n = len(targets)
+    return {"sequences": sequences, "frames": frames, "harvestable": n_harv, "targets": n,
+            "true_targets": counts["true"], "wrong_spear": counts["wrong_spear"], "immature": counts["immature"],
+            "not_a_spear": counts["not_a_spear"], "duplicates": duplicates,
+            "false_cut_rate": round(false_cuts / n, 4) if n else 0.0,
+            "harvest_recall": round(hit / n_harv, 4) if n_harv else None,
+            "cut_error_mm": {"p50": pct(errors, 50), "p95": pct(errors, 95)},
+            "cut_error_true_mm": {"p50": pct(errors_true, 50), "p95": pct(errors_true, 95)},
+            "true_targets_not_harvestable": len(true_spears) - hit,
+            "verified": verified, "not_verified": not_verified}
+
+
+# --- the loop over simulated drives -----------------------------------------------------------
+
+class TruthPerception:
+    """The detector and segmenter replaced by the simulator's truth: each spear visible in the frame
+    is one detection (the box of its true mask, score 1: the truth is certain) with its true mask.
+    Set `labels` to the frame's true label image before the loop processes it."""
+
+    card = None
+
+    def __init__(self):
+        self.labels: np.ndarray | None = None
+
+    def detect(self, rgb: np.ndarray) -> list[Detection]:
+        self._dets = {}
+        lab = self.labels
+        vs, us = np.nonzero(lab)
+        ids = lab[vs, us]
+        for k in (int(x) for x in np.unique(ids)):
+            sel = ids == k
+            u, v = us[sel], vs[sel]
+            self._dets[k] = Detection((float(u.min()), float(v.min()), float(u.max() + 1), float(v.max() + 1)), 1.0)
+        return list(self._dets.values())
+
+    def segment_instances(self, rgb: np.ndarray, dets: list[Detection]):
+        from ys3am_edge.harvest.instance import instances_from_labels
+
+        return self.labels, instances_from_labels(self.labels, self._dets)
+
+
+def eval_workspace(ws_cfg, seq):
+    """The configured workspace's extents, its x-middle moved under the point where the nominal
+    optical axis meets the ridge (the sequences' robot origin is the camera)."""
+    from firmware_bridge.client import Workspace
+
+    look = seq.height_m / math.tan(math.radians(seq.pitch_deg))
+    shift = look - 0.5 * (ws_cfg.x_min_m + ws_cfg.x_max_m)
+    return Workspace(ws_cfg.x_min_m + shift, ws_cfg.x_max_m + shift, ws_cfg.y_min_m, ws_cfg.y_max_m,
+                     ws_cfg.z_min_m, ws_cfg.z_max_m)
+
+
+def _truth_spears(truth: dict, rot: np.ndarray) -> list[TruthSpear]:
+    return [TruthSpear(s["id"], rot @ np.asarray(s["cut_point_m"]), np.asarray(s["axis_m"]) @ rot.T,
+                       float(s["length_m"])) for s in truth["spears"]]
+
+
+def harvestable_ids(truths: list[dict], rot: np.ndarray, ws, min_length_m: float, k: int,
+                    min_fraction: float, min_pixels: int) -> set:
+    """Spears at least `min_length_m` long seen (the labelling policy's visibility) in at least `k`
+    frames with their true cut point in the workspace."""
+    frames: dict[int, int] = {}
+    for truth in truths:
+        for s in truth["spears"]:
+            seen = s["visible_pixels"] >= min_pixels and s["visible_fraction"] >= min_fraction
+            if seen and ws.contains(tuple(float(x) for x in rot @ np.asarray(s["cut_point_m"]))):
+                frames[s["id"]] = frames.get(s["id"], 0) + 1
+    lengths = {s["id"]: s["length_m"] for s in truths[0]["spears"]} if truths else {}
+    return {i for i, n in frames.items() if n >= k and lengths[i] >= min_length_m}
+
+
+@dataclass
+class _Tap:
+    """Wraps the selector: keeps the instances the loop handed it (what the harvester saw this frame,
+    for verifying cuts), otherwise the selector itself."""
+
+    selector: object
+    instances: list = field(default_factory=list)
+
+    def choose(self, instances, *a, **kw):
+        self.instances = instances
+        return self.selector.choose(instances, *a, **kw)
+
+    def accepted(self, target):
+        self.selector.accepted(target)
+
+
+@dataclass
+class _Pending:
+    field_point: np.ndarray
+    frames_left: int
+    row: dict
+    seen_again: bool = False
+
+
+def _field(odo, p) -> np.ndarray:
+    from ys3am_edge.harvest.track import field_from_robot
+
+    r, t = field_from_robot(odo)
+    return r @ np.asarray(p, float) + t
+
+
+def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2, true_masks: bool = False,
+        keep_false: int = 6, log=None) -> tuple[dict, dict]:
+    """Run the harvest loop over `sequences` drives of `frames` frames. Returns (the figures, the
+    material for the report: errors, false-target frames, per sequence)."""
+    from firmware_bridge.client import ClientSettings, ControllerClient
+    from firmware_bridge.simulator import ControllerSimulator, SimulatorSettings
+    from firmware_bridge.transport import LinkSettings, open_link
+    from ys3am_edge.geometry.stem import params_from_config
+    from ys3am_edge.harvest.handeye import HandEye
+    from ys3am_edge.harvest.select import Grade, SelectionRules, TargetSelector
+    from ys3am_edge.progress import Progress
+    from ys3am_edge.runtime.loop import HarvestLoop
+    from ys3am_edge.sim.render import RenderSettings
+    from ys3am_edge.sim.sequence import SequenceSettings, mount_rotation, render_sequence_frame
+
+    log = log or (lambda m: None)
+    seq = SequenceSettings(count=frames, speed_mps=speed_mps, fps=cfg.camera.fps)
+    settings = RenderSettings(weather=cfg.sim.weather, resolution=cfg.camera.resolution,
+                              cut_height_m=cfg.harvest.cut_height_m, augment=tuple(cfg.sim.augment),
+                              augment_prob=cfg.sim.augment_prob, depth=cfg.sim.depth)
+    if true_masks:
+        perception = TruthPerception()
+    else:
+        from ys3am_edge.runtime.perception import Perception
+
+        perception = Perception.from_config(cfg.models)
+    rot = mount_rotation(seq)
+    hand_eye = HandEye(rot, np.zeros(3))
+    ws = eval_workspace(cfg.bridge.workspace, seq)
+    rules = SelectionRules.from_config(cfg.harvest, perception.card)
+    grade = Grade.from_config(cfg.harvest)
+    params = params_from_config(cfg)
+    b = cfg.bridge
+    client_settings = ClientSettings(max_target_age_s=3600.0, ack_timeout_s=2.0, retries=b.retries,
+                                     heartbeat_hz=b.heartbeat_hz, link_timeout_s=30.0, workspace=ws)
+    sim_settings = SimulatorSettings(ws, cycle_time_s=0.001, queue_size=255, heartbeat_hz=b.heartbeat_hz,
+                                     host_timeout_s=30.0)
+    scored, harvest_sets, false_frames, per_seq = [], [], [], []
+    rejections: dict[str, int] = {}
+    verified = not_verified = errors = pending_at_end = 0
+    progress = Progress(sequences * frames, "eval harvest", "frames")
+    number = 0
+    for q in range(sequences):
+        link = LinkSettings("can", "virtual", f"ys3am-eval-{os.getpid()}-{seed}-{q}")
+        sim = ControllerSimulator(open_link(link), sim_settings).start()
+        client = ControllerClient(open_link(link), client_settings)
+        client.start()
+        try:
+            if not client.wait_link_up(30.0):
+                raise RuntimeError("eval harvest: the controller simulator did not answer on the virtual bus")
+            tap = _Tap(TargetSelector(rules, hand_eye, ws))
+            loop = HarvestLoop(None, perception, params, tap, client, None,
+                               max_targets_per_frame=2, log=log)
+            cut: set[int] = set()
+            pending: list[_Pending] = []
+            truths = []
+            seq_targets = []
+            targeted: set[int] = set()
+            for k in range(frames):
+                f = render_sequence_frame(seed, q, k, settings, seq, cut=frozenset(cut))
+                truth = f.truth
+                truths.append(truth)
+                o = truth["odometry"]
+                odo = (o["x_m"], o["y_m"], o["yaw_rad"])
+                if true_masks:
+                    perception.labels = f.labels
+                frame = Frame(f.color, f.depth, f.intrinsics, time.monotonic(), number,
+                              tuple(float(x) for x in truth["gravity"]), odo)
+                number += 1
+                res = loop.process(frame)
+                errors += res.error is not None
+                # verification: is an acknowledged spear still standing where it was cut? (the stub
+                # below the cut stays: only a stem taller than it counts)
+                seen = [_field(odo, hand_eye.point(i.stem.cut_point_m)) for i in tap.instances
+                        if i.stem is not None and i.stem.ok
+                        and i.stem.length_m > cfg.harvest.cut_height_m + STUB_MARGIN_M]
+                for p in list(pending):
+                    if any(np.linalg.norm(s - p.field_point) <= VERIFY_RADIUS_M for s in seen):
+                        p.seen_again = True
+                    p.frames_left -= 1
+                    if p.frames_left == 0:
+                        pending.remove(p)
+                        p.row["verified"] = not p.seen_again
+                        verified += not p.seen_again
+                        not_verified += p.seen_again
+                spears = _truth_spears(truth, rot)
+                for target, outcome in res.outcomes:
+                    if outcome is None or outcome.attempts == 0:
+                        continue
+                    v = score_target(target.position_m, spears, grade.min_length_m)
+                    row = {"sequence": q, "frame": k, "kind": v.kind, "spear_id": v.spear_id, "error_m": v.error_m,
+                           "status": outcome.status, "position_m": [round(x, 4) for x in target.position_m],
+                           "track_id": target.extras.get("track_id"), "verified": None}
+                    seq_targets.append(row)
+                    dup = v.spear_id is not None and v.spear_id in targeted
+                    if v.spear_id is not None:
+                        targeted.add(v.spear_id)
+                    if (v.kind != "true" or dup) and len(false_frames) < keep_false:
+                        false_frames.append({**row, "duplicate": dup, "color": f.color.copy(),
+                                             "intrinsics": f.intrinsics, "rot": rot,
+                                             "truth_cut_points": [(s.spear_id, s.cut_point, s.length_m)
+                                                                  for s in spears]})
+                    if outcome.acked:
+                        for s in spears:
+                            if distance_to_polyline(target.position_m, s.axis) <= CUT_REACH_M:
+                                cut.add(s.spear_id)
+                        pending.append(_Pending(_field(odo, target.position_m), max(1, rules.confirm_frames), row))
+                progress.update()
+            pending_at_end += len(pending)  # cut in the last frames: too few frames left to verify
+            for key, n in loop.rejections.items():
+                rejections[key] = rejections.get(key, 0) + n
+        finally:
+            client.close()
+            sim.close()
+        harv = harvestable_ids(truths, rot, ws, grade.min_length_m, rules.confirm_frames,
+                               cfg.sim.min_visible_fraction, cfg.sim.min_visible_pixels)
+        harvest_sets.append(harv)
+        scored += seq_targets
+        s1 = summarise([{**t, "sequence": 0} for t in seq_targets], [harv], 1, frames)
+        per_seq.append({"sequence": q, "spears": len(truths[0]["spears"]) if truths else 0,
+                        **{k: s1[k] for k in ("harvestable", "targets", "true_targets", "wrong_spear", "immature",
+                                              "not_a_spear", "duplicates", "harvest_recall")}})
+    res = summarise(scored, harvest_sets, sequences, sequences * frames, verified, not_verified)
+    res.update({"verify_pending": pending_at_end, "seed": seed, "frames_per_sequence": frames, "speed_mps": speed_mps,
+                "masks": "true" if true_masks else "detected", "grade": grade.name,
+                "min_length_m": grade.min_length_m, "confirm_frames": rules.confirm_frames,
+                "workspace_m": [ws.x_min, ws.x_max, ws.y_min, ws.y_max, ws.z_min, ws.z_max],
+                "rejections": dict(sorted(rejections.items())), "frame_errors": errors,
+                "per_sequence": per_seq})
+    detail = {"errors_mm": [t["error_m"] * 1e3 for t in scored if t["error_m"] is not None],
+              "false_frames": false_frames, "targets": scored}
+    return res, detail
+
+
+# --- the report -------------------------------------------------------------------------------
+
+def histogram_png(path: Path, errors_mm: list[float], p50, p95, bin_mm: float = 1.0, top_mm: float = 30.0) -> None:
+    """Cut-point error histogram (1 mm bins to 30 mm, the last bin holds everything beyond), drawn
+    with OpenCV."""
+    import cv2
+
+    W, H, L, R, T, B = 640, 360, 50, 20, 30, 50
+    img = np.full((H, W, 3), 255, np.uint8)
+    n_bins = int(round(top_mm / bin_mm))
+    e = np.minimum(np.asarray(errors_mm, float), top_mm - 1e-9) if len(errors_mm) else np.zeros(0)
+    counts = np.bincount((e // bin_mm).astype(int), minlength=n_bins)[:n_bins] if len(e) else np.zeros(n_bins, int)
+    top = max(int(counts.max()) if len(counts) else 0, 1)
+    pw, ph = W - L - R, H - T - B
+    cv2.rectangle(img, (L, T), (L + pw, T + ph), (0, 0, 0), 1)
+    for i, c in enumerate(counts):
+        x0 = L + int(i * pw / n_bins)
+        x1 = L + int((i + 1) * pw / n_bins) - 1
+        y = T + ph - int(round(c / top * ph))
+        cv2.rectangle(img, (x0, y), (x1, T + ph), (60, 140, 60) if (i + 1) * bin_mm <= 10 else (60, 60, 200), -1)
+    for mm in range(0, int(top_mm) + 1, 5):
+        x = L + int(mm / top_mm * pw)
+        cv2.line(img, (x, T + ph), (x, T + ph + 4), (0, 0, 0), 1)
+        cv2.putText(img, str(mm) + ("+" if mm == int(top_mm) else ""), (x - 8, T + ph + 18),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, str(top), (8, T + 10), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, "0", (30, T + ph), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, "cut-point error (mm), targets on a spear", (L, H - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                (0, 0, 0), 1, cv2.LINE_AA)
+    for value, name, col in ((p50, "p50", (200, 120, 0)), (p95, "p95", (0, 0, 200))):
+        if value is None:
+            continue
+        x = L + int(min(value, top_mm) / top_mm * pw)
+        cv2.line(img, (x, T), (x, T + ph), col, 1)
+        cv2.putText(img, f"{name} {value:.1f}", (x + 3, T + 12 + (14 if name == "p95" else 0)),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.4, col, 1, cv2.LINE_AA)
+    cv2.putText(img, f"{len(errors_mm)} targets", (W - 130, T - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0),
+                1, cv2.LINE_AA)
+    cv2.imwrite(str(path), img)
+
+
+def false_target_png(path: Path, item: dict) -> None:
+    """The frame a false target came from: the target (red cross, its verdict), the true cut points
+    (green: ripe, yellow: too short), drawn with OpenCV."""
+    import cv2
+
+    img = cv2.cvtColor(item["color"], cv2.COLOR_RGB2BGR)
+    intr, rot = item["intrinsics"], item["rot"]
+
+    def px(p_robot):
+        c = rot.T @ np.asarray(p_robot, float)  # robot -> camera (zero translation)
+        if c[2] <= 1e-6:
+            return None
+        return int(round(intr.fx * c[0] / c[2] + intr.ppx)), int(round(intr.fy * c[1] / c[2] + intr.ppy))
+
+    for sid, cp, length in item["truth_cut_points"]:
+        uv = px(cp)
+        if uv is not None:
+            col = (0, 200, 0) if length >= item.get("min_length_m", 0.0) else (0, 220, 220)
+            cv2.circle(img, uv, 5, col, 2)
+            cv2.putText(img, f"{sid}: {length * 100:.0f} cm", (uv[0] + 7, uv[1] + 4), cv2.FONT_HERSHEY_SIMPLEX,
+                        0.4, col, 1, cv2.LINE_AA)
+    uv = px(item["position_m"])
+    if uv is not None:
+        cv2.drawMarker(img, uv, (0, 0, 255), cv2.MARKER_CROSS, 16, 2)
+    label = item["kind"] + (" (duplicate)" if item["duplicate"] else "")
+    err = "" if item["error_m"] is None else f", {item['error_m'] * 1e3:.0f} mm from spear {item['spear_id']}"
+    cv2.putText(img, f"seq {item['sequence']} frame {item['frame']}: {label}{err}", (8, 18),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 255), 1, cv2.LINE_AA)
+    cv2.imwrite(str(path), img)
+
+
+def write_report(out: Path, res: dict, detail: dict, command: str) -> list[Path]:
+    """REPORT.md with the figures, `<stem>-errors.png` and `<stem>-false-N.png` beside it."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    stem = out.with_suffix("")
+    hist = Path(f"{stem}-errors.png")
+    histogram_png(hist, detail["errors_mm"], res["cut_error_mm"]["p50"], res["cut_error_mm"]["p95"])
+    files = [out, hist]
+    for i, item in enumerate(detail["false_frames"]):
+        p = Path(f"{stem}-false-{i + 1}.png")
+        false_target_png(p, {**item, "min_length_m": res["min_length_m"]})
+        files.append(p)
+
+    def fmt(v):
+        return "n/a" if v is None else (f"{v:.2%}" if isinstance(v, float) and v <= 1.0 else str(v))
+
+    lines = [f"# Harvest correctness ({res['masks']} masks)", "", f"Produced by `{command}`.", "",
+             f"{res['sequences']} sequences of {res['frames_per_sequence']} frames at {res['speed_mps']} m/s, seed "
+             f"{res['seed']}, grade {res['grade']} (at least {res['min_length_m'] * 100:.0f} cm), a spear becomes a "
+             f"target after {res['confirm_frames']} consistent frames.", "",
+             "| figure | value |", "|---|---|"]
+    for k in ("harvestable", "targets", "true_targets", "wrong_spear", "immature", "not_a_spear", "duplicates"):
+        lines.append(f"| {k} | {res[k]} |")
+    lines += [f"| false_cut_rate | {fmt(res['false_cut_rate'])} |",
+              f"| harvest_recall | {fmt(res['harvest_recall'])} |",
+              f"| cut error p50 / p95 (mm), targets on a spear | {res['cut_error_mm']['p50']} / "
+              f"{res['cut_error_mm']['p95']} |",
+              f"| cut error p50 / p95 (mm), true targets | {res['cut_error_true_mm']['p50']} / "
+              f"{res['cut_error_true_mm']['p95']} |",
+              f"| cuts verified / not verified | {res['verified']} / {res['not_verified']} |", "",
+              f"![cut-point errors]({hist.name})", "", "## Why stems did not become targets (stem-frames)", ""]
+    lines += [f"- {k}: {v}" for k, v in res["rejections"].items()] or ["- none"]
+    lines += ["", "## Per sequence", "", "| sequence | spears | harvestable | targets | true | wrong_spear | "
+              "immature | not_a_spear | duplicates | recall |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for s in res["per_sequence"]:
+        lines.append(f"| {s['sequence']} | {s['spears']} | {s['harvestable']} | {s['targets']} | {s['true_targets']} | "
+                     f"{s['wrong_spear']} | {s['immature']} | {s['not_a_spear']} | {s['duplicates']} | "
+                     f"{fmt(s['harvest_recall'])} |")
+    lines += ["", "## False targets", ""]
+    if detail["false_frames"]:
+        lines += [f"![false target {i + 1}]({p.name})" for i, p in enumerate(files[2:])]
+        lines += ["", "Red cross: the target; circles: true cut points (green ripe, yellow too short)."]
+    else:
+        lines.append("None.")
+    out.write_text("\n".join(lines) + "\n")
+    return files
+
+
+def text_summary(res: dict) -> str:
+    ce = res["cut_error_mm"]
+    return (f"{res['sequences']} sequences, {res['frames']} frames ({res['masks']} masks, grade {res['grade']}): "
+            f"{res['harvestable']} harvestable spears, {res['targets']} targets: {res['true_targets']} true, "
+            f"{res['wrong_spear']} wrong_spear, {res['immature']} immature, {res['not_a_spear']} not_a_spear, "
+            f"{res['duplicates']} duplicates; false_cut_rate {res['false_cut_rate']:.2%}, harvest_recall "
+            f"{'n/a' if res['harvest_recall'] is None else format(res['harvest_recall'], '.2%')}, cut error p50 "
+            f"{ce['p50']} / p95 {ce['p95']} mm; cuts verified {res['verified']}, not verified {res['not_verified']}")
