@@ -111,3 +111,20 @@ def test_models_card_makes_an_external_export_loadable(tmp_path, capsys):
     assert card["sha256"] == sha256_of(model) and card["outputs"][0]["shape"] == ["1", "50", "6"]
     assert len(Detector.open(model, conf=0.25)(np.zeros((64, 64, 3), np.uint8))) == 2
     assert main(["models", "card", str(tmp_path / "missing.onnx")]) == 2
+
+
+def test_context_channel_marks_the_other_boxes_only():
+    """A five-channel segmenter sees its own box in channel 3 and the frame's other boxes in channel 4
+    (the neighbours its mask must not bleed into); a box far away leaves channel 4 empty."""
+    from ys3am_edge.perception.segmenter import crop_boxes
+
+    rgb = np.zeros((100, 100, 3), np.uint8)
+    boxes = np.array([[20, 10, 30, 90], [32, 10, 42, 90], [80, 0, 90, 5]], float)
+    x, win = crop_boxes(rgb, boxes, 48, context=True)
+    assert x.shape == (3, 5, 48, 48)
+    assert x[0, 3].sum() > 0 and x[0, 4].sum() > 0  # spear 1 sees its touching neighbour
+    right = x[0, 4, 24, :]
+    assert right[-1] == 1 and right[24] == 0  # the neighbour lies right of the own box, not on it
+    assert x[2, 4].sum() == 0  # nothing near the third box
+    x4, _ = crop_boxes(rgb, boxes, 48)
+    assert x4.shape == (3, 4, 48, 48) and np.array_equal(x4, x[:, :4])
