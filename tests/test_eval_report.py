@@ -13,8 +13,8 @@ from ys3am_edge.cli import main
 from ys3am_edge.eval import report as rp
 
 MODELS = rp.Path(__file__).resolve().parents[1] / "models"
-DET = MODELS / "ys3am-lite-320-int8.onnx"
-SEG = MODELS / "ys3am-seg-48-int8.onnx"
+DET = MODELS / "ys3am-lite0-320-int8.onnx"
+SEG = MODELS / "ys3am-seg5-48-int8.onnx"
 
 
 @pytest.fixture(scope="module")

@@ -19,8 +19,8 @@ from ys3am_edge.perception.session import sha256_of
 from ys3am_edge.runtime.perception import Perception
 
 MODELS = Path(__file__).resolve().parents[1] / "models"
-DET = MODELS / "ys3am-lite-320-int8.onnx"
-SEG = MODELS / "ys3am-seg-48-int8.onnx"
+DET = MODELS / "ys3am-lite0-320-int8.onnx"
+SEG = MODELS / "ys3am-seg5-48-int8.onnx"
 
 
 # --- choosing -----------------------------------------------------------------------------------

@@ -71,17 +71,17 @@ def test_bad_config_is_one_line_and_exit_2(tmp_path, text, needle):
 def test_corrupt_model_is_one_line_and_exit_2(tmp_path):
     models = tmp_path / "models"
     models.mkdir()
-    for name in ("ys3am-lite-320-int8.onnx", "ys3am-lite-320-int8.json"):
+    for name in ("ys3am-lite0-320-int8.onnx", "ys3am-lite0-320-int8.json"):
         shutil.copy(REPO / "models" / name, models / name)
-    data = bytearray((models / "ys3am-lite-320-int8.onnx").read_bytes())
+    data = bytearray((models / "ys3am-lite0-320-int8.onnx").read_bytes())
     data[len(data) // 2] ^= 0xFF
-    (models / "ys3am-lite-320-int8.onnx").write_bytes(bytes(data))
-    cfg = small_config(tmp_path, f'[models]\ndetector = "{models / "ys3am-lite-320-int8.onnx"}"\n')
+    (models / "ys3am-lite0-320-int8.onnx").write_bytes(bytes(data))
+    cfg = small_config(tmp_path, f'[models]\ndetector = "{models / "ys3am-lite0-320-int8.onnx"}"\n')
     r = subprocess.run([*CLI, "run", "--config", str(cfg), "--duration", "1"], capture_output=True, text=True,
                        timeout=60)
     assert r.returncode == 2 and "Traceback" not in r.stderr
     last = r.stderr.strip().splitlines()[-1]
-    assert "ys3am-lite-320-int8.onnx" in last and "sha256" in last
+    assert "ys3am-lite0-320-int8.onnx" in last and "sha256" in last
 
 
 def test_notify_ready_watchdog_status_and_sigterm_within_2_s(tmp_path):
@@ -225,7 +225,7 @@ def test_install_script_places_every_file(tmp_path):
     assert r.returncode == 0, r.stderr
     for f in ("etc/systemd/system/ys3am-edge.service", "etc/udev/rules.d/99-ys3am-edge.rules",
               "etc/systemd/network/80-ys3am-can.network", "etc/ys3am-edge/ys3am-edge.toml",
-              "opt/ys3am-edge/ys3am_edge/cli.py", "opt/ys3am-edge/models/ys3am-lite-320-int8.onnx"):
+              "opt/ys3am-edge/ys3am_edge/cli.py", "opt/ys3am-edge/models/ys3am-lite0-320-int8.onnx"):
         assert (root / f).exists(), f
     assert not (root / "opt/ys3am-edge/.venv").exists()
     unit = (root / "etc/systemd/system/ys3am-edge.service").read_text()

@@ -179,7 +179,7 @@ def build_parser() -> argparse.ArgumentParser:
     eg.add_argument("--json", action="store_true", help="print the raw results as JSON")
     ed = esub.add_parser("detect", help="detection metrics of an ONNX detector on a YOLO-seg/COCO dataset")
     ed.add_argument("--data", required=True, help="DIR[,DIR...] or COCO JSON")
-    ed.add_argument("--model", type=Path, default=Path("models/ys3am-lite-320-int8.onnx"))
+    ed.add_argument("--model", type=Path, default=Path("models/ys3am-lite0-320-int8.onnx"))
     ed.add_argument("--iou", type=_float_in(0.05, 0.95), default=0.5, help="IoU for precision/recall")
     ed.add_argument("--conf", type=_float_in(0.0, 1.0), help="confidence for precision/recall (default: the "
                     "model card's operating_threshold, else 0.5)")
@@ -267,7 +267,7 @@ def build_parser() -> argparse.ArgumentParser:
     xsub.required = True
     xd = xsub.add_parser("detector")
     xd.add_argument("--checkpoint", type=Path, required=True)
-    xd.add_argument("--out", type=Path, required=True, help="file stem, e.g. models/ys3am-lite-320")
+    xd.add_argument("--out", type=Path, required=True, help="file stem, e.g. models/ys3am-lite0-320")
     xd.add_argument("--calib", required=True, help="DIR[,DIR...] of training images for int8 calibration")
     xd.add_argument("--calib-images", type=_int_in(1, 5000), default=200)
     xd.add_argument("--data-note", default=None, help="training data, for the model card")
@@ -275,7 +275,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "size (the network is fully convolutional; multiple of 32)")
     xs = xsub.add_parser("segmenter")
     xs.add_argument("--checkpoint", type=Path, required=True)
-    xs.add_argument("--out", type=Path, required=True, help="file stem, e.g. models/ys3am-seg-48")
+    xs.add_argument("--out", type=Path, required=True, help="file stem, e.g. models/ys3am-seg5-48")
     xs.add_argument("--calib", required=True, help="DIR[,DIR...] with labelled instances for int8 calibration")
     xs.add_argument("--calib-crops", type=_int_in(1, 5000), default=256)
     xs.add_argument("--data-note", default=None)

@@ -218,9 +218,9 @@ class ModelsConfig:
     --write`), or the fallbacks 0.3 / 0.4 when the card has none; set in the file, the file wins.
     `config show` prints the value in use and where it came from (ys3am_edge/perception/operating.py)."""
 
-    detector: str = _f("models/ys3am-lite-320-int8.onnx", "detector model (relative paths: from the "
+    detector: str = _f("models/ys3am-lite0-320-int8.onnx", "detector model (relative paths: from the "
                        "package's install folder first, then the working directory)")
-    segmenter: str = _f("models/ys3am-seg-48-int8.onnx", "box-prompted segmenter model")
+    segmenter: str = _f("models/ys3am-seg5-48-int8.onnx", "box-prompted segmenter model")
     provider: str = _f("cpu", "ONNX Runtime execution provider", choices=("cpu", "cuda", "tensorrt", "openvino"))
     detector_threads: int = _f(1, "intra-op threads of the detector session (int8 at 320 px: 1 thread is "
                                "faster than 2 on a 2-core CPU, measured by `bench loop`)", range=(1, 64))
