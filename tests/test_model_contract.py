@@ -30,7 +30,7 @@ def _copy(model: Path, tmp_path: Path, **card_changes) -> Path:
 
 def test_the_shipped_models_fit_their_roles():
     assert open_session(DET, role="detector").input_shape == (1, 3, 320, 320)
-    assert open_session(SEG, role="segmenter").input_shape[1] == 4
+    assert open_session(SEG, role="segmenter").input_shape[1] == 5  # RGB, box prompt, the other boxes
 
 
 @pytest.mark.parametrize("model, role, needle", [(SEG, "detector", "is not [N, 3, H, W]"),

@@ -154,7 +154,7 @@ def test_config_leaves_the_confidences_unset_unless_given():
         parse_config({"models": {"confidence": 1.5}})
 
 
-def test_card_threshold_is_the_default_and_the_config_wins(carded):
+def test_card_threshold_is_the_default_and_the_config_wins(carded, tmp_path):
     p = Perception.from_config(ModelsConfig(detector=str(carded), segmenter=str(SEG)))
     assert p.detector.conf == 0.37 and "operating_threshold" in p.confidence_source
     assert SelectionRules.from_config(HarvestConfig(), p.card).min_confidence == 0.37
@@ -163,8 +163,19 @@ def test_card_threshold_is_the_default_and_the_config_wins(carded):
     assert p.detector.conf == 0.6 and p.confidence_source == "config"
     assert SelectionRules.from_config(HarvestConfig(min_confidence=0.5), p.card).min_confidence == 0.5
 
-    # the shipped card has no operating_threshold: the built-in fallbacks
+    # the shipped card carries its operating threshold
+    shipped = json.loads(DET.with_suffix(".json").read_text())["operating_threshold"]["conf"]
     p = Perception.from_config(ModelsConfig(detector=str(DET), segmenter=str(SEG)))
+    assert p.detector.conf == shipped and "operating_threshold" in p.confidence_source
+
+    # a card without one: the built-in fallbacks
+    bare = tmp_path / "bare" / DET.name
+    bare.parent.mkdir()
+    bare.write_bytes(DET.read_bytes())
+    card = json.loads(DET.with_suffix(".json").read_text())
+    del card["operating_threshold"]
+    bare.with_suffix(".json").write_text(json.dumps(card))
+    p = Perception.from_config(ModelsConfig(detector=str(bare), segmenter=str(SEG)))
     assert p.detector.conf == 0.3 and "built-in" in p.confidence_source
     assert SelectionRules.from_config(HarvestConfig(), p.card).min_confidence == 0.4
     assert SelectionRules.from_config(HarvestConfig()).min_confidence == 0.4

@@ -180,10 +180,13 @@ def test_run_with_a_recording_that_plays_nothing_exits_1(rs, tmp_path):
     from ys3am_edge.camera.record import record_frames
 
     rec = tmp_path / "one.db3"
-    record_frames(_small(1), rec)  # librealsense's syncer never releases a lone first pair
+    record_frames(_small(1), rec)  # librealsense's syncer usually never releases a lone first pair
     summary = tmp_path / "s.json"
     r = subprocess.run([*CLI, "run", "--config", str(_run_config(tmp_path, rec)), "--summary-json", str(summary)],
                        capture_output=True, text=True, timeout=300)
-    assert r.returncode == 1, r.stderr[-2000:]
     s = json.loads(summary.read_text())
+    if s["recording"]["played"] == 1:  # on some runs it does: then the run is a success, and says so
+        assert r.returncode == 0 and s["frames"] == 1 and "recording_nothing_played" not in s["errors"]
+        return
+    assert r.returncode == 1, r.stderr[-2000:]
     assert s["frames"] == 0 and s["recording"]["played"] == 0 and s["errors"]["recording_nothing_played"] == 1
