@@ -49,8 +49,9 @@ def frame_stem(index: int) -> str:
     return f"{index:06d}"
 
 
-def prepare_output(out: Path, overwrite: bool) -> None:
-    """Refuse to write into a folder holding anything but a previous simulator output."""
+def claim_output(out: Path, overwrite: bool, generator: str, what: str, folders: tuple, files: tuple) -> None:
+    """Refuse to write into a folder holding anything but a previous output of `generator` (its
+    manifest says so); with `overwrite`, clear that output's `folders` and `files` first."""
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out}: exists and is not a folder")
     if out.exists() and any(out.iterdir()):
@@ -58,18 +59,23 @@ def prepare_output(out: Path, overwrite: bool) -> None:
         ours = False
         if manifest.exists():
             try:
-                ours = json.loads(manifest.read_text()).get("generator") == GENERATOR
+                ours = json.loads(manifest.read_text()).get("generator") == generator
             except (json.JSONDecodeError, OSError):
                 ours = False
         if not ours:
-            raise UserError(f"--out {out}: folder is not empty and is not a simulator output; "
-                            "choose another folder")
+            raise UserError(f"--out {out}: folder is not empty and is not a {what} output; choose another folder")
         if not overwrite:
-            raise UserError(f"--out {out}: holds a previous simulator output; pass --overwrite to replace it")
-        for name in ("frames", "yolo"):
+            raise UserError(f"--out {out}: holds a previous {what} output; pass --overwrite to replace it")
+        for name in folders:
             shutil.rmtree(out / name, ignore_errors=True)
-        for name in ("coco.json", "manifest.json", "intrinsics.json"):
+        for name in files:
             (out / name).unlink(missing_ok=True)
+
+
+def prepare_output(out: Path, overwrite: bool) -> None:
+    """Refuse to write into a folder holding anything but a previous simulator output."""
+    claim_output(out, overwrite, GENERATOR, "simulator", ("frames", "yolo"),
+                 ("coco.json", "manifest.json", "intrinsics.json"))
     (out / "frames").mkdir(parents=True, exist_ok=True)
     (out / "yolo" / "images").mkdir(parents=True, exist_ok=True)
     (out / "yolo" / "labels").mkdir(parents=True, exist_ok=True)

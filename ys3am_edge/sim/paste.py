@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 from dataclasses import asdict
 from pathlib import Path
 
@@ -33,7 +32,7 @@ import numpy as np
 from ys3am_edge import __version__
 from ys3am_edge.data import read_any
 from ys3am_edge.errors import UserError
-from ys3am_edge.sim.dataset import LabelPolicy, mask_polygons, merge_polygons
+from ys3am_edge.sim.dataset import LabelPolicy, claim_output, mask_polygons, merge_polygons
 
 GENERATOR = "ys3am-edge sim paste"
 MIN_REAL_AREA = 0.0008  # normalised polygon area: smaller real instances are not worth cutting out
@@ -45,24 +44,7 @@ def _polygon_area(poly: np.ndarray) -> float:
 
 
 def _prepare(out: Path, overwrite: bool) -> None:
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {out}: exists and is not a folder")
-    if out.exists() and any(out.iterdir()):
-        manifest = out / "manifest.json"
-        ours = False
-        if manifest.exists():
-            try:
-                ours = json.loads(manifest.read_text()).get("generator") == GENERATOR
-            except (json.JSONDecodeError, OSError):
-                ours = False
-        if not ours:
-            raise UserError(f"--out {out}: folder is not empty and is not a paste output; choose another folder")
-        if not overwrite:
-            raise UserError(f"--out {out}: holds a previous paste output; pass --overwrite to replace it")
-        for name in ("images", "labels"):
-            shutil.rmtree(out / name, ignore_errors=True)
-        for name in ("manifest.json", "data.yaml"):
-            (out / name).unlink(missing_ok=True)
+    claim_output(out, overwrite, GENERATOR, "paste", ("images", "labels"), ("manifest.json", "data.yaml"))
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "labels").mkdir(parents=True, exist_ok=True)
 
