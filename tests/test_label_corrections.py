@@ -45,3 +45,28 @@ def test_bad_corrections_file_is_one_clear_error(tmp_path):
     p.write_text("[1, 2]")
     with pytest.raises(UserError, match="expected"):
         read_corrections(p)
+
+
+def test_review_sheets_number_every_listed_false_positive(tmp_path):
+    import cv2
+
+    from ys3am_edge.cli import main
+
+    (tmp_path / "d" / "images").mkdir(parents=True)
+    (tmp_path / "d" / "labels").mkdir()
+    cv2.imwrite(str(tmp_path / "d" / "images" / "a.jpg"), np.full((100, 100, 3), 200, np.uint8))
+    (tmp_path / "d" / "labels" / "a.txt").write_text("0 0.1 0.1 0.2 0.1 0.2 0.9 0.1 0.9\n")
+    fps = [{"image": "a.jpg", "box": [0.4, 0.1, 0.5, 0.9], "score": 0.6, "verdict": None}] * 25
+    (tmp_path / "fp.json").write_text(json.dumps({"false_positives": fps}))
+    assert main(["eval", "review", "--fps", str(tmp_path / "fp.json"), "--data", str(tmp_path / "d"),
+                 "--out", str(tmp_path / "rev")]) == 0
+    sheets = sorted((tmp_path / "rev").glob("review-*.png"))
+    assert len(sheets) == 2  # 24 per sheet: 25 entries need two
+    first = cv2.imread(str(sheets[0]))
+    assert first.shape == (3 * 240, 8 * 160, 3)
+    b, g, r = first[..., 0].astype(int), first[..., 1].astype(int), first[..., 2].astype(int)
+    assert ((b < 40) & (abs(g - 191) < 30) & (r > 220)).any()  # the amber detection box is drawn
+    assert ((b > 220) & (g < 40) & (r > 220)).any()  # and the magenta label
+    (tmp_path / "bad.json").write_text("{}")
+    assert main(["eval", "review", "--fps", str(tmp_path / "bad.json"), "--data", str(tmp_path / "d"),
+                 "--out", str(tmp_path / "rev2")]) == 2

@@ -187,14 +187,14 @@ def build_parser() -> argparse.ArgumentParser:
     ed.add_argument("--json", action="store_true")
     ed.add_argument("--report", type=Path, metavar="DIR", help="also write pr.png, worst-misses.png, "
                     "worst-false-positives.png, per-image.csv and report.md into DIR")
+    ed.add_argument("--corrections", type=Path, help="reviewed false positives (JSON, see "
+                    "docs/label-corrections/): adds the label-corrected precision")
+    ed.add_argument("--worst", type=_int_in(1, 100), default=12, help="images per overlay sheet of --report")
     erv = esub.add_parser("review", help="contact sheets of the false positives in a false-positives.json, "
                           "numbered, to set their verdicts by eye")
     erv.add_argument("--fps", type=Path, required=True, help="false-positives.json from eval detect --report")
     erv.add_argument("--data", required=True, help="the dataset the list was made on")
     erv.add_argument("--out", type=Path, required=True, help="folder for review-NN.png")
-    ed.add_argument("--corrections", type=Path, help="reviewed false positives (JSON, see "
-                    "docs/label-corrections/): adds the label-corrected precision")
-    ed.add_argument("--worst", type=_int_in(1, 100), default=12, help="images per overlay sheet of --report")
     ec = esub.add_parser("completion", help="depth completion: ours vs IP_BASIC vs librealsense hole filling")
     ec.add_argument("--frames", type=_int_in(1, 5000), default=20)
     ec.add_argument("--seed", type=_int_in(0, 2**31 - 1), default=7)
