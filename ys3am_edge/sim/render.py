@@ -91,15 +91,22 @@ _SPEAR_DEFAULTS = {"pale": 0.03, "bract_pitch": 0.05, "white": 0.0}
 _STALK_KEYS = ("top_r", "top_g", "top_b", "fade", "bract_phase", "bract_pitch", "purple")
 
 
+class _Laps:
+    """Milliseconds spent per named step, written into `timing` (each call ends a step)."""
+
+    def __init__(self, timing: dict):
+        self.timing = timing
+        self.t0 = time.perf_counter()
+
+    def __call__(self, name: str) -> None:
+        t1 = time.perf_counter()
+        self.timing[name] = round((t1 - self.t0) * 1000.0, 3)
+        self.t0 = t1
+
+
 def render_frame(seed: int, index: int, settings: RenderSettings = RenderSettings()) -> SimFrame:
     timing: dict[str, float] = {}
-    t0 = time.perf_counter()
-
-    def lap(name):
-        nonlocal t0
-        t1 = time.perf_counter()
-        timing[name] = round((t1 - t0) * 1000.0, 3)
-        t0 = t1
+    lap = _Laps(timing)
 
     ss = np.random.SeedSequence([int(seed), int(index)])
     rng_scene, rng_light, rng_sensor, rng_aug, rng_view = (np.random.default_rng(s) for s in ss.spawn(5))
@@ -120,13 +127,7 @@ def render_view(scene: scn.Scene, pose: CameraPose, view: str, intr: Intrinsics,
                 settings: RenderSettings, seed: int, index: int, timing: dict | None = None) -> SimFrame:
     """One frame of `scene` seen from `pose` (a sequence renders one scene from many poses)."""
     timing = {} if timing is None else timing
-    t0 = time.perf_counter()
-
-    def lap(name):
-        nonlocal t0
-        t1 = time.perf_counter()
-        timing[name] = round((t1 - t0) * 1000.0, 3)
-        t0 = t1
+    lap = _Laps(timing)
 
     W, H = intr.width, intr.height
     env = scene.environment

@@ -84,6 +84,14 @@ class RepConv(nn.Module):
         self.main = self.scale = self.identity = None
 
 
+def reparameterize_all(model: nn.Module) -> nn.Module:
+    """Fold every RepConv of `model` into one convolution (in place, before export)."""
+    for m in model.modules():
+        if isinstance(m, RepConv):
+            m.reparameterize()
+    return model
+
+
 class MobileOneUnit(nn.Module):
     """Depthwise 3x3 RepConv, HardSwish, pointwise 1x1 RepConv, HardSwish."""
 
@@ -159,10 +167,7 @@ class YS3AMLite(nn.Module):
         return self.cls(p), F.softplus(self.box(p)) * self.STRIDE  # logits (N,C,H,W), ltrb px (N,4,H,W)
 
     def reparameterize(self) -> YS3AMLite:
-        for m in self.modules():
-            if isinstance(m, RepConv):
-                m.reparameterize()
-        return self
+        return reparameterize_all(self)
 
 
 class ExportHead(nn.Module):
@@ -232,10 +237,7 @@ class YS3AMLite0(nn.Module):
         return [p for n, p in self.named_parameters() if not n.startswith("backbone.")]
 
     def reparameterize(self) -> YS3AMLite0:
-        for m in self.modules():
-            if isinstance(m, RepConv):
-                m.reparameterize()
-        return self
+        return reparameterize_all(self)
 
 
 ARCHS = ("lite0", "lite")  # lite0: pretrained EfficientNet-Lite0 backbone; lite: the from-scratch YS3AM-lite

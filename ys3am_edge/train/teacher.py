@@ -21,7 +21,7 @@ import numpy as np
 
 from ys3am_edge.data import read_any
 from ys3am_edge.errors import UserError
-from ys3am_edge.eval.detect import iou_matrix
+from ys3am_edge.eval.detect import intersection_matrix, iou_matrix
 from ys3am_edge.progress import Progress
 
 
@@ -31,11 +31,7 @@ def unexplained(det: np.ndarray, gt: np.ndarray, iou: float = 0.3, cover: float 
     gt = np.asarray(gt, float).reshape(-1, 4)
     if len(det) == 0 or len(gt) == 0:
         return np.ones(len(det), bool)
-    ix0 = np.maximum(det[:, None, 0], gt[None, :, 0])
-    iy0 = np.maximum(det[:, None, 1], gt[None, :, 1])
-    ix1 = np.minimum(det[:, None, 2], gt[None, :, 2])
-    iy1 = np.minimum(det[:, None, 3], gt[None, :, 3])
-    inter = np.clip(ix1 - ix0, 0, None) * np.clip(iy1 - iy0, 0, None)
+    inter = intersection_matrix(det, gt)
     area = np.maximum((det[:, 2] - det[:, 0]) * (det[:, 3] - det[:, 1]), 1e-9)
     inside = inter / area[:, None]
     return (iou_matrix(det, gt).max(axis=1) < iou) & (inside.max(axis=1) < cover)
