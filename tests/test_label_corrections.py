@@ -70,3 +70,25 @@ def test_review_sheets_number_every_listed_false_positive(tmp_path):
     (tmp_path / "bad.json").write_text("{}")
     assert main(["eval", "review", "--fps", str(tmp_path / "bad.json"), "--data", str(tmp_path / "d"),
                  "--out", str(tmp_path / "rev2")]) == 2
+
+
+def test_missing_teacher_is_one_line_exit_2(tmp_path, capsys):
+    from ys3am_edge.cli import main
+
+    assert main(["train", "ignore-regions", "--teacher", str(tmp_path / "none.onnx"), "--data", str(tmp_path),
+                 "--out", str(tmp_path / "o.json")]) == 2
+    assert "--teacher" in capsys.readouterr().err
+
+
+def test_bad_ignore_file_is_a_clear_error(tmp_path):
+    pytest.importorskip("torch", reason="torch (the `train` extra) is not installed")
+    from ys3am_edge.train.detector import read_ignore
+
+    p = tmp_path / "ign.json"
+    p.write_text("not json")
+    with pytest.raises(UserError, match="not a readable JSON"):
+        read_ignore(str(p))
+    p.write_text(json.dumps({"regions": [1, 2]}))
+    with pytest.raises(UserError, match="expected"):
+        read_ignore(str(p))
+    assert read_ignore("") == {}
