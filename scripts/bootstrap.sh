@@ -50,6 +50,11 @@ extra=""
 # With YS3AM_WITH_TRAIN=1 (as .ci/run does) the `train` extra (torch 2.13.0, a CPU build on this
 # project's machines) comes too, so the train/export/quantize smoke test runs instead of skipping.
 [ "$mode" = test ] && [ "${YS3AM_WITH_TRAIN:-0}" = 1 ] && extra="[dev,train]"
+# With YS3AM_WITH_FLEET=1 (as .ci/run does) the `fleet` extra (Ray) comes too, so the test that runs
+# `logs eval` on a local Ray instance runs instead of skipping.
+if [ "$mode" = test ] && [ "${YS3AM_WITH_FLEET:-0}" = 1 ]; then
+  extra="${extra%]},fleet]"
+fi
 .venv/bin/python -m pip install -q --disable-pip-version-check --upgrade pip >/dev/null
 .venv/bin/python -m pip install -q --disable-pip-version-check -e ".${extra}"
 

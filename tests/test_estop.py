@@ -254,13 +254,10 @@ def _run(cfg_file: Path, duration: float, capsys) -> tuple[dict, str]:
 
 
 def _heartbeats(fieldlog: str) -> list[str]:
-    states = []
-    for p in sorted(Path(fieldlog).glob("records-*.jsonl")):
-        for line in p.read_text().splitlines():
-            r = json.loads(line)
-            if r["topic"] == "bus" and r["dir"] == "tx" and r["id"] == HOST_HEARTBEAT:
-                states.append(decode(WireFrame(HOST_HEARTBEAT, bytes.fromhex(r["data"]))).message.host_state)
-    return states
+    from ys3am_edge.fieldlog import read_records
+
+    return [decode(WireFrame(HOST_HEARTBEAT, bytes.fromhex(r["data"]))).message.host_state
+            for r in read_records(fieldlog, "bus") if r["dir"] == "tx" and r["id"] == HOST_HEARTBEAT]
 
 
 def test_service_estop_at_start_up_then_host_restart_then_operator_resume(tmp_path, monkeypatch, capsys):

@@ -105,3 +105,18 @@ def test_metrics_text_is_prometheus_format():
     assert text.splitlines() == ["# TYPE ys3am_frames_total counter", "ys3am_frames_total 3",
                                  "# TYPE ys3am_errors_total counter", 'ys3am_errors_total{reason="x"} 1',
                                  'ys3am_errors_total{reason="y"} 2', "# TYPE ys3am_link_up gauge", "ys3am_link_up 1"]
+
+
+def test_a_spear_handed_to_the_sender_waits_for_its_outcome_before_it_is_chosen_again():
+    from tests.spears import instance, spear
+
+    sel = TargetSelector(SelectionRules(confirm_frames=1), HandEye.from_config(HandEyeConfig()), Workspace())
+    (first,) = sel.choose([instance(1, spear())], time.monotonic(), 1).targets
+    sel.handed_over(first)
+    waiting = sel.choose([instance(1, spear())], time.monotonic(), 2)
+    assert waiting.targets == [] and waiting.skipped == {"in_flight": 1}
+    sel.released(first)  # not sent (e.g. the link was down): the spear may go again
+    (again,) = sel.choose([instance(1, spear())], time.monotonic(), 3).targets
+    sel.handed_over(again)
+    sel.accepted(again)
+    assert sel.choose([instance(1, spear())], time.monotonic(), 4).skipped == {"already_sent": 1}

@@ -228,6 +228,7 @@ exec {sys.executable} -m ys3am_edge.cli run --config {cfg} --duration 8 --summar
     assert r.returncode == 0, r.stderr[-2000:]
     s = json.loads(summary.read_text())
     assert s["targets_acked"] > 0 and "checked free of other nodes" in s["interlock"]
-    recs = [json.loads(ln) for p in Path(s["fieldlog"]).glob("records-*.jsonl") for ln in p.read_text().splitlines()]
-    targets = [r for r in recs if r["topic"] == "target"]
+    from ys3am_edge.fieldlog import read_records
+
+    targets = read_records(s["fieldlog"], "target")
     assert targets and all((t["source"], t["source_kind"]) == ("sim", "synthetic") for t in targets)

@@ -3,7 +3,6 @@ point 9) is logged as accepted, not left as `gave_up`."""
 
 from __future__ import annotations
 
-import json
 import threading
 import time
 import uuid
@@ -48,28 +47,34 @@ def test_the_client_keeps_the_controllers_late_acceptance():
 
 
 def test_the_field_log_says_accepted_after_a_late_reply(tmp_path):
-    from ys3am_edge.fieldlog import FieldLog
+    from ys3am_edge.fieldlog import FieldLog, read_records
     from ys3am_edge.runtime.loop import HarvestLoop
 
     class Selector:
         def accepted(self, target):
             pass
 
+        def released(self, target):
+            raise AssertionError("a target sent and unanswered is not released")
+
     sim, client, late = _rig(0.2)
     flog = FieldLog(tmp_path / "log")
     try:
         loop = HarvestLoop(None, None, None, Selector(), client, flog, source=("sim", "synthetic"))
-        o = loop._send(_target(42))
+        assert loop.sender.submit(_target(42))  # the loop hands over; the sender's thread waits
+        assert loop.sender.drain(5.0)
+        (sent,) = loop.collect_outcomes()
+        o = sent.outcome
         assert o.status == "gave_up" and loop.targets_acked == 0
         assert late.wait(5.0)
         s = loop.summary(1.0)  # takes the late replies, as every loop step does
         assert s["targets_acked"] == 1 and s["targets_late_acked"] == 1
     finally:
+        loop.close()
         client.close()
         sim.close()
         flog.close()
-    records = [json.loads(ln) for p in sorted(flog.dir.glob("records-*.jsonl")) for ln in p.open()]
-    targets = [r for r in records if r["topic"] == "target" and r["target_id"] == 42]
+    targets = [r for r in read_records(flog.dir, "target") if r["target_id"] == 42]
     assert [t["status"] for t in targets] == ["gave_up", "acked"]  # the last record is what happened
     assert targets[-1]["late"] is True and targets[-1]["wire_id"] == o.wire_id and targets[-1]["source_kind"] == \
         "synthetic"

@@ -119,17 +119,18 @@ def _free_port() -> int:
 
 
 def test_the_snapshot_p95_is_over_the_recent_frames():
-    class Loop:
-        latency_ms = list(range(1, 100_001))  # an hour of frames; the recent ones are the slow ones
-        frames_done = frames_skipped = stems_ok = targets_sent = targets_acked = targets_rejected = 0
-        errors = {}
+    from ys3am_edge.runtime.stats import RECENT, LoopStats
 
-        class rate:
-            lag_ms = 0.0
+    class Loop:
+        stats = LoopStats()
+
+    for ms in range(1, 5001):  # the recent frames are the slow ones
+        Loop.stats.frame_done(float(ms), {"detect": 1.0})
 
     class Client:
         link_up = estop_latched = False
 
     m = runtime_main._metrics(Loop(), Client())
-    recent = np.arange(100_001 - runtime_main.METRICS_P95_FRAMES, 100_001)
+    recent = np.arange(5001 - RECENT, 5001)
     assert m["ys3am_latency_p95_ms"] == round(float(np.percentile(recent, 95)), 3)
+    assert m["ys3am_frames_total"] == 5000 and m["ys3am_link_up"] == 0

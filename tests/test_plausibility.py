@@ -40,7 +40,8 @@ GATE_CASES = {
 }
 # reasons decided after the gates (selection and tracking), tested below
 LATER = {Reason.SOIL_NOT_LEVEL, Reason.TOO_SHORT_TO_HARVEST, Reason.THIN_BASE, Reason.UNCERTAIN_CUT_POINT,
-         Reason.OUT_OF_REACH, Reason.NOT_CONFIRMED, Reason.INCONSISTENT_LENGTH, Reason.ALREADY_SENT}
+         Reason.OUT_OF_REACH, Reason.NOT_CONFIRMED, Reason.INCONSISTENT_LENGTH, Reason.ALREADY_SENT,
+         Reason.IN_FLIGHT}
 
 
 def test_a_plausible_spear_passes_every_gate():

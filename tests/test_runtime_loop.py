@@ -16,7 +16,7 @@ from firmware_bridge.simulator import ControllerSimulator, SimulatorSettings
 from firmware_bridge.transport import LinkSettings, open_link
 from ys3am_edge.camera.base import EndOfStream, FrameSource
 from ys3am_edge.config import Config
-from ys3am_edge.fieldlog import FieldLog, read_records
+from ys3am_edge.fieldlog import FieldLog, LogReader, read_records
 from ys3am_edge.geometry.stem import params_from_config
 from ys3am_edge.harvest.handeye import HandEye
 from ys3am_edge.harvest.select import Grade, SelectionRules, TargetSelector
@@ -84,6 +84,7 @@ def run_to_end(loop):
         try:
             r = loop.step()
         except EndOfStream:
+            loop.drain(2.0)  # the outcomes of the last targets handed over
             return results
         if r is not None:
             results.append(r)
@@ -91,7 +92,7 @@ def run_to_end(loop):
 
 def test_loop_detects_models_and_sends_targets_that_are_acknowledged(perception, sim_frames, bus, tmp_path):
     sim, client = bus
-    log = FieldLog(tmp_path, images_every=2)
+    log = FieldLog(tmp_path, images="every_n", images_every=2)
     loop = make_loop(ListSource(sim_frames), perception, client, log)
     results = run_to_end(loop)
     log.close()
@@ -107,7 +108,8 @@ def test_loop_detects_models_and_sends_targets_that_are_acknowledged(perception,
     recs = read_records(log.dir)
     assert sum(r["topic"] == "frame" for r in recs) == len(sim_frames)
     assert sum(r["topic"] == "target" for r in recs) == loop.targets_sent
-    assert len(list((log.dir / "images").glob("*.color.jpg"))) == len(sim_frames) // 2
+    colors = [m.sequence for m in LogReader(log.dir).messages(["/camera/color"])]
+    assert colors == list(range(0, len(sim_frames), 2))
 
 
 def test_targets_in_the_robot_frame_are_inside_the_workspace(perception, sim_frames, bus):
@@ -143,7 +145,7 @@ def test_link_down_mid_run_holds_targets_back_and_never_queues_them(perception, 
     assert _wait(lambda: not client.link_up)
     loop = make_loop(ListSource(sim_frames[:3]), perception, client)
     run_to_end(loop)
-    assert loop.targets_held > 0 and loop.targets_sent == 0 and on_bus == []
+    assert loop.stats.counts["targets_held_back"] > 0 and loop.targets_sent == 0 and on_bus == []
     sim.set_fault("silent", False)
     assert _wait(lambda: client.link_up)
     # after recovery only new frames produce targets: the held ones were not kept for later
@@ -282,3 +284,19 @@ def test_a_full_controller_is_not_offered_targets_every_frame(perception, sim_fr
     finally:
         client.close()
         sim.close()
+
+
+def test_the_pipelined_loop_makes_the_same_stems_and_targets_and_ends_with_the_recording(perception, sim_frames):
+    def run(pipeline):
+        rules = replace(SelectionRules.from_config(CFG.harvest), grade=Grade("custom", 0.0, 1.0, 0.0), confirm_frames=1)
+        loop = HarvestLoop(ListSource(sim_frames), perception, params_from_config(CFG),
+                           TargetSelector(rules, HandEye.from_config(CFG.hand_eye), workspace(CFG.bridge)),
+                           None, pipeline=pipeline)
+        try:
+            results = run_to_end(loop)  # EndOfStream comes through the perception worker too
+        finally:
+            loop.close()
+        return [(r.sequence, r.detections, r.stems_ok, [t.position_m for t, _ in r.outcomes]) for r in results]
+
+    plain, piped = run(False), run(True)
+    assert len(plain) == len(sim_frames) and piped == plain

@@ -13,31 +13,14 @@ import subprocess
 import sys
 import time
 import urllib.request
-import uuid
 from pathlib import Path
 
 import pytest
 
+from tests.configs import small_config
+
 REPO = Path(__file__).resolve().parents[1]
 CLI = [sys.executable, "-m", "ys3am_edge.cli"]
-
-
-def small_config(tmp_path: Path, extra: str = "") -> Path:
-    """The embedded default with a small simulated pool and its own virtual bus and output folder."""
-    cfg = tmp_path / "c.toml"
-    cfg.write_text(f"""
-[camera]
-sim_pool_frames = 3
-[run]
-output_dir = "{tmp_path / 'out'}"
-status_interval_s = 0.2
-[bridge]
-can_channel = "svc-{uuid.uuid4().hex}"
-[bridge.simulator]
-cycle_time_s = 0.05
-{extra}
-""")
-    return cfg
 
 
 def test_run_writes_the_summary_json(tmp_path):
@@ -135,10 +118,10 @@ def test_notify_ready_watchdog_status_and_sigterm_within_2_s(tmp_path):
     assert s["stopped_by"] == "SIGTERM"
     # the controller was told: the last host heartbeats on the bus (field log) say "stopping"
     from firmware_bridge.protocol import HOST_HEARTBEAT, WireFrame, decode
+    from ys3am_edge.fieldlog import read_records
 
     beats = [decode(WireFrame(HOST_HEARTBEAT, bytes.fromhex(r["data"]))).message.host_state
-             for p in sorted(Path(s["fieldlog"]).glob("records-*.jsonl")) for r in map(json.loads, p.open())
-             if r["topic"] == "bus" and r["dir"] == "tx" and r["id"] == HOST_HEARTBEAT]
+             for r in read_records(s["fieldlog"], "bus") if r["dir"] == "tx" and r["id"] == HOST_HEARTBEAT]
     assert beats[0] == "ok" and beats[-1] == "stopping"
     # models are loaded before READY: nothing but status lines precede it
     first_ready = next(i for i, m in enumerate(got) if "READY=1" in m)

@@ -44,50 +44,68 @@ def bench_sim(frames: int = 30, resolution: str = "640x480", seed: int = 1000, r
             "stage_median_ms": {k: float(np.median(v.min(axis=0))) for k, v in stages.items()}}
 
 
-def bench_geometry(frames: int = 20, seed: int = 2024) -> dict:
-    """Time of depth completion + section model per spear (true masks, simulated D435i depth), one
-    core; each spear modelled three times, the fastest kept. Frames are rendered first, untimed."""
+def bench_geometry(frames: int = 20, seed: int = 2024, repeats: int = 3) -> dict:
+    """Geometry time on one core (OpenCV held to one thread), true masks, simulated D435i depth.
+    Frames are rendered first, untimed; every measurement is repeated `repeats` times and the
+    fastest kept (this shared VM adds 10-50 % to any single run).
+
+    - per spear (`median_ms`, `p95_ms`): `model_frame` with the soil given, divided by the frame's
+      spears: what the loop pays per spear (the frame's spears share their pixel-level numpy calls);
+      median and p95 over frames;
+    - per spear alone (`alone_*`): `model_stem_pixels` for each spear by itself, median and p95 over
+      spears (the figure before the batching);
+    - completion (`completion_*`): the depth completion the model runs, on each spear's box;
+    - soil plane (`soil_plane_*`): `fit_soil` (soil points, near-spear selection, RANSAC, refit);
+    - soil reuse (`soil_reuse_*`): `SoilTracker.fit` on a frame whose plane it holds: the check
+      that keeps the plane (and this frame's local soil points), without the fit."""
     import cv2
 
-    from ys3am_edge.geometry.completion import complete_depth
-    from ys3am_edge.geometry.frame import near_spears, soil_points
-    from ys3am_edge.geometry.soil import fit_soil_plane
-    from ys3am_edge.geometry.stem import model_stem_pixels, stem_roi
+    from ys3am_edge.geometry.completion import complete_at
+    from ys3am_edge.geometry.frame import SoilTracker, fit_soil, model_frame, spear_pixels
+    from ys3am_edge.geometry.stem import model_stem_pixels
     from ys3am_edge.sim.render import RenderSettings, render_frame
 
+    def fastest(fn):
+        best = np.inf
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn()
+            best = min(best, (time.perf_counter() - t0) * 1e3)
+        return best
+
     cv2.setNumThreads(1)
-    per, soil, comp = [], [], []
+    rendered = []
     for i in range(frames):
         f = render_frame(seed, i, RenderSettings(weather=("sunny", "cloudy")[i % 2]))
-        depth = f.depth.astype(np.float32) * np.float32(0.001)
-        t0 = time.perf_counter()
-        pts = near_spears(soil_points(depth, f.labels > 0, f.intrinsics), f.labels, depth, f.intrinsics)
-        plane, _ = fit_soil_plane(pts)
-        soil.append((time.perf_counter() - t0) * 1e3)
-        local = pts[:: max(len(pts) // 4000, 1)]
-        vs, us = np.nonzero(f.labels)
-        lab = f.labels[vs, us]
-        for k in range(1, int(f.labels.max()) + 1):
-            sel = lab == k
-            best = np.inf
-            for _ in range(3):
-                t0 = time.perf_counter()
-                model_stem_pixels(k, us[sel], vs[sel], depth, f.intrinsics, plane, soil_points=local)
-                best = min(best, (time.perf_counter() - t0) * 1e3)
-            per.append(best)
-            u, v = us[sel], vs[sel]
-            if len(u):  # the completion alone, on the same ROI the model uses
-                (x0, x1, y0, y1), roi = stem_roi(u, v, depth.shape)
-                best_c = np.inf
-                for _ in range(3):
-                    t0 = time.perf_counter()
-                    complete_depth(depth[y0:y1, x0:x1], roi)
-                    best_c = min(best_c, (time.perf_counter() - t0) * 1e3)
-                comp.append(best_c)
-    per = np.array(per)
-    return {"spears": len(per), "median_ms": float(np.median(per)), "p95_ms": float(np.percentile(per, 95)),
+        rendered.append((f.labels, f.depth.astype(np.float32) * np.float32(0.001), f.intrinsics))
+    per, alone, comp, soil_t, reuse_t = [], [], [], [], []
+    reused = 0
+    for labels, depth, intr in rendered:
+        soil_t.append(fastest(lambda: fit_soil(labels, depth, intr)))
+        soil = fit_soil(labels, depth, intr)
+        tracker = SoilTracker()
+        tracker.fit(labels, depth, intr)
+        reuse_t.append(fastest(lambda: tracker.fit(labels, depth, intr)))
+        reused += not tracker.last_refit
+        spears = spear_pixels(labels)
+        if not spears:
+            continue
+        per.append(fastest(lambda: model_frame(labels, depth, intr, soil=soil)) / len(spears))
+        for k, us, vs in spears:
+            alone.append(fastest(lambda: model_stem_pixels(k, us, vs, depth, intr, soil.plane,
+                                                           soil_points=soil.local_points)))
+            x0, x1, y0, y1 = int(us.min()), int(us.max()) + 1, int(vs.min()), int(vs.max()) + 1
+            flat = (vs - y0) * (x1 - x0) + (us - x0)
+            roi = np.zeros((y1 - y0, x1 - x0), np.uint8)
+            roi.ravel()[flat] = 1
+            comp.append(fastest(lambda: complete_at(depth[y0:y1, x0:x1], roi, flat)))
+    return {"frames": frames, "repeats": repeats, "spears": len(alone),
+            "median_ms": float(np.median(per)), "p95_ms": float(np.percentile(per, 95)),
+            "alone_median_ms": float(np.median(alone)), "alone_p95_ms": float(np.percentile(alone, 95)),
             "completion_median_ms": float(np.median(comp)), "completion_p95_ms": float(np.percentile(comp, 95)),
-            "soil_plane_median_ms": float(np.median(soil)), "soil_plane_p95_ms": float(np.percentile(soil, 95))}
+            "soil_plane_median_ms": float(np.median(soil_t)), "soil_plane_p95_ms": float(np.percentile(soil_t, 95)),
+            "soil_reuse_median_ms": float(np.median(reuse_t)), "soil_reuse_p95_ms": float(np.percentile(reuse_t, 95)),
+            "soil_reused_frames": reused}
 
 
 def bench_detect(model, runs: int = 50, threads: int = 2) -> dict:
@@ -161,30 +179,62 @@ def op_time_shares(model, runs: int = 20, threads: int = 2) -> dict:
     return {op: round(100.0 * t / total, 2) for op, t in sorted(by_op.items(), key=lambda kv: -kv[1])}
 
 
-def bench_loop(frames: int = 60, max_spears: int = 10, seed: int = 3000, live_seconds: float = 0.0,
-               detector: str | None = None) -> dict:
-    """The harvest loop's latency from frame capture to targets sent, per stage: 640x480 simulated
-    frames, the shipped int8 models (2 ORT threads each), at most `max_spears` detections per frame,
-    the controller simulator on a virtual CAN bus in the same process (as in the embedded default).
+def paper_model_frame(labels, depth_m, intr, params, soil=None):
+    """`model_frame` with the paper's per-stem method (geometry/paper.py) in place of ours: the same
+    soil plane, then each spear from its full-image mask (as the paper's method takes it)."""
+    from ys3am_edge.geometry.frame import FrameGeometry, fit_soil
+    from ys3am_edge.geometry.paper import model_stem_paper
 
-    `processing`: each frame is handed to the loop the moment the previous one is done, so latency is
-    the loop's own time. With `live_seconds`, also the real loop against the simulated camera at
-    30 fps for that long (newest-frame hand-over: latency then includes the wait for the loop)."""
+    soil = soil or fit_soil(labels, depth_m, intr)
+    stems = [model_stem_paper(int(k), labels == k, depth_m, intr, params) for k in np.unique(labels) if k]
+    return FrameGeometry(stems, soil.plane, soil.rms_m)
+
+
+class _PoolSource:
+    """The rendered pool as a recording-like source: every frame, stamped when it is read."""
+
+    realtime = False
+
+    def __init__(self, pool, count: int):
+        self.pool, self.count, self.next = pool, count, 0
+
+    def read(self):
+        from ys3am_edge.camera.base import EndOfStream
+        from ys3am_edge.types import Frame
+
+        if self.next >= self.count:
+            raise EndOfStream
+        color, depth, intr, g, _ = self.pool[self.next % len(self.pool)]
+        self.next += 1
+        return Frame(color, depth, intr, time.monotonic(), self.next - 1, g)
+
+
+def bench_loop(frames: int = 60, max_spears: int = 10, seed: int = 3000, live_seconds: float = 0.0,
+               detector: str | None = None, paper: bool = True) -> dict:
+    """The benchmark of record for the harvest loop (docs/loop-speed.md): 640x480 simulated frames of
+    fixed seeds, the shipped int8 models, at most `max_spears` detections per frame, the controller
+    simulator on a virtual CAN bus in this process (as in the embedded default). The loop is the
+    service's own (`runtime/build.py`).
+
+    `processing` / `processing_pipelined`: every frame of the pool, the next read when the loop is
+    ready for it (without / with perception of the next frame on a second thread): latency is the
+    loop's own time, fps its throughput. `paper_geometry`: the same, with the paper's geometry
+    method (`geometry/paper.py`) in place of ours. With `live_seconds`: the real loop against the
+    30 fps simulated camera (newest-frame hand-over), both ways: live fps, frames skipped, and
+    latency including the wait for the loop. Latency is capture -> targets handed to the sender;
+    `capture_to_send_ms` is capture -> the sender's thread put the target on the bus."""
     import uuid
     from dataclasses import replace
 
     from firmware_bridge.client import ControllerClient
     from firmware_bridge.simulator import ControllerSimulator
     from firmware_bridge.transport import open_link
+    from ys3am_edge.camera.base import EndOfStream
     from ys3am_edge.camera.simulated import render_pool
     from ys3am_edge.config import Config
-    from ys3am_edge.geometry.stem import params_from_config
-    from ys3am_edge.harvest.handeye import HandEye
-    from ys3am_edge.harvest.select import SelectionRules, TargetSelector
-    from ys3am_edge.runtime.bridge import client_settings, link_settings, simulator_settings, workspace
-    from ys3am_edge.runtime.loop import HarvestLoop
+    from ys3am_edge.runtime import build
+    from ys3am_edge.runtime.bridge import client_settings, link_settings, simulator_settings
     from ys3am_edge.runtime.perception import Perception
-    from ys3am_edge.types import Frame
 
     cfg = Config()
     models = replace(cfg.models, max_spears=max_spears, **({"detector": detector} if detector else {}))
@@ -198,35 +248,136 @@ def bench_loop(frames: int = 60, max_spears: int = 10, seed: int = 3000, live_se
     client = ControllerClient(open_link(ls), client_settings(cfg.bridge)).start()
     client.wait_link_up(2.0)
 
-    def new_loop(source):
-        selector = TargetSelector(SelectionRules.from_config(cfg.harvest, perception.card),
-                                  HandEye.from_config(cfg.hand_eye), workspace(cfg.bridge))
-        return HarvestLoop(source, perception, params_from_config(cfg), selector, client)
+    def over_pool(pipeline: bool, geometry=None) -> tuple[dict, list]:
+        loop = build.harvest_loop(cfg, _PoolSource(pool, frames), perception, client, pipeline=pipeline)
+        if geometry is not None:
+            loop.model_frame = geometry
+        dets = []
+        t0 = time.monotonic()
+        try:
+            while True:
+                r = loop.step(timeout=5.0)
+                if r is not None:
+                    dets.append(r.detections)
+        except EndOfStream:
+            pass
+        elapsed = time.monotonic() - t0
+        out = loop.summary(elapsed)
+        loop.close()
+        return out, dets
 
-    loop = new_loop(None)
-    dets = []
-    truth_spears = []
+    out = {"frames": frames, "max_spears": max_spears, "detector": cfg.models.detector, "seed": seed,
+           "threads": {"detector": cfg.models.detector_threads, "segmenter": cfg.models.segmenter_threads}}
     try:
-        for k, (color, depth, intr, g, truth) in enumerate(pool):
-            r = loop.process(Frame(color, depth, intr, time.monotonic(), k, g))
-            dets.append(r.detections)
-            truth_spears.append(len(truth["spears"]))
-        out = {"frames": frames, "max_spears": max_spears, "detector": cfg.models.detector,
-               "processing": loop.summary(1.0),
-               "detections_per_frame": {"mean": float(np.mean(dets)), "max": int(np.max(dets))},
-               "spears_in_view_mean": float(np.mean(truth_spears))}
+        over_pool(False)  # warm-up: caches, ORT's first runs, the selector's first tracks
+        out["processing"], dets = over_pool(False)
+        out["processing_pipelined"], _ = over_pool(True)
+        if paper:
+            out["paper_geometry"], _ = over_pool(False, paper_model_frame)
+            ours, theirs = out["processing"]["stage_ms"]["geometry"], out["paper_geometry"]["stage_ms"]["geometry"]
+            out["paper_geometry_ratio"] = {q: round(theirs[q] / ours[q], 2) if ours[q] else None
+                                           for q in ("p50", "p95")}
+        out["detections_per_frame"] = {"mean": float(np.mean(dets)), "max": int(np.max(dets))}
+        out["spears_in_view_mean"] = float(np.mean([len(p[4]["spears"]) for p in pool]))
         if live_seconds:
             from ys3am_edge.camera.base import LatestFrame
             from ys3am_edge.camera.simulated import SimulatedSource
 
-            frames_src = LatestFrame(SimulatedSource(cfg, pool=pool))
-            live = new_loop(frames_src)
-            t0 = time.monotonic()
-            while time.monotonic() - t0 < live_seconds:
-                live.step()
-            out["live_30fps"] = live.summary(time.monotonic() - t0)
-            frames_src.close()
+            import shutil
+            import tempfile
+
+            from ys3am_edge.fieldlog import FieldLog
+
+            for key, pipeline, logged in (("live_30fps", False, False), ("live_30fps_pipelined", True, False),
+                                          ("live_30fps_logged", False, True)):
+                frames_src = LatestFrame(SimulatedSource(cfg, pool=pool))
+                log_dir = tempfile.mkdtemp(prefix="ys3am-bench-log-") if logged else None
+                flog = FieldLog(log_dir, "all") if logged else None  # every frame's images, as `run` does
+                live = build.harvest_loop(cfg, frames_src, perception, client, flog, pipeline=pipeline)
+                t0 = time.monotonic()
+                while time.monotonic() - t0 < live_seconds:
+                    live.step()
+                s = live.summary(time.monotonic() - t0)
+                live.close()
+                frames_src.close()
+                if flog is not None:
+                    flog.close(5.0)
+                    s["fieldlog"] = flog.status()
+                    shutil.rmtree(log_dir, ignore_errors=True)
+                seen = s["frames"] + s["frames_skipped"]
+                s["skipped_fraction"] = round(s["frames_skipped"] / seen, 4) if seen else None
+                out[key] = s
     finally:
         client.close()
         sim.close()
     return out
+
+
+LOOP_MODES = (("processing", "every frame, the next read when the loop is ready"),
+              ("processing_pipelined", "the same, perception of the next frame on a second thread"),
+              ("paper_geometry", "every frame, the paper's geometry method in place of ours"),
+              ("live_30fps", "live, 30 fps simulated camera, newest frame"),
+              ("live_30fps_pipelined", "live, 30 fps simulated camera, pipelined"),
+              ("live_30fps_logged", "live, 30 fps simulated camera, field log with every frame's images"))
+
+
+def loop_report(runs: list[dict], command: str) -> str:
+    """docs/loop-speed.md from `bench_loop` runs: each figure as the range over the runs."""
+
+    def rng(values, fmt="{:.1f}"):
+        values = [v for v in values if v is not None]
+        if not values:
+            return "–"
+        lo, hi = min(values), max(values)
+        return fmt.format(lo) if len(values) == 1 or fmt.format(lo) == fmt.format(hi) else \
+            f"{fmt.format(lo)}–{fmt.format(hi)}"
+
+    r0 = runs[0]
+    lines = ["# Loop speed: capture → targets", "",
+             f"Written by `{command}` ({len(runs)} run{'s' if len(runs) > 1 else ''}; each figure is the range "
+             "over the runs). The benchmark of record for issue 13: 640×480 simulated frames of fixed seed "
+             f"{r0['seed']}, {r0['frames']} frames, at most {r0['max_spears']} spears per frame, the shipped "
+             f"int8 models (`{r0['detector']}`; ORT threads: detector {r0['threads']['detector']}, segmenter "
+             f"{r0['threads']['segmenter']}), the controller simulator on a virtual CAN bus, the service's own "
+             "loop (`runtime/build.py`). Latency is capture → targets handed to the sender thread; "
+             "capture → send is when the sender's thread began putting each target on the bus. "
+             "Goals: p95 ≤ 33 ms; live ≥ 29.5 fps with ≤ 2 % of frames skipped.", "",
+             "| mode | fps | skipped | latency p50 | p95 | p99 | capture → send p50 | p95 |",
+             "|---|---|---|---|---|---|---|---|"]
+    for key, title in LOOP_MODES:
+        if key not in r0:
+            continue
+        ss = [r[key] for r in runs if key in r]
+        skipped = rng([s.get("skipped_fraction") for s in ss], "{:.1%}") if key.startswith("live") else "–"
+        lines.append(f"| {title} | {rng([s['fps'] for s in ss])} | {skipped} | "
+                     + " | ".join(rng([s["latency_ms"][q] for s in ss]) for q in ("p50", "p95", "p99")) + " | "
+                     + " | ".join(rng([s["capture_to_send_ms"][q] for s in ss]) for q in ("p50", "p95")) + " |")
+    lines += ["", "Stage times, ms (p50 / p95 / p99):", "",
+              "| mode | " + " | ".join(s for s in ("detect", "segment", "geometry", "select", "send")) + " |",
+              "|---|---|---|---|---|---|"]
+    for key, title in LOOP_MODES:
+        if key not in r0:
+            continue
+        ss = [r[key] for r in runs if key in r]
+        cells = []
+        for stage in ("detect", "segment", "geometry", "select", "send"):
+            cells.append(" / ".join(rng([s["stage_ms"][stage][q] for s in ss], "{:.2f}" if stage in
+                                        ("select", "send") else "{:.1f}") for q in ("p50", "p95", "p99")))
+        lines.append(f"| {title} | " + " | ".join(cells) + " |")
+    if "paper_geometry_ratio" in r0:
+        lines += ["", "The paper's geometry method against ours, on the same frames and masks (its time ÷ ours): "
+                  f"p50 {rng([r['paper_geometry_ratio']['p50'] for r in runs], '{:.2f}')}×, "
+                  f"p95 "
+                  f"{rng([r['paper_geometry_ratio']['p95'] for r in runs], '{:.2f}')}×."]
+    logged = [r["live_30fps_logged"] for r in runs
+              if "live_30fps_logged" in r and r["live_30fps_logged"].get("fieldlog")]
+    if logged:
+        cpu = [s["fieldlog"]["writer_cpu_ms_per_frame"] for s in logged]
+        mb_min = [s["fieldlog"]["bytes"] / 1e6 / (s["frames"] / s["fps"]) * 60 for s in logged if s["fps"]]
+        lines += ["", f"The field log with every frame's images (as `run` writes it): writer thread CPU "
+                  f"{rng(cpu)} ms per frame, {rng(mb_min, '{:.0f}')} MB per minute; its cost shows in the "
+                  "logged row's fps against the row without."]
+    d = [r["detections_per_frame"]["mean"] for r in runs]
+    lines += ["", f"Detections per frame: mean {rng(d)}; spears in view (truth) mean "
+              f"{r0['spears_in_view_mean']:.1f}.", ""]
+    return "\n".join(lines)

@@ -309,9 +309,12 @@ def build_parser() -> argparse.ArgumentParser:
     blp.add_argument("--frames", type=_int_in(1, 10000), default=60)
     blp.add_argument("--max-spears", type=_int_in(1, 200), default=10)
     blp.add_argument("--seed", type=_int_in(0, 2**31 - 1), default=3000)
-    blp.add_argument("--live-seconds", type=_float_in(0.0, 3600.0), default=20.0,
+    blp.add_argument("--live-seconds", type=_float_in(0.0, 3600.0), default=60.0,
                      help="also run the real loop against the 30 fps simulated camera this long (0: skip)")
     blp.add_argument("--detector", help="another detector model (default: config models.detector, int8)")
+    blp.add_argument("--runs", type=_int_in(1, 10), default=1, help="repeat the whole benchmark (ranges reported)")
+    blp.add_argument("--no-paper", action="store_true", help="leave out the run with the paper's geometry")
+    blp.add_argument("--out", type=Path, help="write the report (Markdown) here, e.g. docs/loop-speed.md")
     blp.add_argument("--json", action="store_true")
     bbr = bsub.add_parser("bridge", help="target -> acknowledgement round trip and bus load (virtual CAN bus)")
     bbr.add_argument("--targets", type=_int_in(10, 100000), default=2000)
@@ -322,6 +325,12 @@ def build_parser() -> argparse.ArgumentParser:
     from ys3am_edge import cli_bridge
 
     cli_bridge.add_parser(sub)
+    from ys3am_edge import logs
+
+    logs.register(sub)
+    from ys3am_edge.runtime import replay
+
+    replay.register(sub)
     return parser
 
 
@@ -727,25 +736,41 @@ def _cmd_bench(args) -> int:
     if args.bench_command == "loop":
         from ys3am_edge.bench import bench_loop
 
-        r = bench_loop(args.frames, args.max_spears, args.seed, args.live_seconds, args.detector)
+        runs = []
+        for k in range(args.runs):
+            if args.runs > 1:
+                print(f"run {k + 1} of {args.runs}", file=sys.stderr)
+            runs.append(bench_loop(args.frames, args.max_spears, args.seed, args.live_seconds, args.detector,
+                                   paper=not args.no_paper))
+        if args.out:
+            from ys3am_edge.bench import loop_report
+
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            args.out.write_text(loop_report(runs, "ys3am-edge bench loop " + " ".join(sys.argv[3:])))
         if args.json:
-            print(json.dumps(r))
+            print(json.dumps(runs if args.runs > 1 else runs[0]))
             return 0
-        for key, title in (("processing", "each frame handed over when the previous is done"),
-                           ("live_30fps", f"live against the 30 fps simulated camera for {args.live_seconds:g} s")):
-            if key not in r:
-                continue
-            s = r[key]
-            lat = s["latency_ms"]
-            print(f"{title}: {s['frames']} frames" + (f" ({s['frames_skipped']} skipped, {s['fps']} fps)"
-                                                      if key == "live_30fps" else ""))
-            print(f"  latency capture -> targets sent: p50 {lat['p50']} ms, p95 {lat['p95']} ms, p99 {lat['p99']} ms "
-                  f"(goal p95 <= 33 ms)")
-            print("  stages p50/p95 ms: " + ", ".join(f"{k} {v['p50']}/{v['p95']}" for k, v in s["stage_ms"].items()))
-        d = r["detections_per_frame"]
-        print(f"detector {r['detector']}")
-        print(f"detections per frame: mean {d['mean']:.1f}, max {d['max']} (cap {r['max_spears']}); spears in view "
-              f"(truth) mean {r['spears_in_view_mean']:.1f}")
+        from ys3am_edge.bench import LOOP_MODES
+
+        for r in runs:
+            for key, title in LOOP_MODES:
+                if key not in r:
+                    continue
+                s = r[key]
+                lat, snd = s["latency_ms"], s["capture_to_send_ms"]
+                skipped = (f", {s['frames_skipped']} skipped ({s['skipped_fraction']:.1%})"
+                           if "skipped_fraction" in s else "")
+                print(f"{title}: {s['frames']} frames at {s['fps']} fps{skipped}")
+                print(f"  capture -> handed over p50 {lat['p50']} / p95 {lat['p95']} / p99 {lat['p99']} ms "
+                      f"(goal p95 <= 33); capture -> send p50 {snd['p50']} / p95 {snd['p95']} ms")
+                print("  stages p50/p95 ms: " + ", ".join(f"{k} {v['p50']}/{v['p95']}"
+                                                        for k, v in s["stage_ms"].items()))
+            if "paper_geometry_ratio" in r:
+                pr = r["paper_geometry_ratio"]
+                print(f"paper's geometry / ours: p50 {pr['p50']}x, p95 {pr['p95']}x")
+            d = r["detections_per_frame"]
+            print(f"detector {r['detector']}; detections per frame: mean {d['mean']:.1f}, max {d['max']} (cap "
+                  f"{r['max_spears']}); spears in view (truth) mean {r['spears_in_view_mean']:.1f}")
         return 0
     if args.bench_command == "bridge":
         from firmware_bridge.tools import bench_bridge
@@ -763,23 +788,32 @@ def _cmd_bench(args) -> int:
         return 0
     if args.bench_command == "geometry":
         r = bench_geometry(args.frames, args.seed)
-        print(f"completion + section model, one core, {r['spears']} spears in {args.frames} frames: median "
-              f"{r['median_ms']:.2f} ms per spear, p95 {r['p95_ms']:.2f} ms (goal <= 1 ms median); "
-              f"of which completion {r['completion_median_ms']:.2f} ms; "
-              f"soil plane {r['soil_plane_median_ms']:.2f} ms per frame")
+        print(f"geometry, one core, {r['spears']} spears in {args.frames} frames (fastest of {r['repeats']} runs each):")
+        print(f"  per spear in its frame (model_frame, soil given, / spears): median {r['median_ms']:.2f} ms, "
+              f"p95 {r['p95_ms']:.2f} ms (goal <= 0.5 ms median)")
+        print(f"  per spear alone (model_stem_pixels): median {r['alone_median_ms']:.2f} ms, p95 "
+              f"{r['alone_p95_ms']:.2f} ms; of which completion {r['completion_median_ms']:.2f} ms")
+        print(f"  soil plane: {r['soil_plane_median_ms']:.2f} ms per frame, p95 {r['soil_plane_p95_ms']:.2f} ms "
+              f"(goal <= 2 ms); reused (SoilTracker check only): {r['soil_reuse_median_ms']:.2f} ms, p95 "
+              f"{r['soil_reuse_p95_ms']:.2f} ms ({r['soil_reused_frames']}/{args.frames} frames kept the plane)")
         if args.out:
-            gap = r["median_ms"] - 1.0
-            mark = "met" if gap <= 0 else f"NOT met (gap +{gap:.2f} ms)"
+            def mark(value, goal):
+                return "met" if value <= goal else f"NOT met (gap +{value - goal:.2f} ms)"
             table = (f"# Geometry speed\n\nProduced by `ys3am-edge bench geometry --frames {args.frames} --seed "
-                     f"{args.seed} --out {args.out}` (true masks, simulated D435i depth, one core, each spear "
-                     f"timed three times and the fastest kept; {r['spears']} spears).\n\n"
+                     f"{args.seed} --out {args.out}` (true masks, simulated D435i depth, one core, every "
+                     f"measurement run {r['repeats']} times and the fastest kept; {r['spears']} spears).\n\n"
                      "| step | median ms | p95 ms | goal |\n|---|---|---|---|\n"
-                     f"| completion + section model, per spear | {r['median_ms']:.2f} | {r['p95_ms']:.2f} | "
-                     f"<= 1 ms median: {mark} |\n"
+                     f"| per spear in its frame (model_frame with the soil given, / spears; over frames) | "
+                     f"{r['median_ms']:.2f} | {r['p95_ms']:.2f} | <= 0.5 ms median: {mark(r['median_ms'], 0.5)} |\n"
+                     f"| per spear alone (model_stem_pixels; over spears) | {r['alone_median_ms']:.2f} | "
+                     f"{r['alone_p95_ms']:.2f} | |\n"
                      f"| of which depth completion, per spear | {r['completion_median_ms']:.2f} | "
                      f"{r['completion_p95_ms']:.2f} | |\n"
                      f"| soil plane (points, near-spear selection, RANSAC + refit), per frame | "
-                     f"{r['soil_plane_median_ms']:.2f} | {r['soil_plane_p95_ms']:.2f} | |\n\n"
+                     f"{r['soil_plane_median_ms']:.2f} | {r['soil_plane_p95_ms']:.2f} | <= 2 ms: "
+                     f"{mark(r['soil_plane_median_ms'], 2.0)} |\n"
+                     f"| soil plane reused (SoilTracker check only), per frame | {r['soil_reuse_median_ms']:.2f} | "
+                     f"{r['soil_reuse_p95_ms']:.2f} | |\n\n"
                      "In the running loop (several threads, both models on the same two cores) the geometry "
                      "stage per frame is measured by `ys3am-edge bench loop`.\n")
             args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -863,7 +897,8 @@ def main(argv: list[str] | None = None) -> int:
     handlers = {"config": _cmd_config, "sim": _cmd_sim, "run": _cmd_run, "bench": _cmd_bench,
                 "process": _cmd_process, "eval": _cmd_eval, "data": _cmd_data, "train": _cmd_train,
                 "export": _cmd_export, "bridge": _cmd_bridge,
-                "doctor": _cmd_doctor, "models": _cmd_models}
+                "doctor": _cmd_doctor, "models": _cmd_models, "logs": lambda a: a.logs_run(a),
+                "replay": lambda a: a.func(a)}
     try:
         return handlers[args.command](args)
     except UserError as err:

@@ -166,6 +166,8 @@ class GeometryConfig:
                                range=(1, 100000))
     max_distance_m: float = _f(2.0, "depth beyond this is ignored (paper: 2 m)", range=(0.3, 10.0))
     completion_iterations: int = _f(8, "most 9x9 dilation rounds of the depth completion", range=(1, 100))
+    soil_reuse: bool = _f(False, "reuse the last soil plane while a check on a few hundred soil pixels still "
+                          "fits it (refit when it fails): the soil plane is the largest per-frame geometry cost")
 
 
 @dataclass
@@ -178,23 +180,33 @@ class RunConfig:
     status_interval_s: float = _f(1.0, "live status line / systemd STATUS= every this many seconds",
                                   range=(0.1, 3600.0))
     log_dir: str = _f("", "field log folder ('' = OUTPUT_DIR/fieldlog)")
-    log_images_every: int = _f(30, "write color + depth of every Nth frame to the field log (0: never)",
-                               range=(0, 100000))
-    log_max_mb: float = _f(2000.0, "stop writing images to the field log when it holds this many MB",
-                           range=(1.0, 1e7))
+    log_images: str = _f("all", "which processed frames get their color, depth and masks in the field log: all, "
+                         "every_n (one every log_images_every frames) or none", choices=("all", "every_n", "none"))
+    log_color: str = _f("jpeg", "color images in the field log: jpeg (quality 90, ~95 KB a frame) or png (lossless, "
+                        "~4x larger: a replay then sees exactly the pixels the loop saw)", choices=("jpeg", "png"))
+    log_images_every: int = _f(30, "with log_images = every_n: images of a processed frame at least this many "
+                               "frames after the last one that had them (0: never)", range=(0, 100000))
+    log_max_mb: float = _f(0.0, "stop writing images to this run's field log when it holds this many MB (0: only "
+                           "log_keep_gb limits it)", range=(0.0, 1e7))
+    log_keep_gb: float = _f(50.0, "all runs' field logs together are kept under this many GB, the oldest runs "
+                            "removed first, never the current one (0: keep everything)", range=(0.0, 1e6))
     metrics_port: int = _f(0, "serve Prometheus metrics on 127.0.0.1:PORT (0: off)", range=(0, 65535))
+    pipeline: bool = _f(False, "detect and segment the next frame on a second thread while this one is modelled "
+                        "(both cores); chosen by `ys3am-edge bench loop`, see docs/loop-speed.md")
 
 
 @dataclass
 class CameraConfig:
     """Where frames come from."""
 
-    source: str = _f("sim", "sim (the simulator, embedded default), realsense (a live D435i) or recording "
-                     "(a .bag/.db3 file)", choices=("sim", "realsense", "recording"))
+    source: str = _f("sim", "sim (the simulator, embedded default), realsense (a live D435i), recording "
+                     "(a .bag/.db3 file) or mcap (a field log, played like a recording)",
+                     choices=("sim", "realsense", "recording", "mcap"))
     resolution: str = _f("640x480", "color and depth stream size (depth is aligned to color)", choices=RESOLUTIONS)
     fps: int = _f(30, "frame rate of both streams", choices=(6, 15, 30, 60, 90))
     serial: str = _f("", "serial number of the D435i to use ('' = the first one found)")
-    recording_path: str = _f("", "the .bag or .db3 file the recording source plays")
+    recording_path: str = _f("", "the .bag or .db3 file the recording source plays (source = mcap: the field "
+                             "log, a .mcap file or a run folder)")
     filters: list = _f(None, "librealsense post-processing on depth before alignment", factory=list,
                        choices=("spatial", "temporal", "hole_filling"))
     use_imu: bool = _f(True, "read the D435i accelerometer for the gravity direction")
@@ -222,9 +234,10 @@ class ModelsConfig:
                        "package's install folder first, then the working directory)")
     segmenter: str = _f("models/ys3am-seg5-48-int8.onnx", "box-prompted segmenter model")
     provider: str = _f("cpu", "ONNX Runtime execution provider", choices=("cpu", "cuda", "tensorrt", "openvino"))
-    detector_threads: int = _f(1, "intra-op threads of the detector session (int8 at 320 px: 1 thread is "
-                               "faster than 2 on a 2-core CPU, measured by `bench loop`)", range=(1, 64))
-    segmenter_threads: int = _f(2, "intra-op threads of the segmenter session (one batch of crops)", range=(1, 64))
+    detector_threads: int = _f(2, "intra-op threads of the detector session (EfficientNet-Lite0 int8 at 320 px on "
+                               "2 cores: 8.3 ms with 2 threads, 11.5 ms with 1; docs/loop-speed.md)", range=(1, 64))
+    segmenter_threads: int = _f(2, "intra-op threads of the segmenter session (one batch of crops; 10 crops on 2 "
+                                "cores: 6.9 ms with 2 threads, 8.5 ms with 1)", range=(1, 64))
     confidence: float | None = _f(
         None, "detections below this score are dropped", range=(0.01, 0.99),
         unset=f"the detector model card's operating_threshold.conf, else {CONFIDENCE_FALLBACK}")

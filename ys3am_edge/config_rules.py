@@ -37,6 +37,8 @@ def problems(cfg) -> list[str]:
                        f"{section}.{hi_key} = {hi!r}")
     if cfg.camera.source == "recording" and not cfg.camera.recording_path.strip():
         out.append("camera.source = 'recording' needs camera.recording_path (the .bag/.db3 file to play)")
+    if cfg.camera.source == "mcap" and not cfg.camera.recording_path.strip():
+        out.append("camera.source = 'mcap' needs camera.recording_path (the field log to play: .mcap or run folder)")
     if cfg.bridge.link_timeout_s <= CONTROLLER_STATUS_PERIOD_S:
         out.append(f"bridge.link_timeout_s = {cfg.bridge.link_timeout_s!r} must be above the controller's status "
                    f"period ({CONTROLLER_STATUS_PERIOD_S:g} s), or the link would drop between two status frames")

@@ -26,12 +26,69 @@ import numpy as np
 
 ELLIPSE3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
 ELLIPSE9 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (9, 9))
+SHRINK_PX = 6000  # regions above this dilate only around the remaining holes after the first round
 
 
 @dataclass(frozen=True)
 class CompletionParams:
     max_distance_m: float = 2.0
     max_iterations: int = 8
+
+
+def _fill_inverted(d: np.ndarray, mask_u8: np.ndarray, params: CompletionParams, tight: bool
+                   ) -> tuple[np.ndarray, np.float32, int]:
+    """The completion on inverted depth (inv_max - depth, 0 = empty): (inv, inv_max, seed count).
+
+    `tight`: the region is the mask's bounding box exactly; outside it counts as not-mask for the
+    erosion (as a zero margin would), which lets the caller skip the margin. The dilation and the box
+    filter need no margin: inverted depth outside the mask is zero, and the dilation's border value
+    never wins a maximum. Masks and seeds stay uint8 0/1 (OpenCV's fast paths; `.view(bool)`)."""
+    if tight:
+        eroded = cv2.erode(mask_u8, ELLIPSE3, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    else:
+        eroded = cv2.erode(mask_u8, ELLIPSE3)
+    if not cv2.countNonZero(eroded):  # a mask thinner than 3 px: use it as it is
+        eroded = mask_u8
+    mask = mask_u8.view(bool)
+    seed = eroded.view(bool) & (d > 0) & (d < params.max_distance_m)
+    # Isolated valid pixels inside a hole are flying pixels or near-range garbage, not depth: a
+    # seed needs at least a fifth of its 5x5 neighbourhood valid too (5 of 25, counted in uint8).
+    seed_u8 = seed.view(np.uint8)
+    count = cv2.boxFilter(seed_u8, -1, (5, 5), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    seed &= count >= 5
+    n_seed = cv2.countNonZero(seed_u8)
+    inv_max = np.float32(params.max_distance_m + 1.0)
+    if n_seed == 0:
+        return np.zeros(d.shape, np.float32), inv_max, 0
+    # Work on inverted depth (0 = empty), so that dilation lets the nearest surface win.
+    inv = np.where(seed, inv_max - d, np.float32(0))
+    holes = mask & ~seed
+    H, W = inv.shape
+    y0, y1, x0, x1 = 0, H, 0, W
+    for it in range(params.max_iterations):
+        if it and H * W > SHRINK_PX:
+            # Later rounds fill what is left of the larger holes: dilate only around them (the
+            # values inside their box need the inverted depth up to 4 px outside it).
+            rows = np.flatnonzero(holes.any(axis=1))
+            if not len(rows):
+                break
+            y0, y1 = int(rows[0]), int(rows[-1]) + 1
+            cols = np.flatnonzero(holes[y0:y1].any(axis=0))
+            x0, x1 = int(cols[0]), int(cols[-1]) + 1
+            gy0, gx0 = max(y0 - 4, 0), max(x0 - 4, 0)
+            grown = cv2.dilate(inv[gy0:min(y1 + 4, H), gx0:min(x1 + 4, W)], ELLIPSE9)
+            grown = grown[y0 - gy0:y1 - gy0, x0 - gx0:x1 - gx0]
+        else:
+            if not holes.any():
+                break
+            grown = cv2.dilate(inv, ELLIPSE9)
+        hv = holes[y0:y1, x0:x1]
+        take = hv & (grown > 0)
+        if not take.any():
+            break
+        np.copyto(inv[y0:y1, x0:x1], grown, where=take)
+        hv &= ~take
+    return inv, inv_max, n_seed
 
 
 def complete_depth(depth_m: np.ndarray, mask: np.ndarray, params: CompletionParams = CompletionParams()
@@ -41,33 +98,26 @@ def complete_depth(depth_m: np.ndarray, mask: np.ndarray, params: CompletionPara
     Returns the completed depth (0 outside the mask, and inside where nothing could be filled) and
     the number of valid seed pixels it started from.
     """
-    mask_u8 = mask.astype(np.uint8)
-    eroded = cv2.erode(mask_u8, ELLIPSE3).astype(bool)
-    if not eroded.any():  # a mask thinner than 3 px: use it as it is
-        eroded = mask.astype(bool)
-    d = depth_m.astype(np.float32)
-    seed = eroded & (d > 0) & (d < params.max_distance_m)
-    # Isolated valid pixels inside a hole are flying pixels or near-range garbage, not depth: a
-    # seed needs at least a fifth of its 5x5 neighbourhood valid too.
-    density = cv2.boxFilter(seed.astype(np.float32), -1, (5, 5), normalize=True, borderType=cv2.BORDER_CONSTANT)
-    seed &= density >= 0.2
-    n_seed = int(seed.sum())
+    mask_u8 = np.ascontiguousarray(mask, dtype=bool).view(np.uint8)
+    d = np.asarray(depth_m, np.float32)
+    inv, inv_max, n_seed = _fill_inverted(d, mask_u8, params, tight=False)
     if n_seed == 0:
-        return np.zeros_like(d), 0
-    # Work on inverted depth (0 = empty), so that dilation lets the nearest surface win.
-    inv_max = np.float32(params.max_distance_m + 1.0)
-    inv = np.where(seed, inv_max - d, np.float32(0))
-    for _ in range(params.max_iterations):
-        holes = mask & (inv <= 0)
-        if not holes.any():
-            break
-        grown = cv2.dilate(inv, ELLIPSE9)
-        take = holes & (grown > 0)
-        if not take.any():
-            break
-        inv[take] = grown[take]
-    filled = np.where(mask & (inv > 0), inv_max - inv, np.float32(0))
+        return inv, 0
+    filled = np.where(mask_u8.view(bool) & (inv > 0), inv_max - inv, np.float32(0))
     return filled, n_seed
+
+
+def complete_at(depth_roi: np.ndarray, mask_u8: np.ndarray, flat: np.ndarray,
+                params: CompletionParams = CompletionParams()) -> tuple[np.ndarray, int]:
+    """`complete_depth` read out at the mask pixels only (`flat`: their indices into the raveled
+    region), float64, 0 where nothing was filled: what the stem model needs, without the
+    full-region output. `depth_roi` and `mask_u8` (0/1, C-contiguous) span the mask's bounding box
+    exactly."""
+    inv, inv_max, n_seed = _fill_inverted(np.asarray(depth_roi, np.float32), mask_u8, params, tight=True)
+    if n_seed == 0:
+        return np.zeros(len(flat)), 0
+    got = inv.ravel()[flat]
+    return np.where(got > 0, inv_max - got, np.float32(0)).astype(np.float64), n_seed
 
 
 def ip_basic_fill_in_fast(depth_m: np.ndarray, max_depth: float = 2.0) -> np.ndarray:

@@ -9,11 +9,21 @@ from __future__ import annotations
 import numpy as np
 
 
-def fit_plane_svd(points: np.ndarray) -> np.ndarray:
-    centre = points.mean(axis=0)
-    _, _, vt = np.linalg.svd(points - centre, full_matrices=False)
-    n = vt[-1]
+def fit_plane(points: np.ndarray, weight: np.ndarray | None = None) -> np.ndarray:
+    """Least-squares plane through points (N,3) (those with `weight` 1, if given): the normal is the
+    scatter matrix's eigenvector of the smallest eigenvalue (a 3x3 eigen-solve instead of an N x 3
+    SVD; the same plane for soil patches, whose thickness is far from the conditioning limit).
+    Sums are products with a ones/weight vector: numpy's sum along axis 0 of an (N, 3) array is
+    ~10x slower."""
+    w = np.ones(len(points)) if weight is None else weight
+    n_pts = float(w.sum())
+    centre = (w @ points) / n_pts
+    scatter = (points * w[:, None]).T @ points - n_pts * np.outer(centre, centre)
+    n = np.linalg.eigh(scatter)[1][:, 0]
     return np.array([*n, -float(n @ centre)])
+
+
+fit_plane_svd = fit_plane  # the former name
 
 
 def orient_up(plane: np.ndarray) -> np.ndarray:
@@ -33,21 +43,29 @@ def fit_soil_plane(points: np.ndarray, rng: np.random.Generator | None = None, i
         pts = pts[rng.choice(len(pts), max_points, replace=False)]
     idx = rng.integers(0, len(pts), (iterations, 3))
     p0, p1, p2 = pts[idx[:, 0]], pts[idx[:, 1]], pts[idx[:, 2]]
-    n = np.cross(p1 - p0, p2 - p0)
-    norm = np.linalg.norm(n, axis=1)
+    a, b = p1 - p0, p2 - p0
+    n = np.empty_like(a)  # a x b, row-wise (np.cross has a large fixed cost)
+    n[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    n[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    n[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    norm = np.sqrt(np.einsum("ij,ij->i", n, n))
     ok = norm > 1e-9
     n, p0 = n[ok] / norm[ok, None], p0[ok]
     d = -np.einsum("ij,ij->i", n, p0)
     # Score all hypotheses at once on a subsample (800 points tell the best of 200 planes apart; float32
-    # halves the cost of the 800 x 200 distance table, the refit below is float64 on every point).
-    sub = pts[rng.choice(len(pts), min(len(pts), 800), replace=False)].astype(np.float32)
-    dist = np.abs(sub @ n.T.astype(np.float32) + d[None, :].astype(np.float32))
-    best = int(np.argmax((dist < inlier_m).sum(axis=0)))
+    # halves the cost of the 200 x 800 distance table, the refit below is float64 on every point).
+    sub = np.ones((4, min(len(pts), 800)), np.float32)
+    sub[:3] = pts[rng.choice(len(pts), sub.shape[1], replace=False)].T
+    hyp = np.empty((len(n), 4), np.float32)
+    hyp[:, :3], hyp[:, 3] = n, d
+    dist = hyp @ sub
+    np.abs(dist, out=dist)
+    best = int(np.argmax(np.add.reduce((dist < inlier_m).view(np.uint8), axis=1, dtype=np.int32)))
     plane = np.array([*n[best], d[best]])
     for _ in range(3):  # refine on the inliers of the full set
         inl = np.abs(pts @ plane[:3] + plane[3]) < inlier_m
-        if inl.sum() < 0.3 * len(pts):
+        if np.count_nonzero(inl) < 0.3 * len(pts):
             return None, float("nan")
-        plane = fit_plane_svd(pts[inl])
-    resid = pts[inl] @ plane[:3] + plane[3]
+        plane = fit_plane(pts, inl.astype(np.float64))
+    resid = (pts @ plane[:3] + plane[3])[inl]
     return orient_up(plane), float(np.sqrt(np.mean(resid ** 2)))

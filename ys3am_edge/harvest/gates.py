@@ -54,6 +54,7 @@ class Reason(str, Enum):
     NOT_CONFIRMED = "not_confirmed"  # tracked, not yet seen consistently in k frames
     INCONSISTENT_LENGTH = "inconsistent_length"
     ALREADY_SENT = "already_sent"
+    IN_FLIGHT = "in_flight"  # handed to the sender, its outcome not yet back
 
 
 _GEOMETRY = {r.value: r for r in (Reason.EMPTY_MASK, Reason.MASK_TOO_SMALL, Reason.TOUCHES_BORDER,

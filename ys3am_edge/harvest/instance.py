@@ -72,24 +72,40 @@ def two_ridge_share(us: np.ndarray, vs: np.ndarray, bin_px: float = 3.0, min_gap
     return float((runs[filled] >= 2).mean()) if filled.any() else 0.0
 
 
-def instances_from_labels(labels: np.ndarray, detections: dict[int, Detection] | None = None) -> list[Instance]:
-    """The instances of a label image; `detections` maps each label to the detection its mask was
-    segmented from (label -> Detection, as the segmentation wrote it). Labels without an entry get
-    `detection = None`."""
-    detections = detections or {}
+def label_pixels(labels: np.ndarray, windows: dict[int, tuple[int, int, int, int]] | None = None
+                 ) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """label -> (columns us, rows vs) of its pixels. With `windows` (label -> x0, y0, x1, y1 that
+    holds all its pixels, as the segmenter wrote them), each label is searched only in its window."""
+    if windows:
+        out = {}
+        for k, (x0, y0, x1, y1) in windows.items():
+            vs, us = np.nonzero(labels[y0:y1, x0:x1] == k)
+            if len(us):
+                out[k] = (us + x0, vs + y0)
+        return dict(sorted(out.items()))
     vs, us = np.nonzero(labels)
     lab = labels[vs, us]
+    order = np.argsort(lab, kind="stable")
+    ks, starts = np.unique(lab[order], return_index=True)
+    ends = np.append(starts[1:], len(order))
+    return {int(k): (us[order[a:b]], vs[order[a:b]]) for k, a, b in zip(ks, starts, ends)}
+
+
+def instances_from_labels(labels: np.ndarray, detections: dict[int, Detection] | None = None,
+                          windows: dict[int, tuple[int, int, int, int]] | None = None) -> list[Instance]:
+    """The instances of a label image; `detections` maps each label to the detection its mask was
+    segmented from (label -> Detection, as the segmentation wrote it). Labels without an entry get
+    `detection = None`. `windows`: where each label's pixels are (see `label_pixels`)."""
+    detections = detections or {}
     out = []
-    for k in (int(x) for x in np.unique(lab)):
-        sel = lab == k
-        u, v = us[sel], vs[sel]
+    for k, (u, v) in label_pixels(labels, windows).items():
         det = detections.get(k)
         if det is not None:
             x0, y0, x1, y1 = det.box_xyxy
             in_box = float(np.mean((u >= x0 - 1) & (u < x1 + 1) & (v >= y0 - 1) & (v < y1 + 1)))
         else:
             in_box = 1.0
-        out.append(Instance(k, det, MaskShape(int(sel.sum()), in_box, two_ridge_share(u, v))))
+        out.append(Instance(k, det, MaskShape(len(u), in_box, two_ridge_share(u, v))))
     return out
 
 

@@ -87,6 +87,7 @@ class TargetSelector:
         self.tracker = FieldTracker(r.track_radius_m, r.track_axis_deg, r.confirm_frames,
                                     r.track_length_tolerance_m, r.track_forget_frames)
         self._next_id = 1
+        self._in_flight: set[int] = set()  # track ids handed to the sender, outcome not yet known
         centre = [(workspace.x_min + workspace.x_max) / 2, (workspace.y_min + workspace.y_max) / 2,
                   (workspace.z_min + workspace.z_max) / 2]
         self._centre = np.array(centre)
@@ -141,6 +142,9 @@ class TargetSelector:
             if state == "already_sent":
                 skip(inst, Reason.ALREADY_SENT)
                 continue
+            if track.track_id in self._in_flight:
+                skip(inst, Reason.IN_FLIGHT)
+                continue
             if state == "inconsistent_length":
                 skip(inst, Reason.INCONSISTENT_LENGTH)
                 continue
@@ -163,6 +167,15 @@ class TargetSelector:
         choice.targets = out
         return choice
 
+    def handed_over(self, target: CutTarget) -> None:
+        """Given to the sender: its spear is not chosen again until its outcome says what to do."""
+        self._in_flight.add(target.extras["track_id"])
+
+    def released(self, target: CutTarget) -> None:
+        """Not sent, or refused by the controller: its spear may be chosen again."""
+        self._in_flight.discard(target.extras["track_id"])
+
     def accepted(self, target: CutTarget) -> None:
         """The controller has (or may have) it: its spear is never sent again."""
+        self._in_flight.discard(target.extras["track_id"])
         self.tracker.mark_sent(target.extras["track_id"])

@@ -58,14 +58,26 @@ def crop_boxes(rgb: np.ndarray, boxes: np.ndarray, crop: int = CROP, margin: flo
     return x, win
 
 
+def window_masks(probs: np.ndarray, win: np.ndarray, thr: float = 0.5) -> list[np.ndarray]:
+    """Each (crop,crop) probability map resized to its window, thresholded: one bool (h,w) mask per
+    window (a 0x0 mask for an empty window). The loop works in windows: a full-image mask per spear
+    costs a 640x480 pass each time it is written or searched."""
+    out = []
+    for i, (x0, y0, x1, y1) in enumerate(win):
+        if x1 - x0 < 1 or y1 - y0 < 1:
+            out.append(np.zeros((0, 0), bool))
+            continue
+        m = cv2.resize(probs[i].astype(np.float32), (int(x1 - x0), int(y1 - y0)), interpolation=cv2.INTER_LINEAR)
+        out.append(m > thr)
+    return out
+
+
 def paste_masks(probs: np.ndarray, win: np.ndarray, shape: tuple[int, int], thr: float = 0.5) -> np.ndarray:
     """(B,H,W) bool full-resolution masks from (B,crop,crop) probabilities and their windows."""
     out = np.zeros((len(probs), *shape), bool)
-    for i, (x0, y0, x1, y1) in enumerate(win):
-        if x1 - x0 < 1 or y1 - y0 < 1:
-            continue
-        m = cv2.resize(probs[i].astype(np.float32), (int(x1 - x0), int(y1 - y0)), interpolation=cv2.INTER_LINEAR)
-        out[i, y0:y1, x0:x1] = m > thr
+    for i, ((x0, y0, x1, y1), m) in enumerate(zip(win, window_masks(probs, win, thr))):
+        if m.size:
+            out[i, y0:y1, x0:x1] = m
     return out
 
 
@@ -86,3 +98,12 @@ class Segmenter:
         x, win = crop_boxes(rgb, boxes, self.crop, context=self.context)
         probs = self.session.sess.run(None, {self.session.input_name: x})[0][:, 0]
         return paste_masks(probs, win, rgb.shape[:2])
+
+    def windows(self, rgb: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+        """The same masks as `__call__`, each only over its window: windows (B,4) as x0, y0, x1, y1
+        (clipped to the image) and one bool mask per window."""
+        if len(boxes) == 0:
+            return np.zeros((0, 4), np.int64), []
+        x, win = crop_boxes(rgb, boxes, self.crop, context=self.context)
+        probs = self.session.sess.run(None, {self.session.input_name: x})[0][:, 0]
+        return win, window_masks(probs, win)

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from ys3am_edge.errors import UserError
 
 LIVE_SOURCES = ("realsense",)
-SOURCE_KINDS = {"realsense": "live", "recording": "replay", "sim": "synthetic"}
+SOURCE_KINDS = {"realsense": "live", "recording": "replay", "mcap": "replay", "sim": "synthetic"}
 PRIVATE_INTERFACES = ("virtual",)  # python-can's virtual bus exists only inside this process
 PROBE_S = 0.5  # how long to listen for other nodes: five periods of the controller's 10 Hz status
 

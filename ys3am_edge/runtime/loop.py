@@ -1,26 +1,29 @@
 """The harvest loop: newest frame -> detect -> segment -> complete depth + model spears -> choose
-targets -> robot frame -> controller -> field log, timed per stage.
+targets -> robot frame -> hand over to the sender -> field log, timed per stage.
 
 One iteration is `step()`. It never raises for bad data: an error inside one spear's model rejects
 that spear (geometry does this), an error in a whole stage skips the frame with the reason counted
 in `errors` and logged. The loop only wires the stages, times them and decides what to do on failure.
+
+Nothing here waits for the bus: targets are handed to a `TargetSender` (its own thread, which
+checks every safety rule at the moment of sending); their outcomes are read at the next step.
+With `pipeline=True` detection and segmentation of the next frame run on a second thread while
+this thread models, selects and hands over the current one (`runtime/pipeline.py`).
+All figures live in one `LoopStats` (`runtime/stats.py`).
 """
 
 from __future__ import annotations
 
 import time
-from collections import Counter, deque
 from dataclasses import dataclass, field
-
-import numpy as np
 
 from ys3am_edge.camera.base import CaptureDied, EndOfStream, LatestFrame
 from ys3am_edge.errors import UserError
 from ys3am_edge.geometry.frame import model_frame
 from ys3am_edge.harvest.instance import attach_stems
+from ys3am_edge.runtime.sender import TargetSender
+from ys3am_edge.runtime.stats import STAGES, LoopStats  # noqa: F401 - STAGES re-exported
 from ys3am_edge.types import Frame
-
-STAGES = ("detect", "segment", "geometry", "select", "send")
 
 
 @dataclass
@@ -30,61 +33,107 @@ class StepResult:
     stage_ms: dict
     detections: int
     stems_ok: int
-    targets: int
+    targets: int  # targets of this frame handed over to the sender
+    # (target, None) for each of them: its outcome comes later (`arrived` of a later step, the field log)
     outcomes: list = field(default_factory=list)
     error: str | None = None
     choice: object = None  # the selector's Choice (targets, reasons per instance label)
+    arrived: list = field(default_factory=list)  # `Sent` outcomes that came during this step
+    instances: list = field(default_factory=list)  # the frame's instances, each with its stem model
 
 
-class RateKeeper:
-    """Reports how far behind the camera the loop runs (openpilot's ratekeeper idea): `lag_ms` is
-    the age of the frame when its processing finished, smoothed."""
+@dataclass
+class Perceived:
+    """What the models made of one frame (the perception half of a step)."""
 
-    def __init__(self):
-        self.lag_ms = 0.0
+    frame: Frame
+    stage_ms: dict
+    detections: list = field(default_factory=list)
+    labels: object = None
+    instances: list = field(default_factory=list)
+    error: Exception | None = None  # a failed stage: its name is the last key of stage_ms
+    done_at: float = 0.0
 
-    def done(self, capture_time: float) -> float:
-        lag = (time.monotonic() - capture_time) * 1000.0
-        self.lag_ms = lag if self.lag_ms == 0.0 else 0.9 * self.lag_ms + 0.1 * lag
-        return lag
+
+def perceive(perception, frame: Frame) -> Perceived:
+    """Detect and segment one frame, each stage timed; a failing stage is returned, not raised."""
+    out = Perceived(frame, {})
+    t0 = time.perf_counter()
+    try:
+        out.detections = perception.detect(frame.color)
+        t1 = time.perf_counter()
+        out.stage_ms["detect"] = (t1 - t0) * 1e3
+        t0 = t1
+        out.labels, out.instances = perception.segment_instances(frame.color, out.detections)
+        out.stage_ms["segment"] = (time.perf_counter() - t0) * 1e3
+    except Exception as err:  # noqa: BLE001 - a whole stage failed: the frame is skipped, the reason said
+        out.stage_ms["detect" if "detect" not in out.stage_ms else "segment"] = (time.perf_counter() - t0) * 1e3
+        out.error = err
+    out.done_at = time.monotonic()
+    return out
 
 
 class HarvestLoop:
     def __init__(self, frames, perception, geometry_params, selector, client=None, fieldlog=None,
-                 max_targets_per_frame: int = 2, log=None, source: tuple[str, str] | None = None):
+                 max_targets_per_frame: int = 2, log=None, source: tuple[str, str] | None = None,
+                 pipeline: bool = False, soil=None):
         self.frames = frames  # a LatestFrame (live, sim) or a FrameSource (recordings: every frame)
         self.perception = perception
         self.params = geometry_params
         self.selector = selector
         self.client = client
+        self.sender = TargetSender(client) if client is not None else None
         self.fieldlog = fieldlog
         self.max_targets_per_frame = max_targets_per_frame
         self.log = log or (lambda msg: None)
         # (camera.source, its kind: live / replay / synthetic), written with every target in the field log
         self.source = source or ("unknown", "unknown")
-        self.errors: Counter = Counter()
-        # the last 100 000 frames (an hour at 30 fps) for the percentiles: bounded on a day-long run
-        self.latency_ms: deque = deque(maxlen=100_000)
-        self.stage_ms: dict[str, deque] = {s: deque(maxlen=100_000) for s in STAGES}
-        self.frames_done = 0
-        self.stems_ok = 0
-        self.targets_sent = 0
-        self.targets_acked = 0
-        self.targets_rejected = 0
-        self.targets_held = 0
-        self.targets_deferred = 0  # frames whose targets waited for a full controller queue
+        self.model_frame = model_frame  # the geometry of one frame (a benchmark may put the paper's here)
+        self.soil = soil  # a SoilTracker (reuses the soil plane between frames) or None: fitted every frame
+        self.stats = LoopStats(skipped=lambda: self.frames_skipped)
         self._busy_at_depth: int | None = None
         self._gave_up: dict[int, object] = {}  # wire_id -> target, for a late reply (the last 256)
-        self.targets_late_acked = 0  # logged gave_up, then the controller's late reply said accepted
-        self.rejections: Counter = Counter()  # Reason value -> stems not made targets, over the run
-        self.over_ripe = 0  # targets longer than the grade's window (cut all the same)
-        self.rate = RateKeeper()
         self.last_step_end = time.monotonic()
+        self._pipeline = None
+        if pipeline and frames is not None:
+            from ys3am_edge.runtime.pipeline import PerceptionWorker
 
+            self._pipeline = PerceptionWorker(self._next_frame, perception)
+
+    # --- figures (all from the one stats object) -------------------------------------------------
     @property
     def frames_skipped(self) -> int:
         return self.frames.skipped if isinstance(self.frames, LatestFrame) else 0
 
+    @property
+    def frames_done(self) -> int:
+        return self.stats.counts["frames"]
+
+    @property
+    def stems_ok(self) -> int:
+        return self.stats.counts["stems"]
+
+    @property
+    def targets_sent(self) -> int:
+        return self.stats.counts["targets_sent"]
+
+    @property
+    def targets_acked(self) -> int:
+        return self.stats.counts["targets_acked"]
+
+    @property
+    def targets_rejected(self) -> int:
+        return self.stats.counts["targets_rejected"]
+
+    @property
+    def errors(self) -> dict:
+        return dict(self.stats.errors)
+
+    @property
+    def rate(self):
+        return self.stats  # `.lag_ms`: the smoothed age of a frame when its processing ended
+
+    # --- one iteration ------------------------------------------------------------------------
     def _next_frame(self, timeout: float) -> Frame | None:
         if isinstance(self.frames, LatestFrame):
             return self.frames.take(timeout)
@@ -93,26 +142,127 @@ class HarvestLoop:
     def step(self, timeout: float = 0.5) -> StepResult | None:
         """One iteration; None when no frame came (the loop still advanced). EndOfStream at the end
         of a recording."""
-        try:
-            frame = self._next_frame(timeout)
+        try:  # a perceived frame from the worker (pipelined), else the next frame itself
+            got = self._pipeline.take(timeout) if self._pipeline is not None else self._next_frame(timeout)
         except (EndOfStream, UserError, CaptureDied):
             raise  # the end, a configuration error, a dead capture thread: not for retrying here
         except Exception as err:  # noqa: BLE001 - a broken source must not take the service down
             self._error(f"source:{type(err).__name__}", str(err))
-            self.last_step_end = time.monotonic()
-            return None
+            got = None
         self.last_step_end = time.monotonic()
-        if frame is None:
+        if got is None:
+            self.collect_outcomes()
             return None
-        result = self.process(frame)
+        result = self.finish(got) if self._pipeline is not None else self.process(got)
         self.last_step_end = time.monotonic()
         return result
 
+    def process(self, frame: Frame) -> StepResult:
+        """All of one frame on this thread (recordings, benchmarks, tests, the non-pipelined loop)."""
+        return self.finish(perceive(self.perception, frame))
+
+    def finish(self, p: Perceived) -> StepResult:
+        """The second half of a step: geometry, selection, hand-over, figures, field log."""
+        frame, stage_ms = p.frame, dict(p.stage_ms)
+        res = StepResult(frame.sequence, 0.0, stage_ms, len(p.detections), 0, 0)
+        res.arrived = self.collect_outcomes()
+        if p.error is not None:
+            self._stage_failed(res, next(reversed(stage_ms)), p.error, frame)
+            return res
+        dets, labels, instances = p.detections, p.labels, p.instances
+        t0 = time.perf_counter()
+        try:
+            depth_m = frame.depth_m()
+            soil = self.soil.fit(labels, depth_m, frame.intrinsics) if self.soil is not None else None
+            geo = self.model_frame(labels, depth_m, frame.intrinsics, self.params, soil=soil)
+            instances = attach_stems(instances, geo.stems)
+            stage_ms["geometry"] = (time.perf_counter() - t0) * 1e3
+            t0 = time.perf_counter()
+            choice = self.selector.choose(instances, frame.timestamp, frame.sequence, geo.soil_plane,
+                                          frame.gravity, frame.odometry)
+            stage_ms["select"] = (time.perf_counter() - t0) * 1e3
+        except Exception as err:  # noqa: BLE001 - a whole stage failed: skip this frame, say why
+            failed = "geometry" if "geometry" not in stage_ms else "select"
+            stage_ms[failed] = (time.perf_counter() - t0) * 1e3
+            self._stage_failed(res, failed, err, frame)
+            return res
+        res.stems_ok = sum(s.ok for s in geo.stems)
+        res.choice, res.instances = choice, instances
+        t0 = time.perf_counter()
+        if self.sender is None:  # no controller (a dry run): what would have been handed over
+            res.outcomes = [(t, None) for t in choice.targets[: self.max_targets_per_frame]]
+        elif not self._controller_full():
+            for target in choice.targets[: self.max_targets_per_frame]:
+                if not self.sender.submit(target):
+                    self.stats.add("targets_handover_refused")
+                    break
+                self.selector.handed_over(target)  # not chosen again while its outcome is open
+                self.stats.add("targets_handed_over")
+                res.outcomes.append((target, None))
+        stage_ms["send"] = (time.perf_counter() - t0) * 1e3
+        res.targets = len(res.outcomes)
+        res.latency_ms = (time.monotonic() - frame.timestamp) * 1e3
+        self.stats.frame_done(res.latency_ms, stage_ms, res.stems_ok, choice.skipped, choice.over_ripe)
+        if self.fieldlog is not None:
+            # queues references (and a copy of color/depth); all encoding is on the log's thread
+            self.fieldlog.frame(frame, res, dets, instances, labels, choice, geo.soil_plane,
+                                getattr(self.selector, "hand_eye", None), self.frames_skipped)
+            for reason, n in self.fieldlog.problems().items():  # absolute counts: a paused log shows in errors
+                self.stats.set_error(reason, n)
+        return res
+
+    def _stage_failed(self, res: StepResult, stage: str, err: Exception, frame: Frame) -> None:
+        res.error = f"stage:{stage}:{type(err).__name__}"
+        self._error(res.error, str(err), frame.sequence)
+        res.latency_ms = (time.monotonic() - frame.timestamp) * 1e3
+        self.stats.frame_done(res.latency_ms, res.stage_ms)
+
     def _error(self, reason: str, detail: str, sequence: int | None = None) -> None:
-        self.errors[reason] += 1
+        self.stats.error(reason)
         self.log(f"frame {sequence}: {reason}: {detail}" if sequence is not None else f"{reason}: {detail}")
         if self.fieldlog is not None:
             self.fieldlog.record("event", kind="error", reason=reason, detail=detail, sequence=sequence)
+
+    # --- outcomes -----------------------------------------------------------------------------
+    def collect_outcomes(self) -> list:
+        """What the sender and the controller said since the last call: counters, the selector's
+        memory of sent spears, the field log's target records, a full controller's hold."""
+        if self.sender is None:
+            return []
+        arrived = self.sender.take_outcomes()
+        for sent in arrived:
+            self._outcome(sent)
+        self.take_late_replies()
+        return arrived
+
+    def _outcome(self, sent) -> None:
+        target, outcome = sent.target, sent.outcome
+        st = self.stats
+        if outcome.attempts > 0:
+            st.add("targets_sent")
+            st.sent(sent.capture_to_send_ms)
+        if outcome.acked or (outcome.status == "gave_up" and outcome.attempts > 0):
+            # acked, or sent and unanswered (its reply may be what was lost): either way the
+            # controller may hold it, so the same spear is not sent again under a new id
+            self.selector.accepted(target)
+        else:
+            self.selector.released(target)  # not sent or refused: it may be chosen again
+        if outcome.status == "gave_up" and outcome.attempts > 0:
+            self._gave_up[outcome.wire_id] = target
+            while len(self._gave_up) > 256:
+                del self._gave_up[next(iter(self._gave_up))]
+        if outcome.acked:
+            st.add("targets_acked")
+        elif outcome.status == "rejected":
+            st.add("targets_rejected")
+        elif outcome.status == "not_sent":
+            st.add("targets_held_back")
+        if outcome.reason == "busy" and self.client is not None:
+            # the controller's queue is full: wait until its status shows a free place
+            self._busy_at_depth = self.client.status.queue_depth if self.client.status else 0
+        self._log_target(target, outcome.wire_id, outcome.status, outcome.reason, outcome.attempts,
+                         None if outcome.round_trip_s is None else round(outcome.round_trip_s * 1e3, 3),
+                         capture_to_send_ms=round(sent.capture_to_send_ms, 3))
 
     def take_late_replies(self) -> None:
         """The controller's answers that came after the client gave up on a target: the field log gets
@@ -124,69 +274,13 @@ class HarvestLoop:
             if target is None:
                 continue  # not one this loop logged as gave_up
             if late.accepted:
-                self.targets_acked += 1
-                self.targets_late_acked += 1
+                self.stats.add("targets_acked")
+                self.stats.add("targets_late_acked")
             else:
-                self.targets_rejected += 1
+                self.stats.add("targets_rejected")
             self._log_target(target, late.wire_id, "acked" if late.accepted else "rejected",
                              "none" if late.accepted else late.reason, None, None, late=True,
                              after_give_up_ms=round(late.after_s * 1e3, 3))
-
-    def process(self, frame: Frame) -> StepResult:
-        self.take_late_replies()
-        stage_ms: dict[str, float] = {}
-        rgb = frame.color
-        res = StepResult(frame.sequence, 0.0, stage_ms, 0, 0, 0)
-
-        def timed(name, fn, *a):
-            t0 = time.perf_counter()
-            try:
-                return fn(*a)
-            finally:
-                stage_ms[name] = (time.perf_counter() - t0) * 1000.0
-
-        try:
-            dets = timed("detect", self.perception.detect, rgb)
-            res.detections = len(dets)
-            labels, instances = timed("segment", self.perception.segment_instances, rgb, dets)
-            geo = timed("geometry", model_frame, labels, frame.depth_m(), frame.intrinsics, self.params)
-            instances = attach_stems(instances, geo.stems)
-            choice = timed("select", self.selector.choose, instances, frame.timestamp, frame.sequence,
-                           geo.soil_plane, frame.gravity, frame.odometry)
-        except Exception as err:  # noqa: BLE001 - a whole stage failed: skip this frame, say why
-            failed = next(reversed(stage_ms))  # `timed` records a stage even when it raises
-            res.error = f"stage:{failed}:{type(err).__name__}"
-            self._error(res.error, str(err), frame.sequence)
-            self._finish(frame, res)
-            return res
-        res.stems_ok = sum(s.ok for s in geo.stems)
-        self.stems_ok += res.stems_ok
-        self.rejections.update(choice.skipped)
-        self.over_ripe += choice.over_ripe
-        res.choice = choice
-        t0 = time.perf_counter()
-        for target in choice.targets[: self.max_targets_per_frame] if not self._controller_full() else []:
-            outcome = self._send(target)
-            res.outcomes.append((target, outcome))
-            if outcome is not None and outcome.reason == "busy":
-                # the controller's queue is full: wait until its status shows a free place
-                self._busy_at_depth = self.client.status.queue_depth if self.client.status else 0
-                break
-        stage_ms["send"] = (time.perf_counter() - t0) * 1000.0
-        res.targets = len(res.outcomes)
-        self._finish(frame, res)
-        if self.fieldlog is not None:
-            self.fieldlog.record(
-                "frame", sequence=frame.sequence, capture_t=round(frame.timestamp, 6),
-                latency_ms=round(res.latency_ms, 3), stage_ms={k: round(v, 3) for k, v in stage_ms.items()},
-                detections=[{"box": [round(x, 1) for x in d.box_xyxy], "score": round(d.score, 3)} for d in dets],
-                stems=[{**(i.stem.to_json() if i.stem is not None else {"id": i.label, "status": "no_model"}),
-                        "instance": i.to_json(),
-                        "reason": choice.reasons[i.label].value if i.label in choice.reasons else None}
-                       for i in instances], skipped=choice.skipped,
-                soil_plane=None if geo.soil_plane is None else [float(x) for x in geo.soil_plane])
-            self.fieldlog.image(frame.sequence, frame.color, frame.depth)
-        return res
 
     def _controller_full(self) -> bool:
         """After a `busy` answer, hold targets back until the controller's status shows its queue
@@ -197,32 +291,8 @@ class HarvestLoop:
         if st is None or st.queue_depth < self._busy_at_depth or st.state == "idle":
             self._busy_at_depth = None
             return False
-        self.targets_deferred += 1
+        self.stats.add("frames_waiting_for_controller")
         return True
-
-    def _send(self, target):
-        if self.client is None:
-            return None
-        outcome = self.client.send_target(target)
-        if outcome.attempts > 0:
-            self.targets_sent += 1
-        if outcome.acked or (outcome.status == "gave_up" and outcome.attempts > 0):
-            # acked, or sent and unanswered (its reply may be what was lost): either way the
-            # controller may hold it, so the same spear is not sent again under a new id
-            self.selector.accepted(target)
-        if outcome.status == "gave_up" and outcome.attempts > 0:
-            self._gave_up[outcome.wire_id] = target
-            while len(self._gave_up) > 256:
-                del self._gave_up[next(iter(self._gave_up))]
-        if outcome.acked:
-            self.targets_acked += 1
-        elif outcome.status == "rejected":
-            self.targets_rejected += 1
-        elif outcome.status == "not_sent":
-            self.targets_held += 1
-        self._log_target(target, outcome.wire_id, outcome.status, outcome.reason, outcome.attempts,
-                         None if outcome.round_trip_s is None else round(outcome.round_trip_s * 1e3, 3))
-        return outcome
 
     def _log_target(self, target, wire_id, status, reason, attempts, rtt_ms, **extra) -> None:
         if self.fieldlog is not None:
@@ -233,29 +303,20 @@ class HarvestLoop:
                                  length_m=round(target.length_m, 4), confidence=round(target.confidence, 3),
                                  status=status, reason=reason, attempts=attempts, rtt_ms=rtt_ms, **extra)
 
-    def _finish(self, frame: Frame, res: StepResult) -> None:
-        res.latency_ms = self.rate.done(frame.timestamp)
-        self.latency_ms.append(res.latency_ms)
-        for k, v in res.stage_ms.items():
-            self.stage_ms[k].append(v)
-        self.frames_done += 1
+    # --- the end ------------------------------------------------------------------------------
+    def drain(self, timeout: float = 1.0) -> None:
+        """Wait (up to `timeout`) for the outcomes of the targets handed over, and take them."""
+        if self.sender is not None:
+            self.sender.drain(timeout)
+        self.collect_outcomes()
+
+    def close(self) -> None:
+        """Stop the perception worker and the sender (nothing more goes to the bus from here)."""
+        if self._pipeline is not None:
+            self._pipeline.close()
+        if self.sender is not None:
+            self.sender.close()
 
     def summary(self, elapsed_s: float) -> dict:
-        self.take_late_replies()
-
-        def pct(values, q):
-            return round(float(np.percentile(values, q)), 3) if values else None
-
-        lat = self.latency_ms
-        return {
-            "frames": self.frames_done, "frames_skipped": self.frames_skipped,
-            "fps": round(self.frames_done / elapsed_s, 3) if elapsed_s > 0 else 0.0,
-            "latency_ms": {"p50": pct(lat, 50), "p95": pct(lat, 95), "p99": pct(lat, 99)},
-            "stage_ms": {k: {"p50": pct(v, 50), "p95": pct(v, 95)} for k, v in self.stage_ms.items()},
-            "stems": self.stems_ok, "targets_sent": self.targets_sent, "targets_acked": self.targets_acked,
-            "targets_rejected": self.targets_rejected, "targets_held_back": self.targets_held,
-            "targets_late_acked": self.targets_late_acked,
-            "frames_waiting_for_controller": self.targets_deferred,
-            "rejections": dict(sorted(self.rejections.items())), "targets_over_ripe": self.over_ripe,
-            "errors": dict(self.errors),
-        }
+        self.drain(0.5)
+        return self.stats.snapshot(elapsed_s).to_summary()

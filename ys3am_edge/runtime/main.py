@@ -63,14 +63,11 @@ def run(cfg: Config, duration_s: float | None = None, summary_json: Path | None 
     from ys3am_edge.camera.base import CaptureDied, EndOfStream
     from ys3am_edge.errors import UserError
     from ys3am_edge.fieldlog import FieldLog
-    from ys3am_edge.geometry.stem import params_from_config
     from ys3am_edge.harvest.handeye import HandEye
-    from ys3am_edge.harvest.select import SelectionRules, TargetSelector
     from ys3am_edge.perception.operating import effective_thresholds
-    from ys3am_edge.runtime import interlock
+    from ys3am_edge.runtime import build, interlock
     from ys3am_edge.runtime.bridge import client_settings, link_settings, simulator_settings, workspace
     from ys3am_edge.runtime.estop import Estop, latch_path
-    from ys3am_edge.runtime.loop import HarvestLoop
     from ys3am_edge.runtime.metrics import MetricsServer
     from ys3am_edge.runtime.notify import Notifier
     from ys3am_edge.runtime.perception import Perception
@@ -79,8 +76,8 @@ def run(cfg: Config, duration_s: float | None = None, summary_json: Path | None 
     decision = interlock.decide(cfg)  # before anything opens: may this config reach a real arm at all?
     out = out or sys.stdout
     duration_s = cfg.run.duration_s if duration_s is None else duration_s
-    hand_eye = HandEye.from_config(cfg.hand_eye)
-    ws = workspace(cfg.bridge)
+    HandEye.from_config(cfg.hand_eye)  # both checked before anything opens (the loop's builder makes them)
+    workspace(cfg.bridge)
     estop = Estop(latch_path(cfg), log=_log)
     notifier = Notifier()
     stop = _Stop()
@@ -95,7 +92,9 @@ def run(cfg: Config, duration_s: float | None = None, summary_json: Path | None 
         _restore(previous)
         raise
     try:
-        flog = FieldLog(root, cfg.run.log_images_every, cfg.run.log_max_mb)
+        # a full disk is no error here: the log runs paused (and says so) until space returns
+        flog = FieldLog(root, cfg.run.log_images, cfg.run.log_images_every, cfg.run.log_max_mb,
+                        cfg.run.log_keep_gb, log=_log, color_format=cfg.run.log_color)
     except OSError as err:
         source.close()
         _restore(previous)
@@ -147,9 +146,8 @@ def run(cfg: Config, duration_s: float | None = None, summary_json: Path | None 
             if stop.event.is_set() or client.wait_link_up(0.1):
                 break
         frames = LatestFrame(source) if source.realtime else source
-        selector = TargetSelector(SelectionRules.from_config(cfg.harvest, perception.card), hand_eye, ws)
-        loop = HarvestLoop(frames, perception, params_from_config(cfg), selector, client, flog, log=_log,
-                           source=(decision.source, decision.source_kind))
+        loop = build.harvest_loop(cfg, frames, perception, client, flog, log=_log,
+                                  source=(decision.source, decision.source_kind))
         if cfg.run.metrics_port:
             try:
                 metrics = MetricsServer(cfg.run.metrics_port, lambda: _metrics(loop, client),
@@ -158,6 +156,7 @@ def run(cfg: Config, duration_s: float | None = None, summary_json: Path | None 
                 raise UserError(f"run.metrics_port {cfg.run.metrics_port}: cannot listen on 127.0.0.1 "
                                 f"({err.strerror or err})") from None
         t_start = time.monotonic()
+        loop.stats.restart_clock()
         notifier.ready(f"running: source {cfg.camera.source}, link {'up' if client.link_up else 'down'}")
         _log(f"running ({decision.line()}; controller link {'up' if client.link_up else 'down'}"
              f"{', E-STOP LATCHED' if client.estop_latched else ''}; field log {flog.dir})")
@@ -208,6 +207,8 @@ def run(cfg: Config, duration_s: float | None = None, summary_json: Path | None 
         flog.close()
         raise
     finally:
+        if loop is not None:
+            loop.close()  # the perception worker and the target sender: nothing more goes out from here
         if client is not None:
             try:
                 client.stopping()
@@ -225,9 +226,12 @@ def run(cfg: Config, duration_s: float | None = None, summary_json: Path | None 
             metrics.close()
         _restore(previous)
     summary["link"] = dict(client.counters)  # the client's thread has stopped: a stable copy
+    summary["errors"].update(flog.problems())  # a paused or lossy log is an error the summary names
     flog.record("summary", **summary)
     flog.close()
+    summary["errors"].update(flog.problems())  # and what closing it found
     summary["fieldlog_dropped"] = flog.dropped
+    summary["fieldlog_status"] = flog.status()
     out.write(_summary_text(summary))  # first: an unwritable --summary-json must not lose it
     out.flush()
     if summary_json is not None:
@@ -268,12 +272,12 @@ class _StatusLine:
         if now < self.next:
             return None
         self.next = now + self.interval
-        fps = (loop.frames_done - self._frames) / max(now - self._t, 1e-6)
-        self._frames, self._t = loop.frames_done, now
+        snap = loop.stats.snapshot(windows=False)
+        frames = snap.counts["frames"]
+        fps = (frames - self._frames) / max(now - self._t, 1e-6)
+        self._frames, self._t = frames, now
         link = "e-stop" if client.estop_latched else ("up" if client.link_up else "DOWN")
-        text = (f"{fps:4.1f} fps | frames {loop.frames_done} skipped {loop.frames_skipped} | stems {loop.stems_ok} | "
-                f"targets sent {loop.targets_sent} acked {loop.targets_acked} | lag {loop.rate.lag_ms:.0f} ms | "
-                f"link {link}" + (" | CAPTURE STALLED" if stalled else ""))
+        text = snap.status_text(fps) + f" | link {link}" + (" | CAPTURE STALLED" if stalled else "")
         self.count += 1
         if self.tty:
             self.out.write("\r" + text + "   ")
@@ -299,24 +303,10 @@ def _summary_text(s: dict) -> str:
             f"         stopped by {s['stopped_by']}; field log {s['fieldlog']}\n")
 
 
-METRICS_P95_FRAMES = 1000  # ys3am_latency_p95_ms: over the last this many frames (about 35 s at 28 fps)
-
-
 def _metrics(loop, client) -> dict:
-    """The metrics snapshot. Called on the loop's thread, once per period (MetricsServer.publish_due),
-    so the windows are not being appended to meanwhile; the p95 is over the recent frames only."""
-    import itertools
-
-    import numpy as np
-
-    recent = list(itertools.islice(reversed(loop.latency_ms), METRICS_P95_FRAMES))
-    m = {"ys3am_frames_total": loop.frames_done, "ys3am_frames_skipped_total": loop.frames_skipped,
-         "ys3am_stems_total": loop.stems_ok, "ys3am_targets_sent_total": loop.targets_sent,
-         "ys3am_targets_acked_total": loop.targets_acked, "ys3am_targets_rejected_total": loop.targets_rejected,
-         "ys3am_link_up": int(client.link_up), "ys3am_estop_latched": int(client.estop_latched),
-         "ys3am_lag_ms": round(loop.rate.lag_ms, 3)}
-    if recent:
-        m["ys3am_latency_p95_ms"] = round(float(np.percentile(recent, 95)), 3)
-    for reason, n in loop.errors.items():
-        m[f'ys3am_errors_total{{reason="{reason}"}}'] = n
+    """The metrics snapshot: the loop's one stats snapshot under its names, plus the link's state.
+    Called on the loop's thread, once per period (MetricsServer.publish_due)."""
+    m = loop.stats.snapshot(windows=False).to_metrics()
+    m["ys3am_link_up"] = int(client.link_up)
+    m["ys3am_estop_latched"] = int(client.estop_latched)
     return m

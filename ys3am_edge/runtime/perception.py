@@ -65,21 +65,28 @@ class Perception:
     def segment(self, rgb: np.ndarray, dets: list[Detection]) -> np.ndarray:
         """uint16 instance labels (k = detection k-1, 1-based); where masks overlap the more confident
         detection keeps the pixel."""
+        return self._segment(rgb, dets)[0]
+
+    def _segment(self, rgb: np.ndarray, dets: list[Detection]) -> tuple[np.ndarray, np.ndarray]:
         labels = np.zeros(rgb.shape[:2], np.uint16)
         if not dets:
-            return labels
-        masks = self.segmenter(rgb, np.array([d.box_xyxy for d in dets], np.float32))
+            return labels, np.zeros((0, 4), np.int64)
+        win, masks = self.segmenter.windows(rgb, np.array([d.box_xyxy for d in dets], np.float32))
         for k in range(len(dets) - 1, -1, -1):  # least confident first, so the most confident wins
-            labels[masks[k]] = k + 1
-        return labels
+            if masks[k].size:
+                x0, y0, x1, y1 = win[k]
+                labels[y0:y1, x0:x1][masks[k]] = k + 1
+        return labels, win
 
     def segment_instances(self, rgb: np.ndarray, dets: list[Detection]) -> tuple[np.ndarray, list]:
         """The label image and its `Instance`s: each carries the detection its mask was written
-        from, paired here, where the labels are written (harvest/instance.py)."""
+        from, paired here, where the labels are written (harvest/instance.py). Each label's pixels
+        lie inside its crop window, so they are searched for there, not over the whole image."""
         from ys3am_edge.harvest.instance import instances_from_labels
 
-        labels = self.segment(rgb, dets)
-        return labels, instances_from_labels(labels, {k + 1: d for k, d in enumerate(dets)})
+        labels, win = self._segment(rgb, dets)
+        return labels, instances_from_labels(labels, {k + 1: d for k, d in enumerate(dets)},
+                                             {k + 1: tuple(int(x) for x in w) for k, w in enumerate(win)})
 
 
 def _check_roles(det, seg) -> None:

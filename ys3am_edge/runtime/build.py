@@ -1,0 +1,37 @@
+"""One builder for the harvest loop, used by `run`, `bench loop`, `replay` and the tests.
+
+Whatever differs between them (where frames come from, whether there is a controller or a field
+log) is an argument; how a config becomes a selector, geometry parameters, a soil tracker and a
+loop is written once here, so a benchmark or a replay measures the loop the service runs.
+"""
+
+from __future__ import annotations
+
+
+def soil_tracker(cfg):
+    """The soil-plane reuse of `[geometry] soil_reuse` (None: fitted on every frame)."""
+    if not cfg.geometry.soil_reuse:
+        return None
+    from ys3am_edge.geometry.frame import SoilTracker
+
+    return SoilTracker()
+
+
+def selector(cfg, detector_card: dict | None):
+    from ys3am_edge.harvest.handeye import HandEye
+    from ys3am_edge.harvest.select import SelectionRules, TargetSelector
+    from ys3am_edge.runtime.bridge import workspace
+
+    return TargetSelector(SelectionRules.from_config(cfg.harvest, detector_card), HandEye.from_config(cfg.hand_eye),
+                          workspace(cfg.bridge))
+
+
+def harvest_loop(cfg, frames, perception, client=None, fieldlog=None, log=None, source=None,
+                 pipeline: bool | None = None):
+    """The loop of `cfg` over `frames` (a LatestFrame, a FrameSource, or None for `process()` calls)."""
+    from ys3am_edge.geometry.stem import params_from_config
+    from ys3am_edge.runtime.loop import HarvestLoop
+
+    return HarvestLoop(frames, perception, params_from_config(cfg), selector(cfg, perception.card), client, fieldlog,
+                       log=log, source=source, pipeline=cfg.run.pipeline if pipeline is None else pipeline,
+                       soil=soil_tracker(cfg))
