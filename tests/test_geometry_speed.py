@@ -85,7 +85,7 @@ def test_completion_on_the_bounding_box_equals_the_margin_roi():
         roi.ravel()[flat] = 1
         z, n_seed = complete_at(depth[y0:y1, x0:x1], roi, flat)
         assert n_seed == n_ref
-        assert np.array_equal(z, ref[vs + 6, us + 6].astype(np.float64) if n_ref else np.zeros(len(us)))
+        assert np.array_equal(z, ref[vs + 6, us + 6] if n_ref else np.zeros(len(us)))
 
 
 def test_spear_pixels_groups_like_nonzero(frames):
@@ -223,3 +223,19 @@ def test_model_frame_label_dtypes(frames, dtype):
     for a, b in zip(got.stems, ref.stems):
         if a.ok:
             assert np.array_equal(_vec(a), _vec(b), equal_nan=True)
+
+
+def test_single_thread_products_equal_the_plain_ones():
+    from ys3am_edge.geometry import single_thread as blas1
+
+    rng = np.random.default_rng(4)
+    a, b = rng.normal(size=(300, 4)), rng.normal(size=(4, 900))
+    assert np.allclose(blas1.matmul(a, b), a @ b, rtol=0, atol=1e-12)
+    c = rng.normal(size=(4, 9000))
+    assert np.allclose(blas1.matmul_cols(a[:40], c), a[:40] @ c, rtol=0, atol=1e-12)
+    p, w = rng.normal(size=(20000, 3)), rng.random(20000)
+    assert np.allclose(blas1.matmul(p, w[:3]), p @ w[:3], rtol=0, atol=1e-12)
+    assert np.allclose(blas1.vecmat(w, p), w @ p, rtol=1e-12)
+    assert np.allclose(blas1.weighted_scatter(p, w), (p * w[:, None]).T @ p, rtol=1e-12)
+    q = rng.normal(size=(2, 120000))
+    assert np.allclose(blas1.gram(q), q @ q.T, rtol=1e-12)

@@ -50,8 +50,8 @@ def bench_geometry(frames: int = 20, seed: int = 2024, repeats: int = 3) -> dict
     fastest kept (this shared VM adds 10-50 % to any single run).
 
     - per spear (`median_ms`, `p95_ms`): `model_frame` with the soil given, divided by the frame's
-      spears: what the loop pays per spear (the frame's spears share their pixel-level numpy calls);
-      median and p95 over frames;
+      spears: what the loop pays per spear (the frame's spears share their numpy calls); median and
+      p95 over spears, each counted once at its frame's figure (as the per-spear figures before);
     - per spear alone (`alone_*`): `model_stem_pixels` for each spear by itself, median and p95 over
       spears (the figure before the batching);
     - completion (`completion_*`): the depth completion the model runs, on each spear's box;
@@ -62,14 +62,14 @@ def bench_geometry(frames: int = 20, seed: int = 2024, repeats: int = 3) -> dict
 
     from ys3am_edge.geometry.completion import complete_at
     from ys3am_edge.geometry.frame import SoilTracker, fit_soil, model_frame, spear_pixels
-    from ys3am_edge.geometry.stem import model_stem_pixels
+    from ys3am_edge.geometry.stem import GeometryParams, model_stem_pixels
     from ys3am_edge.sim.render import RenderSettings, render_frame
 
-    def fastest(fn):
+    def fastest(fn, *args):
         best = np.inf
         for _ in range(repeats):
             t0 = time.perf_counter()
-            fn()
+            fn(*args)
             best = min(best, (time.perf_counter() - t0) * 1e3)
         return best
 
@@ -80,25 +80,25 @@ def bench_geometry(frames: int = 20, seed: int = 2024, repeats: int = 3) -> dict
         rendered.append((f.labels, f.depth.astype(np.float32) * np.float32(0.001), f.intrinsics))
     per, alone, comp, soil_t, reuse_t = [], [], [], [], []
     reused = 0
+    params = GeometryParams()
     for labels, depth, intr in rendered:
-        soil_t.append(fastest(lambda: fit_soil(labels, depth, intr)))
+        soil_t.append(fastest(fit_soil, labels, depth, intr))
         soil = fit_soil(labels, depth, intr)
         tracker = SoilTracker()
         tracker.fit(labels, depth, intr)
-        reuse_t.append(fastest(lambda: tracker.fit(labels, depth, intr)))
+        reuse_t.append(fastest(tracker.fit, labels, depth, intr))
         reused += not tracker.last_refit
         spears = spear_pixels(labels)
         if not spears:
             continue
-        per.append(fastest(lambda: model_frame(labels, depth, intr, soil=soil)) / len(spears))
+        per += [fastest(model_frame, labels, depth, intr, params, soil) / len(spears)] * len(spears)
         for k, us, vs in spears:
-            alone.append(fastest(lambda: model_stem_pixels(k, us, vs, depth, intr, soil.plane,
-                                                           soil_points=soil.local_points)))
+            alone.append(fastest(model_stem_pixels, k, us, vs, depth, intr, soil.plane, params, soil.local_points))
             x0, x1, y0, y1 = int(us.min()), int(us.max()) + 1, int(vs.min()), int(vs.max()) + 1
             flat = (vs - y0) * (x1 - x0) + (us - x0)
             roi = np.zeros((y1 - y0, x1 - x0), np.uint8)
             roi.ravel()[flat] = 1
-            comp.append(fastest(lambda: complete_at(depth[y0:y1, x0:x1], roi, flat)))
+            comp.append(fastest(complete_at, depth[y0:y1, x0:x1], roi, flat))
     return {"frames": frames, "repeats": repeats, "spears": len(alone),
             "median_ms": float(np.median(per)), "p95_ms": float(np.percentile(per, 95)),
             "alone_median_ms": float(np.median(alone)), "alone_p95_ms": float(np.percentile(alone, 95)),
@@ -379,5 +379,25 @@ def loop_report(runs: list[dict], command: str) -> str:
                   "logged row's fps against the row without."]
     d = [r["detections_per_frame"]["mean"] for r in runs]
     lines += ["", f"Detections per frame: mean {rng(d)}; spears in view (truth) mean "
-              f"{r0['spears_in_view_mean']:.1f}.", ""]
+              f"{r0['spears_in_view_mean']:.1f}.", "", LOOP_DESIGN]
     return "\n".join(lines)
+
+
+LOOP_DESIGN = """## How the loop spends its time (the parts these figures measure)
+
+- **Perception** (`runtime/loop.py: perceive`): the detector (EfficientNet-Lite0 int8, 320 px, 2 ORT
+  threads) and the segmenter (one batch of 48 px crops, 2 threads). Masks stay in their crop
+  windows: the label image is written window by window and each spear's pixels are found in its
+  window (a full 640x480 mask per spear cost ~0.3 ms each time it was written or searched).
+- **Geometry** (`geometry/`): the soil plane (reused between frames while a check on a few
+  hundred soil pixels still fits it, `[geometry] soil_reuse`), then every spear's section model.
+- **Hand-over** (`runtime/sender.py`): targets go to the sender's thread; the loop never waits
+  for the bus (the client's acknowledgement wait and retries took up to 150 ms on the loop's
+  thread before). E-stop, link, target age and workspace are checked when a target goes out.
+- **Figures** (`runtime/stats.py`): one stats object, one lock; the status line, the metrics, the
+  summary and the field log read the same snapshot under the same names.
+- **Pipelining** (`run.pipeline`, `runtime/pipeline.py`): perception of frame t+1 on a second thread
+  while frame t is modelled. Measured here it is slower on this 2-core machine — both halves are
+  partly Python and hold the GIL, and ORT's threads and the geometry then share two cores — so the
+  default is off; on a machine with more cores it may pay (run this benchmark there).
+"""

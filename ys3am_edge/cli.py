@@ -788,7 +788,8 @@ def _cmd_bench(args) -> int:
         return 0
     if args.bench_command == "geometry":
         r = bench_geometry(args.frames, args.seed)
-        print(f"geometry, one core, {r['spears']} spears in {args.frames} frames (fastest of {r['repeats']} runs each):")
+        print(f"geometry, one core, {r['spears']} spears in {args.frames} frames "
+              f"(fastest of {r['repeats']} runs each):")
         print(f"  per spear in its frame (model_frame, soil given, / spears): median {r['median_ms']:.2f} ms, "
               f"p95 {r['p95_ms']:.2f} ms (goal <= 0.5 ms median)")
         print(f"  per spear alone (model_stem_pixels): median {r['alone_median_ms']:.2f} ms, p95 "
@@ -803,7 +804,7 @@ def _cmd_bench(args) -> int:
                      f"{args.seed} --out {args.out}` (true masks, simulated D435i depth, one core, every "
                      f"measurement run {r['repeats']} times and the fastest kept; {r['spears']} spears).\n\n"
                      "| step | median ms | p95 ms | goal |\n|---|---|---|---|\n"
-                     f"| per spear in its frame (model_frame with the soil given, / spears; over frames) | "
+                     f"| per spear in its frame (model_frame with the soil given, / the frame's spears) | "
                      f"{r['median_ms']:.2f} | {r['p95_ms']:.2f} | <= 0.5 ms median: {mark(r['median_ms'], 0.5)} |\n"
                      f"| per spear alone (model_stem_pixels; over spears) | {r['alone_median_ms']:.2f} | "
                      f"{r['alone_p95_ms']:.2f} | |\n"

@@ -166,7 +166,7 @@ class GeometryConfig:
                                range=(1, 100000))
     max_distance_m: float = _f(2.0, "depth beyond this is ignored (paper: 2 m)", range=(0.3, 10.0))
     completion_iterations: int = _f(8, "most 9x9 dilation rounds of the depth completion", range=(1, 100))
-    soil_reuse: bool = _f(False, "reuse the last soil plane while a check on a few hundred soil pixels still "
+    soil_reuse: bool = _f(True, "reuse the last soil plane while a check on a few hundred soil pixels still "
                           "fits it (refit when it fails): the soil plane is the largest per-frame geometry cost")
 
 

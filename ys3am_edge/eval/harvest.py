@@ -209,8 +209,8 @@ class _Tap:
         self.instances = instances
         return self.selector.choose(instances, *a, **kw)
 
-    def accepted(self, target):
-        self.selector.accepted(target)
+    def __getattr__(self, name):  # accepted, handed_over, released, hand_eye, ...: the selector's own
+        return getattr(self.selector, name)
 
 
 @dataclass
@@ -298,6 +298,9 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
                               tuple(float(x) for x in truth["gravity"]), odo)
                 number += 1
                 res = loop.process(frame)
+                # the controller's answers to this frame's targets before the next frame: a harvester
+                # whose arm cuts a spear before the camera sees that place again
+                arrived = res.arrived + loop.drain(5.0)
                 errors += res.error is not None
                 # verification: is an acknowledged spear still standing where it was cut? (the stub
                 # below the cut stays: only a stem taller than it counts)
@@ -314,8 +317,8 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
                         verified += not p.seen_again
                         not_verified += p.seen_again
                 spears = _truth_spears(truth, rot)
-                for target, outcome in res.outcomes:
-                    if outcome is None or outcome.attempts == 0:
+                for target, outcome in ((a.target, a.outcome) for a in arrived):
+                    if outcome.attempts == 0:
                         continue
                     v = score_target(target.position_m, spears, grade.min_length_m)
                     row = {"sequence": q, "frame": k, "kind": v.kind, "spear_id": v.spear_id, "error_m": v.error_m,
@@ -337,7 +340,8 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
                         pending.append(_Pending(_field(odo, target.position_m), max(1, rules.confirm_frames), row))
                 progress.update()
             pending_at_end += len(pending)  # cut in the last frames: too few frames left to verify
-            for key, n in loop.rejections.items():
+            loop.close()
+            for key, n in loop.stats.rejections.items():
                 rejections[key] = rejections.get(key, 0) + n
         finally:
             client.close()

@@ -49,20 +49,26 @@ def _fill_inverted(d: np.ndarray, mask_u8: np.ndarray, params: CompletionParams,
         eroded = cv2.erode(mask_u8, ELLIPSE3)
     if not cv2.countNonZero(eroded):  # a mask thinner than 3 px: use it as it is
         eroded = mask_u8
-    mask = mask_u8.view(bool)
-    seed = eroded.view(bool) & (d > 0) & (d < params.max_distance_m)
+    # Few, reused buffers: fresh large arrays cost page faults here, more than the arithmetic.
+    seed = np.greater(d, 0)
+    tmp = np.less(d, params.max_distance_m)
+    seed &= tmp
+    seed &= eroded.view(bool)
     # Isolated valid pixels inside a hole are flying pixels or near-range garbage, not depth: a
     # seed needs at least a fifth of its 5x5 neighbourhood valid too (5 of 25, counted in uint8).
     seed_u8 = seed.view(np.uint8)
     count = cv2.boxFilter(seed_u8, -1, (5, 5), normalize=False, borderType=cv2.BORDER_CONSTANT)
-    seed &= count >= 5
+    seed &= np.greater_equal(count, 5, out=tmp)
     n_seed = cv2.countNonZero(seed_u8)
     inv_max = np.float32(params.max_distance_m + 1.0)
     if n_seed == 0:
         return np.zeros(d.shape, np.float32), inv_max, 0
     # Work on inverted depth (0 = empty), so that dilation lets the nearest surface win.
-    inv = np.where(seed, inv_max - d, np.float32(0))
-    holes = mask & ~seed
+    inv = np.zeros(d.shape, np.float32)
+    np.subtract(inv_max, d, out=inv, where=seed)
+    holes = np.greater(mask_u8, seed_u8)  # in the mask, not a seed
+    grown = np.empty_like(inv)
+    take = tmp
     H, W = inv.shape
     y0, y1, x0, x1 = 0, H, 0, W
     for it in range(params.max_iterations):
@@ -75,19 +81,20 @@ def _fill_inverted(d: np.ndarray, mask_u8: np.ndarray, params: CompletionParams,
             y0, y1 = int(rows[0]), int(rows[-1]) + 1
             cols = np.flatnonzero(holes[y0:y1].any(axis=0))
             x0, x1 = int(cols[0]), int(cols[-1]) + 1
-            gy0, gx0 = max(y0 - 4, 0), max(x0 - 4, 0)
-            grown = cv2.dilate(inv[gy0:min(y1 + 4, H), gx0:min(x1 + 4, W)], ELLIPSE9)
-            grown = grown[y0 - gy0:y1 - gy0, x0 - gx0:x1 - gx0]
+            gy0, gy1, gx0, gx1 = max(y0 - 4, 0), min(y1 + 4, H), max(x0 - 4, 0), min(x1 + 4, W)
+            g = cv2.dilate(inv[gy0:gy1, gx0:gx1], ELLIPSE9, dst=grown[gy0:gy1, gx0:gx1])
+            g = g[y0 - gy0:y1 - gy0, x0 - gx0:x1 - gx0]
         else:
             if not holes.any():
                 break
-            grown = cv2.dilate(inv, ELLIPSE9)
-        hv = holes[y0:y1, x0:x1]
-        take = hv & (grown > 0)
-        if not take.any():
+            g = cv2.dilate(inv, ELLIPSE9, dst=grown)
+        hv, tk = holes[y0:y1, x0:x1], take[y0:y1, x0:x1]
+        np.greater(g, 0, out=tk)
+        tk &= hv
+        if not tk.any():
             break
-        np.copyto(inv[y0:y1, x0:x1], grown, where=take)
-        hv &= ~take
+        np.copyto(inv[y0:y1, x0:x1], g, where=tk)
+        hv ^= tk  # take is within the holes
     return inv, inv_max, n_seed
 
 
@@ -110,14 +117,15 @@ def complete_depth(depth_m: np.ndarray, mask: np.ndarray, params: CompletionPara
 def complete_at(depth_roi: np.ndarray, mask_u8: np.ndarray, flat: np.ndarray,
                 params: CompletionParams = CompletionParams()) -> tuple[np.ndarray, int]:
     """`complete_depth` read out at the mask pixels only (`flat`: their indices into the raveled
-    region), float64, 0 where nothing was filled: what the stem model needs, without the
+    region), float32, 0 where nothing was filled: what the stem model needs, without the
     full-region output. `depth_roi` and `mask_u8` (0/1, C-contiguous) span the mask's bounding box
     exactly."""
     inv, inv_max, n_seed = _fill_inverted(np.asarray(depth_roi, np.float32), mask_u8, params, tight=True)
     if n_seed == 0:
-        return np.zeros(len(flat)), 0
+        return np.zeros(len(flat), np.float32), 0
     got = inv.ravel()[flat]
-    return np.where(got > 0, inv_max - got, np.float32(0)).astype(np.float64), n_seed
+    np.subtract(inv_max, got, out=got, where=got > 0)  # back to depth; unfilled stays 0
+    return got, n_seed
 
 
 def ip_basic_fill_in_fast(depth_m: np.ndarray, max_depth: float = 2.0) -> np.ndarray:

@@ -1,4 +1,6 @@
-"""All spears of one frame: soil plane from the depth outside the masks, then each spear."""
+"""All spears of one frame: soil plane from the depth outside the masks, then each spear (their
+pixel-level steps batched, stem.model_stems_pixels). SoilTracker keeps the plane over frames while
+a cheap check says it still fits."""
 
 from __future__ import annotations
 
@@ -8,6 +10,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from ys3am_edge.geometry import single_thread as blas1
 from ys3am_edge.geometry.deproject import deproject
 from ys3am_edge.geometry.soil import fit_soil_plane
 from ys3am_edge.geometry.stem import GeometryParams, model_stem_pixels, model_stems_pixels, order_soil_points, rejected
@@ -46,7 +49,7 @@ def soil_points(depth_m: np.ndarray, masks_any: np.ndarray, intr: Intrinsics, st
     ok = near == 0
     ok &= dg > 0
     ok &= dg < max_distance_m
-    flat = np.flatnonzero(ok)
+    flat = ok.ravel().nonzero()[0]
     v, u = np.divmod(flat, ok.shape[1])
     return deproject(u * stride, v * stride, dg.ravel()[flat] if dg.flags.c_contiguous else dg[v, u], intr)
 
@@ -71,7 +74,7 @@ def _kth_pixels(mask: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None]
     rows = np.searchsorted(cum, pick, side="right")
     counts = per_row[rows]
     k = pick - (cum[rows] - counts)  # the k-th pixel of its row
-    flat = np.flatnonzero(mask[rows])  # the picked rows only, one after the other
+    flat = mask[rows].ravel().nonzero()[0]  # the picked rows only, one after the other
     at = flat[np.cumsum(counts) - counts + k]
     return (at - np.arange(len(rows)) * mask.shape[1]).astype(np.intp), rows.astype(np.intp)
 
@@ -103,7 +106,7 @@ def near_spears(points: np.ndarray, labels: np.ndarray, depth_m: np.ndarray, int
     pts_h = np.empty((4, len(points)), np.float32)
     pts_h[:3] = q.T
     pts_h[3] = 1.0
-    near = (lhs @ pts_h).max(axis=0) > np.einsum("ij,ij->i", q, q) - radius_m * radius_m
+    near = blas1.matmul_cols(lhs, pts_h).max(axis=0) > np.einsum("ij,ij->i", q, q) - radius_m * radius_m
     return points[near] if np.count_nonzero(near) >= 200 else points
 
 
@@ -111,12 +114,12 @@ def near_spears(points: np.ndarray, labels: np.ndarray, depth_m: np.ndarray, int
 class Soil:
     plane: np.ndarray | None
     rms_m: float
-    local_points: np.ndarray  # subsampled soil points for the stems' local soil height, sorted by x
+    local_points: np.ndarray  # subsampled soil points for the stems' local soil height, in cell order
 
 
 def _local(pts: np.ndarray) -> np.ndarray:
-    """Enough soil points for a local median, cheap to search: every k-th, ordered by x in 1 cm
-    bins (a spear looks only at the x band around its base)."""
+    """Enough soil points for a local median, cheap to search: every k-th, ordered by 5 cm (y, x)
+    cells (a spear looks only at the cells around its base)."""
     return order_soil_points(pts[:: max(len(pts) // 4000, 1)])
 
 
@@ -160,7 +163,7 @@ class SoilTracker:
         sample = pts[:: max(len(pts) // self.check_points, 1)]
         if not len(sample):
             return 0.0, float("inf")
-        res = sample @ plane[:3] + plane[3]
+        res = blas1.matmul(sample, plane[:3]) + plane[3]
         inl = res[np.abs(res) < self.inlier_m]
         return len(inl) / len(res), (float(np.median(inl)) if len(inl) else float("inf"))
 
@@ -207,13 +210,13 @@ def spear_pixels(labels: np.ndarray) -> list[tuple[int, np.ndarray, np.ndarray]]
         ids = np.flatnonzero(np.bincount(lab)).tolist()
     else:
         ids = np.unique(lab).tolist()
+    if len(ids) == 1:
+        return [(int(ids[0]), us, vs)]
     out = []
     for k in ids:
-        sel = lab == k
-        if len(ids) == 1:
-            out.append((int(k), us, vs))
-        elif sel.any():
-            out.append((int(k), us[sel], vs[sel]))
+        at = (lab == k).nonzero()[0]  # (the method: np.flatnonzero adds a wrapper and a ravel)
+        if len(at):
+            out.append((int(k), us[at], vs[at]))
     return out
 
 

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ys3am_edge.geometry import single_thread as blas1
+
 
 def fit_plane(points: np.ndarray, weight: np.ndarray | None = None) -> np.ndarray:
     """Least-squares plane through points (N,3) (those with `weight` 1, if given): the normal is the
@@ -17,8 +19,8 @@ def fit_plane(points: np.ndarray, weight: np.ndarray | None = None) -> np.ndarra
     ~10x slower."""
     w = np.ones(len(points)) if weight is None else weight
     n_pts = float(w.sum())
-    centre = (w @ points) / n_pts
-    scatter = (points * w[:, None]).T @ points - n_pts * np.outer(centre, centre)
+    centre = blas1.vecmat(w, points) / n_pts
+    scatter = blas1.weighted_scatter(points, w) - n_pts * np.outer(centre, centre)
     n = np.linalg.eigh(scatter)[1][:, 0]
     return np.array([*n, -float(n @ centre)])
 
@@ -58,14 +60,18 @@ def fit_soil_plane(points: np.ndarray, rng: np.random.Generator | None = None, i
     sub[:3] = pts[rng.choice(len(pts), sub.shape[1], replace=False)].T
     hyp = np.empty((len(n), 4), np.float32)
     hyp[:, :3], hyp[:, 3] = n, d
-    dist = hyp @ sub
+    dist = blas1.matmul(hyp, sub)
     np.abs(dist, out=dist)
     best = int(np.argmax(np.add.reduce((dist < inlier_m).view(np.uint8), axis=1, dtype=np.int32)))
     plane = np.array([*n[best], d[best]])
+    prev = None
     for _ in range(3):  # refine on the inliers of the full set
-        inl = np.abs(pts @ plane[:3] + plane[3]) < inlier_m
+        inl = np.abs(blas1.matmul(pts, plane[:3]) + plane[3]) < inlier_m
         if np.count_nonzero(inl) < 0.3 * len(pts):
             return None, float("nan")
+        if prev is not None and np.array_equal(inl, prev):
+            break  # the same inliers give the same plane again
         plane = fit_plane(pts, inl.astype(np.float64))
-    resid = (pts @ plane[:3] + plane[3])[inl]
+        prev = inl
+    resid = (blas1.matmul(pts, plane[:3]) + plane[3])[inl]
     return orient_up(plane), float(np.sqrt(np.mean(resid ** 2)))

@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from ys3am_edge.geometry import single_thread as blas1
 from ys3am_edge.geometry.completion import CompletionParams, complete_at
 from ys3am_edge.geometry.deproject import normalized_ray, normalized_rays
 from ys3am_edge.types import Intrinsics, Section, StemModel
@@ -106,28 +107,40 @@ def _top_eigen(cxx: float, cxy: float, cxz: float, cyy: float, cyz: float, czz: 
     product of two rows of C - lambda I (exact for a simple eigenvalue; a line's scatter has a large
     gap). None when the largest eigenvalue is (nearly) repeated: the caller asks np.linalg.eigh."""
     m = (cxx + cyy + czz) / 3.0
-    a0, d0, f0 = cxx - m, cyy - m, czz - m
+    a0 = cxx - m
+    d0 = cyy - m
+    f0 = czz - m
     p2 = (a0 * a0 + d0 * d0 + f0 * f0 + 2.0 * (cxy * cxy + cxz * cxz + cyz * cyz)) / 6.0
     if not p2 > 0.0:
         return None
     p = math.sqrt(p2)
-    det = a0 * (d0 * f0 - cyz * cyz) - cxy * (cxy * f0 - cyz * cxz) + cxz * (cxy * cyz - d0 * cxz)
-    r = min(max(det / (2.0 * p2 * p), -1.0), 1.0)
+    r = (a0 * (d0 * f0 - cyz * cyz) - cxy * (cxy * f0 - cyz * cxz) + cxz * (cxy * cyz - d0 * cxz)) / (2.0 * p2 * p)
+    if r > 1.0:
+        r = 1.0
+    elif r < -1.0:
+        r = -1.0
     lam = m + 2.0 * p * math.cos(math.acos(r) / 3.0)
-    x0, y0, z0 = cxx - lam, cxy, cxz
-    x1, y1, z1 = cxy, cyy - lam, cyz
-    x2, y2, z2 = cxz, cyz, czz - lam
-    best, vec = 0.0, None
-    for v in ((y0 * z1 - z0 * y1, z0 * x1 - x0 * z1, x0 * y1 - y0 * x1),
-              (y0 * z2 - z0 * y2, z0 * x2 - x0 * z2, x0 * y2 - y0 * x2),
-              (y1 * z2 - z1 * y2, z1 * x2 - x1 * z2, x1 * y2 - y1 * x2)):
-        n2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
-        if n2 > best:
-            best, vec = n2, v
-    if vec is None or not best > 1e-12 * (lam * lam) * (lam * lam):  # (float ** raises on overflow)
+    x0 = cxx - lam
+    y1 = cyy - lam
+    z2 = czz - lam
+    # the cross products of the rows of C - lambda I, pairwise; the longest is the best conditioned
+    ax, ay, az = cxy * cyz - cxz * y1, cxz * cxy - x0 * cyz, x0 * y1 - cxy * cxy
+    bx, by, bz = cxy * z2 - cxz * cyz, cxz * cxz - x0 * z2, x0 * cyz - cxy * cxz
+    cx, cy, cz = y1 * z2 - cyz * cyz, cyz * cxz - cxy * z2, cxy * cyz - y1 * cxz
+    na = ax * ax + ay * ay + az * az
+    nb = bx * bx + by * by + bz * bz
+    nc = cx * cx + cy * cy + cz * cz
+    if na >= nb and na >= nc:
+        best, vx, vy, vz = na, ax, ay, az
+    elif nb >= nc:
+        best, vx, vy, vz = nb, bx, by, bz
+    else:
+        best, vx, vy, vz = nc, cx, cy, cz
+    l2 = lam * lam
+    if not best > 1e-12 * l2 * l2:  # (float ** raises on overflow)
         return None
     s = 1.0 / math.sqrt(best)
-    return (vec[0] * s, vec[1] * s, vec[2] * s), lam
+    return (vx * s, vy * s, vz * s), lam
 
 
 def _linefit_small(x: list, y: list) -> tuple[float, float]:
@@ -174,7 +187,7 @@ class _Groups:
         b = self.bounds
         return [b[i + 1] - b[i] for i in range(self.n)]
 
-    def subset(self, mask: np.ndarray) -> "_Groups":
+    def subset(self, mask: np.ndarray) -> _Groups:
         """The groups of the points where `mask` (kept in order)."""
         if self.n == 1:
             return _Groups([int(np.count_nonzero(mask))])
@@ -215,9 +228,9 @@ def _moment_terms(X: np.ndarray) -> np.ndarray:
 def _moments(F: np.ndarray, grp: _Groups, weight: np.ndarray | None = None) -> list:
     """Per spear the sums of the moment terms F (optionally only where `weight` is 1)."""
     if grp.n == 1:
-        return [(np.ones(len(F)) @ F if weight is None else weight @ F).tolist()]  # (sum along axis 0 is slow)
+        return [blas1.vecmat(np.ones(len(F)) if weight is None else weight, F).tolist()]  # (sum along axis 0 is slow)
     oh = grp.onehot if weight is None else grp.onehot * weight
-    return (oh @ F).tolist()
+    return blas1.matmul(oh, F).tolist()
 
 
 def _axis(m: list) -> tuple[list, list, float]:
@@ -243,7 +256,7 @@ def _group_medians(values: np.ndarray, ids: np.ndarray, n: int) -> list:
     lo = values.min()
     span = 2.0 * (values.max() - lo)
     key = ids + (values - lo) / span if span > 0 else ids
-    v = values[np.argsort(key)].tolist()
+    v = values[key.argsort()].tolist()
     counts = np.bincount(ids, minlength=n).tolist()
     out, start = [], 0
     for c in counts:
@@ -322,7 +335,7 @@ def _sections(A: np.ndarray, s: np.ndarray, r: np.ndarray, grp: _Groups, which: 
         inside = (si >= E[0]) & (si <= E[n])
         if not inside.all():
             X, si, rk = X[inside], si[inside], rk[inside]
-        k = np.searchsorted(E, si, side="right") - 1
+        k = E.searchsorted(si, side="right") - 1
         np.minimum(k, n - 1, out=k)  # s == s_top
         combo = k
     else:
@@ -338,7 +351,8 @@ def _sections(A: np.ndarray, s: np.ndarray, r: np.ndarray, grp: _Groups, which: 
     L = len(combo)
     onehot = np.zeros((G * n, L))
     onehot[combo, np.arange(L)] = 1.0
-    mom = (onehot @ _moment_terms(X - (centre[which[0]] if G == 1 else np.asarray(centre)[which][gi]))).tolist()
+    origin = centre[which[0]] if G == 1 else np.asarray(centre)[which][gi]
+    mom = blas1.matmul(onehot, _moment_terms(X - origin)).tolist()
     cen_all, dir_all, rmse_all = [], [], []
     for j in range(G * n):
         w, i = which[j // n], j % n
@@ -388,7 +402,7 @@ def _sections(A: np.ndarray, s: np.ndarray, r: np.ndarray, grp: _Groups, which: 
     np.multiply(rk, use, out=terms[:, 3])
     np.multiply(si, terms[:, 3], out=terms[:, 4])
     radii = []
-    for j, (c, S1, S2, R1, SR) in enumerate((onehot @ terms).tolist()):
+    for j, (c, S1, S2, R1, SR) in enumerate(blas1.matmul(onehot, terms).tolist()):
         den = c * S2 - S1 * S1
         if c >= 3 and abs(den) > 1e-18:
             slope = (c * SR - S1 * R1) / den
@@ -456,13 +470,18 @@ def _soil_keys(points: np.ndarray) -> np.ndarray:
     return _cell(points[:, 1]) * 128 + _cell(points[:, 0])
 
 
+_SOIL_INDEX: tuple = (lambda: None, None, None)  # (weakref to the points, their cells, points in that order)
+
+
 def order_soil_points(points: np.ndarray) -> np.ndarray:
     """Soil points ordered by their (y, x) cell (a stable counting sort of small ints, not a float
-    sort): what `_soil_index` expects, so fit_soil's points need no sorting here."""
-    return points[np.argsort(_soil_keys(points), kind="stable")]
-
-
-_SOIL_INDEX: tuple = (lambda: None, None, None)  # (weakref to the points, their cells, points in that order)
+    sort), and remembered as `_soil_index`'s current array: the frame's stems then find it ready."""
+    global _SOIL_INDEX
+    keys = _soil_keys(points)
+    order = np.argsort(keys, kind="stable")
+    out = np.ascontiguousarray(points[order], np.float64)
+    _SOIL_INDEX = (weakref.ref(out), keys[order], out)
+    return out
 
 
 def _soil_index(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -507,18 +526,18 @@ def _local_soil(points: np.ndarray, guesses: list, radius: float, n_up: np.ndarr
             owner.append(i)
     if not lo_k:
         return [None] * G
-    lo = np.searchsorted(keys, lo_k, side="left").tolist()
-    hi = np.searchsorted(keys, hi_k, side="right").tolist()
+    lo = keys.searchsorted(lo_k, side="left").tolist()
+    hi = keys.searchsorted(hi_k, side="right").tolist()
     lens = [b - a for a, b in zip(lo, hi)]
     band = np.concatenate([pts[a:b] for a, b in zip(lo, hi)]) if len(lo) > 1 else pts[lo[0]:hi[0]]
     if G == 1:
         dd = band - g[0]
         near = band[np.einsum("ij,ij->i", dd, dd) < radius * radius]
-        return [_median(near @ n_up + pd) if len(near) >= min_points else None]
+        return [_median(blas1.matmul(near, n_up) + pd) if len(near) >= min_points else None]
     gid = np.repeat(np.array(owner), lens)
     dd = band - g[gid]
     inside = np.einsum("ij,ij->i", dd, dd) < radius * radius
-    h = band[inside] @ n_up + pd
+    h = blas1.matmul(band[inside], n_up) + pd
     gid = gid[inside]
     counts = np.bincount(gid, minlength=G).tolist()
     med = _group_medians(h, gid, G)
@@ -537,12 +556,13 @@ def model_stems_pixels(spears: list, depth_m: np.ndarray, intr: Intrinsics, plan
                        n_sections: int | None = None) -> list[StemModel]:
     """`model_stem_pixels` for several spears of one frame, `spears` a list of (stem_id, us, vs):
     the same models, but the pixel-level steps (2D axis, bins, bin medians, ridge points) run once
-    over all spears' pixels, since numpy's cost per call, not per pixel, dominates at a spear's
-    size. The completion and the per-spear fits stay per spear."""
+    over all spears' pixels and the point-level ones (lines, sections, taper, local soil) once over
+    all spears' points, since numpy's cost per call, not per element, dominates at a spear's size.
+    The completion and the scalar decisions stay per spear."""
     H, W = depth_m.shape
     out: list = [None] * len(spears)
     plane_ok = plane is not None and bool(np.all(np.isfinite(plane)))
-    live = []  # (slot, stem_id, us, vs, z, zpos)
+    live = []  # (slot, stem_id, us, vs, z)
     for slot, (stem_id, us, vs) in enumerate(spears):
         n_px = len(us)
         if n_px == 0:
@@ -575,11 +595,10 @@ def model_stems_pixels(spears: list, depth_m: np.ndarray, intr: Intrinsics, plan
         # The 2D analysis (bins, widths, the mask's far end) uses every mask pixel; depth only where
         # the completion reached (a spear in another object's stereo shadow can lack it for most of
         # its length, and its mask still says where it goes).
-        zpos = z > 0
-        if int(np.count_nonzero(zpos)) < params.min_depth_pixels:
+        if np.count_nonzero(z) < params.min_depth_pixels:  # (z >= 0)
             out[slot] = rejected(stem_id, "too_few_depth")
             continue
-        live.append((slot, stem_id, us, vs, z, zpos))
+        live.append((slot, stem_id, us, vs, z))
     if not live:
         return out
     plane = np.asarray(plane, np.float64)
@@ -590,7 +609,7 @@ def model_stems_pixels(spears: list, depth_m: np.ndarray, intr: Intrinsics, plan
         px0.append(px0[-1] + c)  # each spear's pixels px0[i]:px0[i + 1]
     N = px0[-1]
     if S == 1:
-        _, _, us_a, vs_a, z_a, zpos_a = live[0]
+        _, _, us_a, vs_a, z_a = live[0]
 
         def rep(a):  # a per-spear value at each of its pixels (a scalar broadcasts)
             return a[0]
@@ -598,11 +617,10 @@ def model_stems_pixels(spears: list, depth_m: np.ndarray, intr: Intrinsics, plan
         us_a = np.concatenate([x[2] for x in live])
         vs_a = np.concatenate([x[3] for x in live])
         z_a = np.concatenate([x[4] for x in live])
-        zpos_a = z_a > 0
         cnt_a = np.array(counts)
 
         def rep(a):
-            return np.repeat(a, cnt_a)
+            return a.repeat(cnt_a)
 
     # 2D principal axis of each spear and bins along it: each spear's 2x2 scatter and rotation are
     # one small product on its slice of the stacked, centred coordinates.
@@ -615,11 +633,11 @@ def model_stems_pixels(spears: list, depth_m: np.ndarray, intr: Intrinsics, plan
     n2x, n2y, i_min, i_max, smin = [], [], [], [], []
     for i in range(S):
         q = Q[:, px0[i]:px0[i + 1]]
-        (suu, suv), (_, svv) = (q @ q.T).tolist()
+        (suu, suv), (_, svv) = blas1.gram(q).tolist()
         x, y = _minor_axis_2d(suu, suv, svv)
         n2x.append(x)
         n2y.append(y)
-        np.matmul(np.array([[y, -x], [x, y]]), q, out=ST[:, px0[i]:px0[i + 1]])  # rows: along e, across
+        ST[:, px0[i]:px0[i + 1]] = blas1.matmul_cols(np.array([[y, -x], [x, y]]), q)  # rows: along e, across
         part = ST[0, px0[i]:px0[i + 1]]
         a, b = int(part.argmin()), int(part.argmax())
         i_min.append(a)
@@ -641,19 +659,19 @@ def model_stems_pixels(spears: list, depth_m: np.ndarray, intr: Intrinsics, plan
     tc = 0.5 * (tmin + tmax)
     width_px = cnt / params.bin_px
     band = np.maximum(1.0, 0.25 * width_px)
-    central = (np.abs(t_px - tc[b]) <= band[b]) & zpos_a
+    central = (np.abs(t_px - tc[b]) <= band[b]) & (z_a > 0)
     # Median depth of each bin's central band: one sort of bin * 4 + depth (depth < 4 m and float32,
     # so the sum is exact in float64 and orders by bin, then depth), the other pixels sorted last
     # (cheaper than compacting them out with a random mask).
     key = np.sort(np.where(central, b * 4.0 + z_a, np.inf))
     ccnt = np.bincount(b, central, NB).astype(np.intp)
-    starts = np.cumsum(ccnt) - ccnt
+    starts = ccnt.cumsum() - ccnt
     ccnt[off[:-1]] = 0  # end bins are partial
     ccnt[off[1:] - 1] = 0
-    idx = np.flatnonzero(ccnt)
+    idx = ccnt.nonzero()[0]
     st, cc = starts[idx], ccnt[idx]
     zg = 0.5 * ((key[st + (cc - 1) // 2] - 4.0 * idx) + (key[st + cc // 2] - 4.0 * idx))
-    bin0 = np.searchsorted(idx, off).tolist()  # each spear's good bins bin0[i]:bin0[i + 1] of idx
+    bin0 = idx.searchsorted(off).tolist()  # each spear's good bins bin0[i]:bin0[i + 1] of idx
     if S == 1:
         def per_bin(a):
             return a[0]
@@ -662,7 +680,7 @@ def model_stems_pixels(spears: list, depth_m: np.ndarray, intr: Intrinsics, plan
         nbin = np.diff(bin0)
 
         def per_bin(a):
-            return np.repeat(a, nbin)
+            return a.repeat(nbin)
         local = idx - per_bin(off[:-1])
     s_c = per_bin(smin_a) + (local + 0.5) * params.bin_px
     tci = tc[idx]
@@ -679,7 +697,7 @@ def model_stems_pixels(spears: list, depth_m: np.ndarray, intr: Intrinsics, plan
     r = 0.5 * wi * zg * mb
     r = 0.5 * wi * (zg + r) * mb  # the silhouette is at the axis' depth
     items, slots, rows = [], [], []
-    for i, (slot, stem_id, us, vs, _, _) in enumerate(live):
+    for i, (slot, stem_id, us, vs, _) in enumerate(live):
         if nb[i] < 4:
             out[slot] = rejected(stem_id, "too_short")
             continue
@@ -748,7 +766,7 @@ def _finish_batch(items: list, P: np.ndarray, r: np.ndarray, s_c: np.ndarray, gr
     ma = [a / c for a, c in zip(gk.sums(s_ax), counts)]
     tdot = gk.sums((s2 - gk.spread(m2)) * (s_ax - gk.spread(ma)))
     step_abs = np.abs(s_ax[1:] - s_ax[:-1])
-    cum = [0.0, *np.cumsum(step_abs).tolist()]
+    cum = [0.0, *step_abs.cumsum().tolist()]
     s2l, sal = s2.tolist(), s_ax.tolist()
     st = []  # per spear: top_up, s_top, far pixel, i_end, ax_min, ax_max
     lo_thr = []
@@ -855,7 +873,7 @@ def _finish_batch(items: list, P: np.ndarray, r: np.ndarray, s_c: np.ndarray, gr
             # The centreline near the end, from the full bins next to it (the end bin itself is cut
             # obliquely by the soil line and would pull the centre sideways). The end pixel is in the
             # first or the last bin, so its neighbours are the next filled bins on one side.
-            filled_bins = np.flatnonzero(cnt)
+            filled_bins = cnt.nonzero()[0]
             near_end = filled_bins[1:7] if top_up else filled_bins[::-1][1:7]
             if len(near_end) >= 3:
                 slope, icpt = _linefit_small([smin + (j + 0.5) * params.bin_px for j in near_end.tolist()],
@@ -929,9 +947,9 @@ def _finish_batch(items: list, P: np.ndarray, r: np.ndarray, s_c: np.ndarray, gr
         active = list(fit_set)
         for _ in range(3):
             if G == 1:
-                sums = [(sel.astype(np.float64) @ terms).tolist()]
+                sums = [blas1.vecmat(sel.astype(np.float64), terms).tolist()]
             else:
-                sums = ((gk.onehot * sel) @ terms).tolist()
+                sums = blas1.matmul(gk.onehot * sel, terms).tolist()
             line_a, line_b = [0.0] * G, [0.0] * G
             for i in active:
                 c, sx, sy, sxx, sxy = sums[i]

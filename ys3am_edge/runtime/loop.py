@@ -304,11 +304,12 @@ class HarvestLoop:
                                  status=status, reason=reason, attempts=attempts, rtt_ms=rtt_ms, **extra)
 
     # --- the end ------------------------------------------------------------------------------
-    def drain(self, timeout: float = 1.0) -> None:
-        """Wait (up to `timeout`) for the outcomes of the targets handed over, and take them."""
+    def drain(self, timeout: float = 1.0) -> list:
+        """Wait (up to `timeout`) for the outcomes of the targets handed over, and take them (the
+        `Sent` outcomes that came, as `collect_outcomes` returns them)."""
         if self.sender is not None:
             self.sender.drain(timeout)
-        self.collect_outcomes()
+        return self.collect_outcomes()
 
     def close(self) -> None:
         """Stop the perception worker and the sender (nothing more goes to the bus from here)."""
