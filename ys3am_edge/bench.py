@@ -280,12 +280,11 @@ def bench_loop(frames: int = 60, max_spears: int = 10, seed: int = 3000, live_se
         out["detections_per_frame"] = {"mean": float(np.mean(dets)), "max": int(np.max(dets))}
         out["spears_in_view_mean"] = float(np.mean([len(p[4]["spears"]) for p in pool]))
         if live_seconds:
-            from ys3am_edge.camera.base import LatestFrame
-            from ys3am_edge.camera.simulated import SimulatedSource
-
             import shutil
             import tempfile
 
+            from ys3am_edge.camera.base import LatestFrame
+            from ys3am_edge.camera.simulated import SimulatedSource
             from ys3am_edge.fieldlog import FieldLog
 
             for key, pipeline, logged in (("live_30fps", False, False), ("live_30fps_pipelined", True, False),

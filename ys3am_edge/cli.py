@@ -506,83 +506,16 @@ def _cmd_train(args) -> int:
 
 def _cmd_export(args) -> int:
     try:
-        from ys3am_edge.train.export import (
-            ATTRIBUTION,
-            BACKBONE_PROVENANCE,
-            CONTRACT,
-            export_onnx,
-            load_checkpoint,
-            quantize_int8,
-            write_card,
-        )
+        from ys3am_edge.train.export import export_detector_models, export_segmenter_models
     except ImportError as err:
         raise UserError(f"export: needs the `train` extra ({err}); pip install torch==2.13.0") from None
-    from ys3am_edge.data import read_any
-
     if not args.checkpoint.exists():
         raise UserError(f"--checkpoint {args.checkpoint}: no such file")
     if args.export_command == "segmenter":
-        import torch
-
-        from ys3am_edge.train.export import quantize_segmenter_int8
-        from ys3am_edge.train.segmenter import export_segmenter
-
-        fp32, int8 = Path(f"{args.out}-fp32.onnx"), Path(f"{args.out}-int8.onnx")
-        seg_cfg = torch.load(args.checkpoint, weights_only=False).get("config", {})
-        crop = seg_cfg.get("crop", 64)
-        context = bool(seg_cfg.get("context", False))
-        export_segmenter(args.checkpoint, fp32)
-        decomposed = Path(f"{args.out}-fp32.int8src.onnx")
-        export_segmenter(args.checkpoint, decomposed, int8_friendly=True)
-        try:
-            n = quantize_segmenter_int8(decomposed, int8, args.calib, args.calib_crops, crop, context)
-        finally:
-            decomposed.unlink(missing_ok=True)
-        rep = args.checkpoint.parent / "report.json"
-        common = {"model": "box-prompted segmenter", "input_size": crop, "classes": ["asparagus_spear"],
-                  "contract": {"input": f"[B, {5 if context else 4}, {crop}, {crop}]: RGB crop of the box grown by "
-                               "15 % (at least 3 px), resized, in [0, 1], plus a channel that is 1 inside the box"
-                               + (" and one that is 1 inside the frame's other boxes" if context else ""),
-                               "output": f"[B, 1, {crop}, {crop}] mask probabilities; resize to the crop and paste"},
-                  "training_config": seg_cfg,
-                  "training": {"data": args.data_note or "see train.log", "attribution": ATTRIBUTION},
-                  "metrics": {"validation_at_training": json.loads(rep.read_text()) if rep.exists() else {}}}
-        write_card(fp32, precision="fp32", **common)
-        write_card(int8, precision=f"int8 static QDQ, per-channel, MinMax on {n} crops", **common)
-        print(f"wrote {fp32} and {int8} with their model cards")
-        return 0
-    model, cfg = load_checkpoint(args.checkpoint)
-    size = args.size or cfg["size"]
-    if size % 32:
-        raise UserError(f"export: --size {size} must be a multiple of 32")
-    fp32 = Path(f"{args.out}-fp32.onnx")
-    int8 = Path(f"{args.out}-int8.onnx")
-    # fp32 keeps HardSwish as one op (ORT fuses it into the convolution); the int8 copy is quantized
-    # from the same weights written as x * clip(x + 3, 0, 6) / 6, which stays int8 end to end.
-    export_onnx(model, size, fp32, int8_friendly=False)
-    decomposed = Path(f"{args.out}-fp32.int8src.onnx")
-    export_onnx(model, size, decomposed, int8_friendly=True)
-    imgs = [s.image for s in read_any(args.calib).samples]
-    imgs = imgs[:: max(len(imgs) // args.calib_images, 1)][: args.calib_images]
-    try:
-        quantize_int8(decomposed, int8, imgs, size)
-    finally:
-        decomposed.unlink(missing_ok=True)
-    report = {}
-    rep = args.checkpoint.parent / "report.json"
-    if rep.exists():
-        report = json.loads(rep.read_text())
-    arch = cfg.get("arch", "lite")
-    common = {"model": (f"YS3AM-Lite0 detector (EfficientNet-Lite0 backbone, {cfg.get('act', 'hardswish')} neck)"
-                        if arch == "lite0" else f"YS3AM-lite detector ({cfg.get('act', 'hardswish')})"),
-              "input_size": size, "classes": ["asparagus_spear"], "contract": CONTRACT,
-              "training": {"config": cfg, "data": args.data_note or "see train.log", "attribution": ATTRIBUTION},
-              "metrics": {"validation_at_training": report}}
-    if arch == "lite0":
-        common["provenance"] = BACKBONE_PROVENANCE
-    write_card(fp32, precision="fp32", **common)
-    write_card(int8, precision="int8 static QDQ, per-channel weights, MinMax calibration on "
-               f"{len(imgs)} training images; HardSwish as Add/Clip/Mul (QLinearAdd, QLinearMul)", **common)
+        fp32, int8 = export_segmenter_models(args.checkpoint, args.out, args.calib, args.calib_crops, args.data_note)
+    else:
+        fp32, int8 = export_detector_models(args.checkpoint, args.out, args.calib, args.calib_images, args.size,
+                                            args.data_note)
     print(f"wrote {fp32} and {int8} with their model cards")
     return 0
 

@@ -168,3 +168,76 @@ def quantize_segmenter_int8(fp32: Path, out: Path, calib_data: str, n: int, crop
     # Symbolic shape inference cannot follow the dynamic batch through Resize; ONNX's own does.
     _quantize_static(fp32, out, _Reader("crops", lambda: iter(crops)), exclude_tail=False, skip_symbolic=True)
     return len(crops)
+
+
+def _int8_from_decomposed(out: str, export, quantize):
+    """Write the int8-friendly graph (HardSwish as Add/Clip/Mul) to a temporary ONNX beside the
+    outputs, quantize it, and remove it whatever happens: the fp32 file keeps the fused op."""
+    decomposed = Path(f"{out}-fp32.int8src.onnx")
+    export(decomposed)
+    try:
+        return quantize(decomposed)
+    finally:
+        decomposed.unlink(missing_ok=True)
+
+
+def _training_report(checkpoint: Path) -> dict:
+    rep = Path(checkpoint).parent / "report.json"
+    return json.loads(rep.read_text()) if rep.exists() else {}
+
+
+def export_detector_models(checkpoint: Path, out: str, calib: str, calib_images: int, size: int | None = None,
+                           data_note: str | None = None) -> tuple[Path, Path]:
+    """`OUT-fp32.onnx` and `OUT-int8.onnx` of a detector checkpoint, each with its model card."""
+    from ys3am_edge.data import read_any
+    from ys3am_edge.errors import UserError
+
+    model, cfg = load_checkpoint(checkpoint)
+    size = size or cfg["size"]
+    if size % 32:
+        raise UserError(f"export: --size {size} must be a multiple of 32")
+    fp32, int8 = Path(f"{out}-fp32.onnx"), Path(f"{out}-int8.onnx")
+    # fp32 keeps HardSwish as one op (ORT fuses it into the convolution); the int8 copy is quantized
+    # from the same weights written as x * clip(x + 3, 0, 6) / 6, which stays int8 end to end.
+    export_onnx(model, size, fp32, int8_friendly=False)
+    imgs = [s.image for s in read_any(calib).samples]
+    imgs = imgs[:: max(len(imgs) // calib_images, 1)][:calib_images]
+    _int8_from_decomposed(out, lambda p: export_onnx(model, size, p, int8_friendly=True),
+                          lambda p: quantize_int8(p, int8, imgs, size))
+    arch = cfg.get("arch", "lite")
+    common = {"model": (f"YS3AM-Lite0 detector (EfficientNet-Lite0 backbone, {cfg.get('act', 'hardswish')} neck)"
+                        if arch == "lite0" else f"YS3AM-lite detector ({cfg.get('act', 'hardswish')})"),
+              "input_size": size, "classes": ["asparagus_spear"], "contract": CONTRACT,
+              "training": {"config": cfg, "data": data_note or "see train.log", "attribution": ATTRIBUTION},
+              "metrics": {"validation_at_training": _training_report(checkpoint)}}
+    if arch == "lite0":
+        common["provenance"] = BACKBONE_PROVENANCE
+    write_card(fp32, precision="fp32", **common)
+    write_card(int8, precision="int8 static QDQ, per-channel weights, MinMax calibration on "
+               f"{len(imgs)} training images; HardSwish as Add/Clip/Mul (QLinearAdd, QLinearMul)", **common)
+    return fp32, int8
+
+
+def export_segmenter_models(checkpoint: Path, out: str, calib: str, calib_crops: int,
+                            data_note: str | None = None) -> tuple[Path, Path]:
+    """`OUT-fp32.onnx` and `OUT-int8.onnx` of a segmenter checkpoint, each with its model card."""
+    from ys3am_edge.train.segmenter import export_segmenter
+
+    fp32, int8 = Path(f"{out}-fp32.onnx"), Path(f"{out}-int8.onnx")
+    seg_cfg = torch.load(checkpoint, weights_only=False).get("config", {})
+    crop = seg_cfg.get("crop", 64)
+    context = bool(seg_cfg.get("context", False))
+    export_segmenter(checkpoint, fp32)
+    n = _int8_from_decomposed(out, lambda p: export_segmenter(checkpoint, p, int8_friendly=True),
+                              lambda p: quantize_segmenter_int8(p, int8, calib, calib_crops, crop, context))
+    common = {"model": "box-prompted segmenter", "input_size": crop, "classes": ["asparagus_spear"],
+              "contract": {"input": f"[B, {5 if context else 4}, {crop}, {crop}]: RGB crop of the box grown by "
+                           "15 % (at least 3 px), resized, in [0, 1], plus a channel that is 1 inside the box"
+                           + (" and one that is 1 inside the frame's other boxes" if context else ""),
+                           "output": f"[B, 1, {crop}, {crop}] mask probabilities; resize to the crop and paste"},
+              "training_config": seg_cfg,
+              "training": {"data": data_note or "see train.log", "attribution": ATTRIBUTION},
+              "metrics": {"validation_at_training": _training_report(checkpoint)}}
+    write_card(fp32, precision="fp32", **common)
+    write_card(int8, precision=f"int8 static QDQ, per-channel, MinMax on {n} crops", **common)
+    return fp32, int8
