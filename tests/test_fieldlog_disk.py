@@ -272,6 +272,7 @@ def test_a_run_started_on_a_full_disk_runs_without_a_log_and_exits_0(tmp_path):
                             "--summary-json", str(summary)], capture_output=True, text=True, timeout=180, cwd=REPO)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "WITHOUT a field log" in r.stderr and "Traceback" not in r.stderr
+    assert "FIELD LOG PAUSED" in r.stdout  # the status line says so too
     s = json.loads(summary.read_text())
     assert s["frames"] > 0 and s["errors"]["fieldlog_paused"] >= 1
     assert s["fieldlog_status"]["state"] == "closed" and s["fieldlog_status"]["files"] == []

@@ -181,7 +181,7 @@ def run(cfg: Config, duration_s: float | None = None, summary_json: Path | None 
             stalled = isinstance(frames, LatestFrame) and frames.stalled_s > stall_limit
             if not stalled:
                 notifier.watchdog()
-            text = status.maybe(loop, client, time.monotonic() - t_start, stalled)
+            text = status.maybe(loop, client, time.monotonic() - t_start, stalled, flog.state)
             if text:
                 notifier.status(text)
             if metrics is not None:
@@ -267,7 +267,7 @@ class _StatusLine:
         self._frames = 0
         self._t = time.monotonic()
 
-    def maybe(self, loop, client, elapsed: float, stalled: bool) -> str | None:
+    def maybe(self, loop, client, elapsed: float, stalled: bool, log_state: str = "writing") -> str | None:
         now = time.monotonic()
         if now < self.next:
             return None
@@ -277,7 +277,8 @@ class _StatusLine:
         fps = (frames - self._frames) / max(now - self._t, 1e-6)
         self._frames, self._t = frames, now
         link = "e-stop" if client.estop_latched else ("up" if client.link_up else "DOWN")
-        text = snap.status_text(fps) + f" | link {link}" + (" | CAPTURE STALLED" if stalled else "")
+        log = {"paused": " | FIELD LOG PAUSED", "images_paused": " | field log: images paused"}.get(log_state, "")
+        text = snap.status_text(fps) + f" | link {link}" + (" | CAPTURE STALLED" if stalled else "") + log
         self.count += 1
         if self.tty:
             self.out.write("\r" + text + "   ")
