@@ -583,9 +583,9 @@ class FieldLog:
             self._pause(f"{'cannot open a log file' if opening else 'write failed'}: {err.strerror or err}")
 
     def _pause(self, why: str, at_start: bool = False) -> None:
-        self.state = "paused"
+        self._problems["fieldlog_paused"] += 1  # counted before the state says so: a reader of both agrees
         self._paused_since = time.monotonic()
-        self._problems["fieldlog_paused"] += 1
+        self.state = "paused"
         if at_start:
             self._log(f"field log: cannot start ({why}); running WITHOUT a field log until space returns at "
                       f"{self.root} (targets and events are held in memory meanwhile)")

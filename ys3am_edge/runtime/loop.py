@@ -127,7 +127,15 @@ class HarvestLoop:
 
     @property
     def errors(self) -> dict:
+        self._log_problems()
         return dict(self.stats.errors)
+
+    def _log_problems(self) -> None:
+        """The field log's own counts (a paused log, dropped records) mirrored into the errors; a log
+        can pause between frames, so this is asked again whenever the errors are read."""
+        if self.fieldlog is not None:
+            for reason, n in self.fieldlog.problems().items():  # absolute counts
+                self.stats.set_error(reason, n)
 
     @property
     def rate(self):
@@ -207,8 +215,7 @@ class HarvestLoop:
             # queues references (and a copy of color/depth); all encoding is on the log's thread
             self.fieldlog.frame(frame, res, dets, instances, labels, choice, geo.soil_plane,
                                 getattr(self.selector, "hand_eye", None), self.frames_skipped)
-            for reason, n in self.fieldlog.problems().items():  # absolute counts: a paused log shows in errors
-                self.stats.set_error(reason, n)
+            self._log_problems()
         return res
 
     def _stage_failed(self, res: StepResult, stage: str, err: Exception, frame: Frame) -> None:
@@ -227,6 +234,7 @@ class HarvestLoop:
     def collect_outcomes(self) -> list:
         """What the sender and the controller said since the last call: counters, the selector's
         memory of sent spears, the field log's target records, a full controller's hold."""
+        self._log_problems()
         if self.sender is None:
             return []
         arrived = self.sender.take_outcomes()
@@ -320,4 +328,5 @@ class HarvestLoop:
 
     def summary(self, elapsed_s: float) -> dict:
         self.drain(0.5)
+        self._log_problems()
         return self.stats.snapshot(elapsed_s).to_summary()
