@@ -396,7 +396,9 @@ LOOP_DESIGN = """## How the loop spends its time (the parts these figures measur
 - **Figures** (`runtime/stats.py`): one stats object, one lock; the status line, the metrics, the
   summary and the field log read the same snapshot under the same names.
 - **Pipelining** (`run.pipeline`, `runtime/pipeline.py`): perception of frame t+1 on a second thread
-  while frame t is modelled. Measured here it is slower on this 2-core machine — both halves are
-  partly Python and hold the GIL, and ORT's threads and the geometry then share two cores — so the
-  default is off; on a machine with more cores it may pay (run this benchmark there).
+  while frame t is modelled. On this 2-core machine it raises live throughput a little (fewer frames
+  skipped) but every stage runs slower — both halves are partly Python and hold the GIL, and ORT's
+  threads and the geometry share two cores — so the latency from capture to target is worse (p95
+  ~10–15 ms more). A target's age is a cut-point error on a moving machine, so the default is off;
+  on a machine with more cores it may pay (run this benchmark there).
 """
