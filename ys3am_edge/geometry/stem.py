@@ -233,8 +233,9 @@ def _moments(F: np.ndarray, grp: _Groups, weight: np.ndarray | None = None) -> l
     return blas1.matmul(oh, F).tolist()
 
 
-def _axis(m: list) -> tuple[list, list, float]:
-    """Centre, unit principal direction and its eigenvalue of the points of one moments row."""
+def _axis(m: list) -> tuple[list, list, float, float]:
+    """Centre, unit principal direction, its eigenvalue and the total scatter (the trace) of the
+    points of one moments row."""
     c0 = m[0]
     mx, my, mz = m[1] / c0, m[2] / c0, m[3] / c0
     cxx, cxy, cxz = m[4] - m[1] * mx, m[5] - m[1] * my, m[6] - m[1] * mz
@@ -242,8 +243,8 @@ def _axis(m: list) -> tuple[list, list, float]:
     got = _top_eigen(cxx, cxy, cxz, cyy, cyz, czz)
     if got is None:
         w, v = np.linalg.eigh(np.array([[cxx, cxy, cxz], [cxy, cyy, cyz], [cxz, cyz, czz]]))
-        return [mx, my, mz], v[:, -1].tolist(), float(w[-1])
-    return [mx, my, mz], list(got[0]), got[1]
+        return [mx, my, mz], v[:, -1].tolist(), float(w[-1]), cxx + cyy + czz
+    return [mx, my, mz], list(got[0]), got[1], cxx + cyy + czz
 
 
 def _group_medians(values: np.ndarray, ids: np.ndarray, n: int) -> list:
@@ -280,7 +281,7 @@ def _robust_lines(p: np.ndarray, grp: _Groups, floor_m: float) -> tuple[list, li
         mom = _moments(F, grp, keep if it else None)
         for i in range(n):
             if active[i]:
-                cen[i], dirs[i], _ = _axis(mom[i])
+                cen[i], dirs[i], _, _ = _axis(mom[i])
         q = p - grp.spread(cen)
         t = grp.rowdot(q, dirs)
         # distance from the line, |q x d|, as sqrt(|q|^2 - (q.d)^2): r is ~1 mm against |q| <~ 0.1 m,
@@ -365,14 +366,7 @@ def _sections(A: np.ndarray, s: np.ndarray, r: np.ndarray, grp: _Groups, which: 
             dir_all.append(list(dl))
             rmse_all.append(math.nan)
             continue
-        mx, my, mz = m[1] / c0, m[2] / c0, m[3] / c0
-        cxx, cxy, cxz = m[4] - m[1] * mx, m[5] - m[1] * my, m[6] - m[1] * mz
-        cyy, cyz, czz = m[7] - m[2] * my, m[8] - m[2] * mz, m[9] - m[3] * mz
-        got = _top_eigen(cxx, cxy, cxz, cyy, cyz, czz)
-        if got is None:
-            ew, ev = np.linalg.eigh(np.array([[cxx, cxy, cxz], [cxy, cyy, cyz], [cxz, cyz, czz]]))
-            got = (tuple(ev[:, -1].tolist()), float(ew[-1]))
-        (lx, ly, lz), lam = got
+        (mx, my, mz), (lx, ly, lz), lam, trace = _axis(m)
         sg = lx * dl[0] + ly * dl[1] + lz * dl[2]
         sg = 1.0 if sg > 0 else (-1.0 if sg < 0 else 0.0)
         lx, ly, lz = lx * sg, ly * sg, lz * sg
@@ -380,7 +374,7 @@ def _sections(A: np.ndarray, s: np.ndarray, r: np.ndarray, grp: _Groups, which: 
         # The section centre: its local line at the section's mid parameter.
         t_mid = (mid * dl[0] - mx) * lx + (mid * dl[1] - my) * ly + (mid * dl[2] - mz) * lz
         cen_all.append([cl[0] + mx + t_mid * lx, cl[1] + my + t_mid * ly, cl[2] + mz + t_mid * lz])
-        rmse_all.append(math.sqrt(max(cxx + cyy + czz - (lam if sg else 0.0), 0.0) / c0))
+        rmse_all.append(math.sqrt(max(trace - (lam if sg else 0.0), 0.0) / c0))
     # Radius at each section's middle from a straight line r(s) through its bins (the stem tapers,
     # fast in the head), after dropping bins an occluder narrowed (under 85 % of the section's
     # 70th percentile); sections with under 3 such bins keep the percentile itself. (Every bin
