@@ -13,6 +13,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from ys3am_edge.geometry.frame import spear_pixels
 from ys3am_edge.types import Detection, StemModel
 
 
@@ -83,12 +84,7 @@ def label_pixels(labels: np.ndarray, windows: dict[int, tuple[int, int, int, int
             if len(us):
                 out[k] = (us + x0, vs + y0)
         return dict(sorted(out.items()))
-    vs, us = np.nonzero(labels)
-    lab = labels[vs, us]
-    order = np.argsort(lab, kind="stable")
-    ks, starts = np.unique(lab[order], return_index=True)
-    ends = np.append(starts[1:], len(order))
-    return {int(k): (us[order[a:b]], vs[order[a:b]]) for k, a, b in zip(ks, starts, ends)}
+    return {k: (us, vs) for k, us, vs in spear_pixels(labels)}
 
 
 def instances_from_labels(labels: np.ndarray, detections: dict[int, Detection] | None = None,
