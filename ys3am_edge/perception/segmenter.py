@@ -72,15 +72,6 @@ def window_masks(probs: np.ndarray, win: np.ndarray, thr: float = 0.5) -> list[n
     return out
 
 
-def paste_masks(probs: np.ndarray, win: np.ndarray, shape: tuple[int, int], thr: float = 0.5) -> np.ndarray:
-    """(B,H,W) bool full-resolution masks from (B,crop,crop) probabilities and their windows."""
-    out = np.zeros((len(probs), *shape), bool)
-    for i, ((x0, y0, x1, y1), m) in enumerate(zip(win, window_masks(probs, win, thr))):
-        if m.size:
-            out[i, y0:y1, x0:x1] = m
-    return out
-
-
 class Segmenter:
     def __init__(self, session: Session):
         self.session = session
@@ -92,16 +83,18 @@ class Segmenter:
         return cls(open_session(model, provider, threads, require_card))
 
     def __call__(self, rgb: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-        """Boolean masks (B,H,W) for boxes (B,4) xyxy in image pixels, one batched call."""
-        if len(boxes) == 0:
-            return np.zeros((0, *rgb.shape[:2]), bool)
-        x, win = crop_boxes(rgb, boxes, self.crop, context=self.context)
-        probs = self.session.sess.run(None, {self.session.input_name: x})[0][:, 0]
-        return paste_masks(probs, win, rgb.shape[:2])
+        """Boolean masks (B,H,W) for boxes (B,4) xyxy in image pixels, one batched call: `windows`,
+        each mask pasted into a full-resolution image."""
+        win, masks = self.windows(rgb, boxes)
+        out = np.zeros((len(masks), *rgb.shape[:2]), bool)
+        for i, ((x0, y0, x1, y1), m) in enumerate(zip(win, masks)):
+            if m.size:
+                out[i, y0:y1, x0:x1] = m
+        return out
 
     def windows(self, rgb: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
-        """The same masks as `__call__`, each only over its window: windows (B,4) as x0, y0, x1, y1
-        (clipped to the image) and one bool mask per window."""
+        """The masks for boxes (B,4) xyxy, each only over its crop window: windows (B,4) as x0, y0,
+        x1, y1 (clipped to the image) and one bool mask per window."""
         if len(boxes) == 0:
             return np.zeros((0, 4), np.int64), []
         x, win = crop_boxes(rgb, boxes, self.crop, context=self.context)
