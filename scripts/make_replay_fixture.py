@@ -29,6 +29,7 @@ def main() -> None:
     from firmware_bridge.simulator import ControllerSimulator
     from firmware_bridge.transport import open_link
     from ys3am_edge import __version__
+    from ys3am_edge.bench import PoolSource
     from ys3am_edge.camera.base import EndOfStream
     from ys3am_edge.camera.simulated import render_pool
     from ys3am_edge.config import Config, render_toml
@@ -37,28 +38,12 @@ def main() -> None:
     from ys3am_edge.runtime.bridge import client_settings, link_settings, simulator_settings
     from ys3am_edge.runtime.perception import Perception
     from ys3am_edge.runtime.replay import replay, write_refs
-    from ys3am_edge.types import Frame
 
     cfg = Config()
     cfg = replace(cfg, sim=replace(cfg.sim, seed=4242),
                   bridge=replace(cfg.bridge, can_channel=f"fixture-{uuid.uuid4().hex}",
                                  simulator=replace(cfg.bridge.simulator, cycle_time_s=0.02, queue_size=64)))
-    pool = render_pool(cfg, 2)
-    frames = [pool[k % 2] for k in range(6)]
-
-    class Source:
-        realtime = False
-
-        def __init__(self):
-            self.k = 0
-
-        def read(self):
-            if self.k >= len(frames):
-                raise EndOfStream
-            color, depth, intr, g, _ = frames[self.k]
-            self.k += 1
-            return Frame(color, depth, intr, time.monotonic(), self.k - 1, g)
-
+    pool = render_pool(cfg, 2)  # each seen three times: 6 frames
     perception = Perception.from_config(cfg.models)
     tmp = Path(tempfile.mkdtemp())
     flog = FieldLog(tmp, "all")
@@ -68,7 +53,7 @@ def main() -> None:
     sim = ControllerSimulator(open_link(ls), simulator_settings(cfg.bridge)).start()
     client = ControllerClient(open_link(ls), client_settings(cfg.bridge)).start()
     client.wait_link_up(2.0)
-    loop = build.harvest_loop(cfg, Source(), perception, client, flog, source=("sim", "synthetic"))
+    loop = build.harvest_loop(cfg, PoolSource(pool, 6), perception, client, flog, source=("sim", "synthetic"))
     try:
         while True:
             try:

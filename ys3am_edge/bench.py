@@ -190,8 +190,9 @@ def paper_model_frame(labels, depth_m, intr, params, soil=None):
     return FrameGeometry(stems, soil.plane, soil.rms_m)
 
 
-class _PoolSource:
-    """The rendered pool as a recording-like source: every frame, stamped when it is read."""
+class PoolSource:
+    """A rendered pool as a recording-like source: `count` frames (the pool cycled), each stamped
+    when it is read, then EndOfStream."""
 
     realtime = False
 
@@ -249,7 +250,7 @@ def bench_loop(frames: int = 60, max_spears: int = 10, seed: int = 3000, live_se
     client.wait_link_up(2.0)
 
     def over_pool(pipeline: bool, geometry=None) -> tuple[dict, list]:
-        loop = build.harvest_loop(cfg, _PoolSource(pool, frames), perception, client, pipeline=pipeline)
+        loop = build.harvest_loop(cfg, PoolSource(pool, frames), perception, client, pipeline=pipeline)
         if geometry is not None:
             loop.model_frame = geometry
         dets = []

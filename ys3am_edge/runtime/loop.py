@@ -52,7 +52,6 @@ class Perceived:
     labels: object = None
     instances: list = field(default_factory=list)
     error: Exception | None = None  # a failed stage: its name is the last key of stage_ms
-    done_at: float = 0.0
 
 
 def perceive(perception, frame: Frame) -> Perceived:
@@ -69,7 +68,6 @@ def perceive(perception, frame: Frame) -> Perceived:
     except Exception as err:  # noqa: BLE001 - a whole stage failed: the frame is skipped, the reason said
         out.stage_ms["detect" if "detect" not in out.stage_ms else "segment"] = (time.perf_counter() - t0) * 1e3
         out.error = err
-    out.done_at = time.monotonic()
     return out
 
 

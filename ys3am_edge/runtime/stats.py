@@ -14,7 +14,7 @@ import itertools
 import threading
 import time
 from collections import Counter, deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -58,7 +58,6 @@ class Snapshot:
     stage_ms: dict
     send_ms: dict  # capture -> the send began, per target (on the sender's thread)
     fps: float
-    extra: dict = field(default_factory=dict)
 
     def to_summary(self) -> dict:
         c = self.counts
