@@ -114,14 +114,6 @@ def replay_config(cfg, log_path, detector: str | None = None, segmenter: str | N
                    run=replace(cfg.run, metrics_port=0))
 
 
-def _iou(a, b) -> float:
-    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
-    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
-    inter = ix * iy
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / union if union > 0 else 0.0
-
-
 def _box(b) -> str:
     return f"({b[0]:.0f},{b[1]:.0f})"
 
@@ -129,6 +121,8 @@ def _box(b) -> str:
 def compare_frame(logged, res, report: ReplayReport) -> list[str]:
     """What differs between a logged frame and its replay (and the counts into `report`)."""
     import numpy as np
+
+    from ys3am_edge.eval.detect import iou_matrix
 
     what = []
     rec = logged.record
@@ -143,8 +137,9 @@ def compare_frame(logged, res, report: ReplayReport) -> list[str]:
     new_inst = [i for i in res.instances if i.stem is not None and i.detection is not None]
     report.stems_ok_logged += sum(s.get("status") == "ok" for s in rec.get("stems") or [])
     report.stems_ok_replayed += sum(i.stem.ok for i in res.instances if i.stem is not None)
-    pairs = sorted(((_iou(a["instance"]["box"], b.detection.box_xyxy), ia, ib) for ia, a in enumerate(log_stems)
-                    for ib, b in enumerate(new_inst)), reverse=True)
+    iou = iou_matrix([a["instance"]["box"] for a in log_stems], [b.detection.box_xyxy for b in new_inst])
+    pairs = sorted(((float(iou[ia, ib]), ia, ib) for ia in range(len(log_stems)) for ib in range(len(new_inst))),
+                   reverse=True)
     used_a, used_b, changed = set(), set(), 0
     for iou, ia, ib in pairs:
         if iou < 0.5 or ia in used_a or ib in used_b:
