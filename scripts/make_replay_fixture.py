@@ -25,9 +25,6 @@ OUT = Path(__file__).resolve().parents[1] / "tests" / "data" / "replay"
 
 
 def main() -> None:
-    from firmware_bridge.client import ControllerClient
-    from firmware_bridge.simulator import ControllerSimulator
-    from firmware_bridge.transport import open_link
     from ys3am_edge import __version__
     from ys3am_edge.bench import PoolSource
     from ys3am_edge.camera.base import EndOfStream
@@ -35,7 +32,6 @@ def main() -> None:
     from ys3am_edge.config import Config, render_toml
     from ys3am_edge.fieldlog import FieldLog
     from ys3am_edge.runtime import build
-    from ys3am_edge.runtime.bridge import client_settings, link_settings, simulator_settings
     from ys3am_edge.runtime.perception import Perception
     from ys3am_edge.runtime.replay import replay, write_refs
 
@@ -49,10 +45,7 @@ def main() -> None:
     flog = FieldLog(tmp, "all")
     flog.write_json("run.json", {"version": __version__, "config": render_toml(cfg, comments=False),
                                  "start_wall": time.time(), "fixture": "scripts/make_replay_fixture.py"})
-    ls = link_settings(cfg.bridge)
-    sim = ControllerSimulator(open_link(ls), simulator_settings(cfg.bridge)).start()
-    client = ControllerClient(open_link(ls), client_settings(cfg.bridge)).start()
-    client.wait_link_up(2.0)
+    sim, client = build.simulated_controller(cfg)
     loop = build.harvest_loop(cfg, PoolSource(pool, 6), perception, client, flog, source=("sim", "synthetic"))
     try:
         while True:

@@ -227,14 +227,10 @@ def bench_loop(frames: int = 60, max_spears: int = 10, seed: int = 3000, live_se
     import uuid
     from dataclasses import replace
 
-    from firmware_bridge.client import ControllerClient
-    from firmware_bridge.simulator import ControllerSimulator
-    from firmware_bridge.transport import open_link
     from ys3am_edge.camera.base import EndOfStream
     from ys3am_edge.camera.simulated import render_pool
     from ys3am_edge.config import Config
     from ys3am_edge.runtime import build
-    from ys3am_edge.runtime.bridge import client_settings, link_settings, simulator_settings
     from ys3am_edge.runtime.perception import Perception
 
     cfg = Config()
@@ -244,10 +240,7 @@ def bench_loop(frames: int = 60, max_spears: int = 10, seed: int = 3000, live_se
                                  simulator=replace(cfg.bridge.simulator, cycle_time_s=0.05, queue_size=64)))
     pool = render_pool(cfg, frames)
     perception = Perception.from_config(cfg.models)
-    ls = link_settings(cfg.bridge)
-    sim = ControllerSimulator(open_link(ls), simulator_settings(cfg.bridge)).start()
-    client = ControllerClient(open_link(ls), client_settings(cfg.bridge)).start()
-    client.wait_link_up(2.0)
+    sim, client = build.simulated_controller(cfg)
 
     def over_pool(pipeline: bool, geometry=None) -> tuple[dict, list]:
         loop = build.harvest_loop(cfg, PoolSource(pool, frames), perception, client, pipeline=pipeline)

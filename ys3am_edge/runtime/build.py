@@ -8,6 +8,21 @@ loop is written once here, so a benchmark or a replay measures the loop the serv
 from __future__ import annotations
 
 
+def simulated_controller(cfg):
+    """The controller simulator and a started client on `cfg`'s bus (bench, replay, fixtures: a
+    private virtual bus), after the controller's first status (up to 2 s). Close both."""
+    from firmware_bridge.client import ControllerClient
+    from firmware_bridge.simulator import ControllerSimulator
+    from firmware_bridge.transport import open_link
+    from ys3am_edge.runtime.bridge import client_settings, link_settings, simulator_settings
+
+    ls = link_settings(cfg.bridge)
+    sim = ControllerSimulator(open_link(ls), simulator_settings(cfg.bridge)).start()
+    client = ControllerClient(open_link(ls), client_settings(cfg.bridge)).start()
+    client.wait_link_up(2.0)
+    return sim, client
+
+
 def soil_tracker(cfg):
     """The soil-plane reuse of `[geometry] soil_reuse` (None: fitted on every frame)."""
     if not cfg.geometry.soil_reuse:

@@ -234,13 +234,9 @@ def compare_refs(outputs: list[dict], refs: list[dict]) -> list[str]:
 def replay(log_path, cfg=None, detector: str | None = None, segmenter: str | None = None,
            sequences: range | None = None, progress: bool = False) -> ReplayReport:
     """Replay one field log (a .mcap file or a run folder); see the module docstring."""
-    from firmware_bridge.client import ControllerClient
-    from firmware_bridge.simulator import ControllerSimulator
-    from firmware_bridge.transport import open_link
     from ys3am_edge.camera.base import EndOfStream
     from ys3am_edge.camera.fieldlog_source import FieldLogSource
     from ys3am_edge.runtime import build, interlock
-    from ys3am_edge.runtime.bridge import client_settings, link_settings, simulator_settings
     from ys3am_edge.runtime.perception import Perception
 
     log_path = Path(log_path)
@@ -254,13 +250,10 @@ def replay(log_path, cfg=None, detector: str | None = None, segmenter: str | Non
                           models={"detector": cfg.models.detector, "segmenter": cfg.models.segmenter})
     perception = Perception.from_config(cfg.models)
     source = FieldLogSource(log_path, sequences)
-    ls = link_settings(cfg.bridge)
-    sim = ControllerSimulator(open_link(ls), simulator_settings(cfg.bridge)).start()
-    client = ControllerClient(open_link(ls), client_settings(cfg.bridge)).start()
+    sim, client = build.simulated_controller(cfg)
     loop = None
     t0 = time.monotonic()
     try:
-        client.wait_link_up(2.0)
         loop = build.harvest_loop(cfg, source, perception, client, source=(decision.source, decision.source_kind))
         while True:
             try:
