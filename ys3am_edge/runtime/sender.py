@@ -47,7 +47,7 @@ class TargetSender:
         self._waiting: queue.Queue = queue.Queue(max_waiting)
         self._done: deque = deque()
         self._idle = threading.Condition()
-        self._busy = 0  # targets taken by the thread and not yet in `_done`
+        self._busy = 0  # targets handed over (waiting or being sent) whose outcome is not in `_done` yet
         self._closed = False
         self.refused = 0  # hand-overs refused because `max_waiting` targets were waiting
         self._thread = threading.Thread(target=self._run, name="ys3am-target-sender", daemon=True)
