@@ -22,8 +22,7 @@ import pytest
 
 from tests.configs import small_config
 from tests.test_fieldlog_writer import log_frames
-from tests.test_runtime_loop import ListSource, bus, make_loop, perception, sim_frames  # noqa: F401 - fixtures
-from ys3am_edge.camera.base import EndOfStream
+from tests.test_runtime_loop import ListSource, bus, make_loop, perception, run_to_end, sim_frames  # noqa: F401
 from ys3am_edge.fieldlog import FieldLog, LogReader, logged_frames, read_records, retention
 
 REPO = Path(__file__).resolve().parents[1]
@@ -213,18 +212,6 @@ def test_retention_removes_the_oldest_runs_first_and_never_the_current_one(tmp_p
     assert (root / "notes" / "keep.bin").exists()
 
 
-def _run_to_end(loop) -> None:
-    while True:
-        try:
-            loop.step()
-        except EndOfStream:
-            break
-    if hasattr(loop, "drain"):
-        loop.drain(3.0)  # the outcomes of the last targets handed over
-    if hasattr(loop, "close"):
-        loop.close()
-
-
 @pytest.mark.parametrize("kind", ["fault-injected", "tmpfs"])
 def test_the_loop_keeps_sending_targets_while_the_disk_is_full(kind, perception, sim_frames, bus, tmp_path):  # noqa: F811
     sim, client = bus
@@ -241,7 +228,8 @@ def test_the_loop_keeps_sending_targets_while_the_disk_is_full(kind, perception,
             filler = fill(root)
         assert not log.paused  # started; from here on the disk is full
         loop = make_loop(ListSource(sim_frames), perception, client, log)
-        _run_to_end(loop)
+        run_to_end(loop)
+        loop.close()
         assert wait_for(lambda: log.paused, 5.0)
         accepted_while_full = {t.target_id for t in sim.accepted}
         assert accepted_while_full  # the loop went on cutting with the log disk full
@@ -252,7 +240,9 @@ def test_the_loop_keeps_sending_targets_while_the_disk_is_full(kind, perception,
             disk.capacity = 1 << 40
         assert wait_for(lambda: log.state == "writing", 5.0)
         later = [replace(f, sequence=100 + k) for k, f in enumerate(sim_frames[:3])]
-        _run_to_end(make_loop(ListSource(later), perception, client, log))
+        again = make_loop(ListSource(later), perception, client, log)
+        run_to_end(again)
+        again.close()
         log.close(timeout=10)
         acked = {t["wire_id"] for t in read_records(log.dir, "target") if t["status"] == "acked"}
         assert {t.target_id for t in sim.accepted} <= acked  # every cut the controller took is in the log

@@ -17,8 +17,7 @@ import pytest
 from firmware_bridge.client import ClientSettings, ControllerClient
 from firmware_bridge.simulator import ControllerSimulator, SimulatorSettings
 from firmware_bridge.transport import LinkSettings, open_link
-from tests.test_runtime_loop import CFG, ListSource, make_loop
-from ys3am_edge.camera.base import EndOfStream
+from tests.test_runtime_loop import CFG, ListSource, make_loop, run_to_end
 from ys3am_edge.cli import main
 from ys3am_edge.fieldlog import FieldLog, logged_frames, read_records
 from ys3am_edge.runtime.perception import Perception
@@ -40,15 +39,8 @@ def loop_log(frames, tmp_path_factory):
     try:
         loop = make_loop(ListSource([Frame(f.color, f.depth, f.intrinsics, 0.0, k) for k, f in enumerate(frames)]),
                          perception, client, log)
-        while True:
-            try:
-                loop.step()
-            except EndOfStream:
-                break
-        if hasattr(loop, "drain"):
-            loop.drain(3.0)
-        if hasattr(loop, "close"):
-            loop.close()
+        run_to_end(loop)
+        loop.close()
         accepted = len(sim.accepted)
     finally:
         client.close()

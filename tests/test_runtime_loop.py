@@ -84,7 +84,7 @@ def run_to_end(loop):
         try:
             r = loop.step()
         except EndOfStream:
-            loop.drain(2.0)  # the outcomes of the last targets handed over
+            loop.drain(3.0)  # the outcomes of the last targets handed over
             return results
         if r is not None:
             results.append(r)
