@@ -111,3 +111,20 @@ def test_a_log_plays_through_run_as_a_recording_and_never_to_a_real_arm(demo_log
     real.write_text(cfg.read_text().replace("[bridge]\n", "[bridge]\nsimulate_controller = false\n", 1))
     refused = subprocess.run([*CLI, "run", "--config", str(real)], capture_output=True, text=True, timeout=60)
     assert refused.returncode == 2 and "camera.source = 'mcap' is not a live camera" in refused.stderr
+
+
+@pytest.mark.parametrize("case", ["missing", "not_mcap", "no_path", "bad_refs"])
+def test_bad_input_to_replay_is_one_line_and_exit_2(case, tmp_path):
+    bad = tmp_path / "bad.mcap"
+    bad.write_text("not an mcap\n")
+    cfg = tmp_path / "m.toml"
+    cfg.write_text('[camera]\nsource = "mcap"\n')
+    args, want = {
+        "missing": (["replay", str(tmp_path / "nothing.mcap")], "no such file or folder"),
+        "not_mcap": (["replay", str(bad)], "not an MCAP file"),
+        "no_path": (["config", "check", str(cfg)], "camera.source = 'mcap' needs camera.recording_path"),
+        "bad_refs": (["replay", str(FIXTURE / "sim-pool.mcap"), "--refs", str(tmp_path / "none.json")],
+                     "--refs"),
+    }[case]
+    r = subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and want in r.stderr and r.stderr.count("\n") == 1 and "Traceback" not in r.stderr
