@@ -67,8 +67,13 @@ def test_rejections_carry_reasons():
     empty = np.zeros((480, 640), bool)
     assert model_stem(1, empty, depth, INTR, plane).status == "empty_mask"
     border = empty.copy()
-    border[0:100, 300:310] = True
+    border[380:480, 300:310] = True  # on the bottom edge: the base end (the soil's up is the image's up)
     assert model_stem(2, border, depth, INTR, plane).status == "touches_border"
+    tip_out = empty.copy()
+    tip_out[0:100, 300:310] = True  # on the top edge: only the tip is out of view
+    assert model_stem(2, tip_out, depth, INTR, plane).status != "touches_border"
+    assert model_stem(2, tip_out, depth, INTR, plane,
+                      GeometryParams(tip_out_of_view=False)).status == "touches_border"
     ok_mask = empty.copy()
     ok_mask[100:300, 300:310] = True
     assert model_stem(3, ok_mask, np.zeros_like(depth), INTR, plane).status == "too_few_depth"
@@ -170,3 +175,26 @@ def test_process_bad_files_one_line_status_2(tmp_path, frames, change, needle):
     assert p.returncode == 2, p.stdout + p.stderr
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0], p.stderr
+
+
+def test_a_spear_whose_tip_runs_out_of_the_image_is_modelled_from_its_visible_part():
+    """Low harvester views cut the tallest (the ripe) spears at the top of the image: their base and
+    cut point are in view, their length only as a lower bound."""
+    from ys3am_edge.sim.render import RenderSettings
+    from ys3am_edge.sim.sequence import SequenceSettings, render_sequence_frame
+
+    f = render_sequence_frame(77, 1, 0, RenderSettings(), SequenceSettings(count=40))
+    depth = f.depth.astype(np.float32) * np.float32(f.intrinsics.depth_scale)
+    truth = {s["id"]: s for s in f.truth["spears"]}
+    clipped = [s for s in model_frame(f.labels, depth, f.intrinsics, GeometryParams()).stems
+               if s.ok and not s.tip_seen]
+    assert len(clipped) >= 3
+    errors = []
+    for s in clipped:
+        t = truth[s.stem_id]
+        assert not t["tip_visible"]
+        assert s.length_m < t["length_m"] + 0.01  # a lower bound
+        errors.append(np.linalg.norm(np.subtract(s.cut_point_m, t["cut_point_m"])))
+    assert np.median(errors) < 0.008
+    off = model_frame(f.labels, depth, f.intrinsics, GeometryParams(tip_out_of_view=False)).stems
+    assert {s.stem_id for s in off if s.status == "touches_border"} >= {s.stem_id for s in clipped}

@@ -168,6 +168,9 @@ class GeometryConfig:
     completion_iterations: int = _f(8, "most 9x9 dilation rounds of the depth completion", range=(1, 100))
     soil_reuse: bool = _f(True, "reuse the last soil plane while a check on a few hundred soil pixels still "
                           "fits it (refit when it fails): the soil plane is the largest per-frame geometry cost")
+    tip_out_of_view: bool = _f(True, "model a spear whose tip runs out of the image from its visible part (its "
+                               "length a lower bound: a tall spear under a low camera); false: reject any mask on "
+                               "the image border. A mask on the border near its base is always rejected")
 
 
 @dataclass

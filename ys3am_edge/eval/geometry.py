@@ -64,7 +64,7 @@ def run_benchmark(frames: int = 60, seed: int = 2024, min_visible: float = 0.5, 
     rejected: dict[str, dict[str, int]] = {"ours": {}, "paper": {}}
     per_stem: list[float] = []
     radius_rows: list[dict] = []  # per section: true radius and each estimator's
-    tip_hidden = 0
+    tip_hidden = border_cut = 0
     progress = Progress(frames, "geometry benchmark", "frames")
     for i in range(frames):
         weather = ("sunny", "cloudy")[i % 2]
@@ -84,6 +84,9 @@ def run_benchmark(frames: int = 60, seed: int = 2024, min_visible: float = 0.5, 
                 continue
             k = sp["id"]
             mask = f.labels == k
+            if mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any():
+                border_cut += 1  # its outline runs out of the image: not the view the tables grade
+                continue
             weathers[weather] += 1
             if ours[k].ok:
                 est = arc_radii(ours[k], mask, depth, f.intrinsics)
@@ -108,7 +111,7 @@ def run_benchmark(frames: int = 60, seed: int = 2024, min_visible: float = 0.5, 
                     results[method][variant].append(g)
         progress.update()
     return {"frames": frames, "seed": seed, "spears_graded": weathers, "min_visible": min_visible,
-            "tip_hidden_skipped": tip_hidden,
+            "tip_hidden_skipped": tip_hidden, "border_cut_skipped": border_cut,
             "rejected": rejected,
             "summary": {m: {v: _summary(results[m][v]) for v in VARIANTS} for m in results},
             "base_hidden": {m: _summary([r for r in results[m]["adaptive"] if not r["base_seen_true"]])

@@ -59,6 +59,11 @@ class GeometryParams:
     base_gap_m: float = 0.015  # the visible spear reaches within this of the soil: base seen
     max_base_gap_m: float = 0.10  # a base further than this below the visible part is not guessed
     local_soil_radius_m: float = 0.05
+    # A spear whose tip runs out of the image (a tall, ripe spear under a low camera) is modelled
+    # from its visible part, its length a lower bound (`StemModel.tip_seen` False); one whose mask
+    # meets the border elsewhere (its base, its side near the base) is rejected: its cut point is
+    # not seen. False: any mask on the border is rejected (the paper's rule).
+    tip_out_of_view: bool = True
     completion: CompletionParams = field(default_factory=CompletionParams)
 
 
@@ -67,7 +72,7 @@ def params_from_config(cfg) -> GeometryParams:
     g = cfg.geometry
     return GeometryParams(cut_height_m=cfg.harvest.cut_height_m, epsilon_m=g.epsilon_m,
                           min_sections=min(g.min_sections, g.max_sections), max_sections=g.max_sections,
-                          min_depth_pixels=g.min_depth_pixels,
+                          min_depth_pixels=g.min_depth_pixels, tip_out_of_view=g.tip_out_of_view,
                           completion=CompletionParams(max_distance_m=g.max_distance_m,
                                                       max_iterations=g.completion_iterations))
 
@@ -571,9 +576,12 @@ def model_stems_pixels(spears: list, depth_m: np.ndarray, intr: Intrinsics, plan
             vmin, vmax = (int(x) for x in cv2.minMaxLoc(vs)[:2])
         else:
             umin, umax, vmin, vmax = int(us.min()), int(us.max()), int(vs.min()), int(vs.max())
+        border = None
         if umin == 0 or vmin == 0 or umax == W - 1 or vmax == H - 1:
-            out[slot] = rejected(stem_id, "touches_border")
-            continue
+            if not params.tip_out_of_view:
+                out[slot] = rejected(stem_id, "touches_border")
+                continue
+            border = (us == 0) | (vs == 0) | (us == W - 1) | (vs == H - 1)  # which end: decided at the top
         if not plane_ok:
             out[slot] = rejected(stem_id, "no_soil_plane")
             continue
@@ -592,7 +600,7 @@ def model_stems_pixels(spears: list, depth_m: np.ndarray, intr: Intrinsics, plan
         if np.count_nonzero(z) < params.min_depth_pixels:  # (z >= 0)
             out[slot] = rejected(stem_id, "too_few_depth")
             continue
-        live.append((slot, stem_id, us, vs, z))
+        live.append((slot, stem_id, us, vs, z, border))
     if not live:
         return out
     plane = np.asarray(plane, np.float64)
@@ -603,7 +611,7 @@ def model_stems_pixels(spears: list, depth_m: np.ndarray, intr: Intrinsics, plan
         px0.append(px0[-1] + c)  # each spear's pixels px0[i]:px0[i + 1]
     N = px0[-1]
     if S == 1:
-        _, _, us_a, vs_a, z_a = live[0]
+        _, _, us_a, vs_a, z_a, _ = live[0]
 
         def rep(a):  # a per-spear value at each of its pixels (a scalar broadcasts)
             return a[0]
@@ -624,7 +632,7 @@ def model_stems_pixels(spears: list, depth_m: np.ndarray, intr: Intrinsics, plan
     np.subtract(us_a, rep(np.array(cu)), out=Q[0])
     np.subtract(vs_a, rep(np.array(cv)), out=Q[1])
     ST = np.empty((2, N))
-    n2x, n2y, i_min, i_max, smin = [], [], [], [], []
+    n2x, n2y, i_min, i_max, smin, border_s = [], [], [], [], [], []
     for i in range(S):
         q = Q[:, px0[i]:px0[i + 1]]
         (suu, suv), (_, svv) = blas1.gram(q).tolist()
@@ -637,6 +645,12 @@ def model_stems_pixels(spears: list, depth_m: np.ndarray, intr: Intrinsics, plan
         i_min.append(a)
         i_max.append(b)
         smin.append(float(part[a]))
+        bd = live[i][5]
+        if bd is not None:  # where along the spear the mask meets the border, and the spear's extent
+            sb = part[bd]
+            border_s.append((float(sb.min()), float(sb.max()), float(part[a]), float(part[b])))
+        else:
+            border_s.append(None)
     ex, ey = n2y, [-a for a in n2x]
     s_px, t_px = ST[0], ST[1]
     smin_a = np.array(smin)
@@ -691,7 +705,7 @@ def model_stems_pixels(spears: list, depth_m: np.ndarray, intr: Intrinsics, plan
     r = 0.5 * wi * zg * mb
     r = 0.5 * wi * (zg + r) * mb  # the silhouette is at the axis' depth
     items, slots, rows = [], [], []
-    for i, (slot, stem_id, us, vs, _) in enumerate(live):
+    for i, (slot, stem_id, us, vs, _, _) in enumerate(live):
         if nb[i] < 4:
             out[slot] = rejected(stem_id, "too_short")
             continue
@@ -701,7 +715,7 @@ def model_stems_pixels(spears: list, depth_m: np.ndarray, intr: Intrinsics, plan
             continue
         o0, o1 = int(off[i]), int(off[i + 1])
         items.append((stem_id, us, vs, s_px[px0[i]:px0[i + 1]], b_loc[px0[i]:px0[i + 1]], i_min[i], i_max[i],
-                      smin[i], cu[i], cv[i], ex[i], ey[i], n2x[i], n2y[i], tc[o0:o1], cnt[o0:o1]))
+                      smin[i], cu[i], cv[i], ex[i], ey[i], n2x[i], n2y[i], tc[o0:o1], cnt[o0:o1], border_s[i]))
         slots.append(slot)
         rows.append((j0, j1))
     if not items:
@@ -770,6 +784,13 @@ def _finish_batch(items: list, P: np.ndarray, r: np.ndarray, s_c: np.ndarray, gr
         cl, dl = centre[i], dirs[i]
         L2 = b - a
         top_up = tdot[i] >= 0  # the top is at the far end of s
+        bs = items[i][16]
+        if bs is not None and out[i] is None:
+            # On the border only in its upper half (the tip's end): the tip ran out of the image.
+            lo_b, hi_b, s0, s1 = bs
+            half = 0.5 * (s1 - s0)
+            if not ((lo_b - s0 >= half) if top_up else (s1 - hi_b >= half)):
+                out[i] = rejected(stem_id, "touches_border")
         m_top = max(3, L2 // 3)
         if top_up:
             p0, p1 = b - m_top, b
@@ -840,7 +861,7 @@ def _finish_batch(items: list, P: np.ndarray, r: np.ndarray, s_c: np.ndarray, gr
         if out[i] is not None:
             sec_in.append(None)
             continue
-        stem_id, us, vs, s_px, b, i_min, i_max, smin, cu, cv, ex, ey, n2x, n2y, tc, cnt = items[i]
+        stem_id, us, vs, s_px, b, i_min, i_max, smin, cu, cv, ex, ey, n2x, n2y, tc, cnt, _ = items[i]
         top_up, s_top, uf, vf, i_end, lowest = st[i]
         cl, dl = centre[i], dirs[i]
         c_lo, d_lo, den_lo, t_lo = bases[i]
@@ -1001,5 +1022,6 @@ def _finish_batch(items: list, P: np.ndarray, r: np.ndarray, s_c: np.ndarray, gr
         out[i] = StemModel(stem_id=stem_id, status="ok", top_m=tuple(top), bottom_m=tuple(bottom),
                            base_seen=bool(base_seen), sections=sections, max_rmse_m=max_rmse, length_m=length,
                            cut_point_m=tuple(cut), approach=tuple(approach),
-                           cut_radius_m=rad[sec_k], cut_uncertainty_m=uncertainty, base_gap_m=float(gap))
+                           cut_radius_m=rad[sec_k], cut_uncertainty_m=uncertainty, base_gap_m=float(gap),
+                           tip_seen=items[i][16] is None)
     return out

@@ -134,7 +134,7 @@ class TargetSelector:
             axis_f = rot_f @ np.subtract(s.top_m, s.bottom_m)
             axis_f /= np.linalg.norm(axis_f) + 1e-15
             candidates[inst.label] = (inst, p)
-            observations.append(Observation(inst.label, base_f, axis_f, float(s.length_m)))
+            observations.append(Observation(inst.label, base_f, axis_f, float(s.length_m), not s.tip_seen))
         states = self.tracker.update(observations)
         out = []
         for label, (inst, p) in candidates.items():

@@ -52,15 +52,21 @@ class Track:
     last_frame: int = 0
     sent: bool = False
 
-    def length_ok(self, length: float, tol: float) -> bool:
-        return not self.lengths or abs(length - float(np.median(self.lengths))) <= tol
+    def length_ok(self, length: float, tol: float, lower_bound: bool = False) -> bool:
+        """A measured length agrees with the track's median; a lower bound (tip out of view) agrees
+        unless it exceeds the median by more than `tol`."""
+        if not self.lengths:
+            return True
+        d = length - float(np.median(self.lengths))
+        return d <= tol if lower_bound else abs(d) <= tol
 
-    def add(self, base: np.ndarray, axis: np.ndarray, length: float, frame: int) -> None:
+    def add(self, base: np.ndarray, axis: np.ndarray, length: float, frame: int, lower_bound: bool = False) -> None:
         n = self.hits
         self.base = (self.base * n + base) / (n + 1)
         a = self.axis * n + axis
         self.axis = a / (np.linalg.norm(a) + 1e-15)
-        self.lengths = (self.lengths + [length])[-15:]
+        if not lower_bound:  # only measured lengths set what later frames must agree with
+            self.lengths = (self.lengths + [length])[-15:]
         self.hits += 1
         self.last_frame = frame
 
@@ -71,6 +77,7 @@ class Observation:
     base: np.ndarray  # field frame
     axis: np.ndarray  # unit, field frame
     length: float
+    length_lower_bound: bool = False  # the tip ran out of the image: the spear is at least this long
 
 
 class FieldTracker:
@@ -107,18 +114,18 @@ class FieldTracker:
             o, t = observations[i], tracks[j]
             if t.sent:
                 out[o.key] = (t, "already_sent")
-            elif not t.length_ok(o.length, self.length_tol_m):
+            elif not t.length_ok(o.length, self.length_tol_m, o.length_lower_bound):
                 t.last_frame = f
                 out[o.key] = (t, "inconsistent_length")
             else:
-                t.add(o.base, o.axis, o.length, f)
+                t.add(o.base, o.axis, o.length, f, o.length_lower_bound)
                 out[o.key] = (t, "confirmed" if t.hits >= self.k else "not_confirmed")
         for i, o in enumerate(observations):
             if i in used_o:
                 continue
             t = Track(self._next_id, o.base.copy(), o.axis.copy())
             self._next_id += 1
-            t.add(o.base, o.axis, o.length, f)
+            t.add(o.base, o.axis, o.length, f, o.length_lower_bound)
             self.active.append(t)
             out[o.key] = (t, "confirmed" if t.hits >= self.k else "not_confirmed")
         return out

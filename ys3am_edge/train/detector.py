@@ -25,6 +25,7 @@ from ys3am_edge.perception.postprocess import decode, letterbox
 from ys3am_edge.progress import Progress
 from ys3am_edge.train.checkpoint import resume_state, save_atomic
 from ys3am_edge.train.model import ExportHead, YS3AMLite, build_detector
+from ys3am_edge.train.prefetch import prefetch
 
 
 @dataclass
@@ -290,7 +291,7 @@ def train_detector(data: str, out: Path, cfg: TrainConfig, resume: bool = True) 
         for m in frozen:
             m.eval()  # frozen layers keep their ImageNet batch statistics
         t0, losses = time.time(), []
-        for x, boxes, ign in _batches(train, cfg, rng, augment=True, ignore=ignore):
+        for x, boxes, ign in prefetch(_batches(train, cfg, rng, augment=True, ignore=ignore)):
             cls_t, box_t, weight = build_targets(boxes, cfg.size, ignore=ign)
             logits, ltrb = model(x.contiguous(memory_format=torch.channels_last))
             loss, lc, lb = detector_loss(logits, ltrb, cls_t, box_t, weight)

@@ -1,0 +1,44 @@
+"""The field-frame tracker: confirmation after k consistent frames, length agreement, lower bounds."""
+
+import numpy as np
+
+from ys3am_edge.harvest.track import FieldTracker, Observation
+
+UP = np.array([0.0, 0.0, 1.0])
+
+
+def obs(length, key=1, base=(0.0, 0.0, 0.0), lower=False):
+    return Observation(key, np.array(base, float), UP, length, lower)
+
+
+def test_confirmed_after_k_frames_whose_lengths_agree():
+    t = FieldTracker(k=3, length_tol_m=0.04)
+    states = [t.update([obs(0.20)])[1][1] for _ in range(3)]
+    assert states == ["not_confirmed", "not_confirmed", "confirmed"]
+
+
+def test_a_measured_length_far_from_the_track_is_not_counted():
+    t = FieldTracker(k=3, length_tol_m=0.04)
+    t.update([obs(0.20)])
+    assert t.update([obs(0.30)])[1][1] == "inconsistent_length"
+    assert t.update([obs(0.21)])[1][1] == "not_confirmed"  # two consistent so far
+
+
+def test_a_lower_bound_counts_when_not_longer_than_the_track_and_never_sets_its_length():
+    """A tip out of view gives a length that is only a lower bound: shorter than the track's is no
+    disagreement, and it must not pull the median that later measured lengths are checked against."""
+    t = FieldTracker(k=3, length_tol_m=0.04)
+    t.update([obs(0.30)])
+    assert t.update([obs(0.12, lower=True)])[1][1] == "not_confirmed"
+    assert t.update([obs(0.31)])[1][1] == "confirmed"
+    track = t.active[0]
+    assert track.lengths == [0.30, 0.31]
+    assert t.update([obs(0.40, lower=True)])[1][1] == "inconsistent_length"  # longer than it can be
+
+
+def test_a_track_of_lower_bounds_only_confirms_and_a_later_measure_is_free():
+    t = FieldTracker(k=2, length_tol_m=0.04)
+    t.update([obs(0.10, lower=True)])
+    assert t.update([obs(0.16, lower=True)])[1][1] == "confirmed"
+    assert t.active[0].lengths == []
+    assert t.update([obs(0.35)])[1][1] == "confirmed"  # the first measured length sets the track's
