@@ -14,6 +14,7 @@ from ys3am_edge.geometry.completion import complete_depth, ip_basic_fill_in_fast
 from ys3am_edge.geometry.frame import model_frame
 from ys3am_edge.geometry.soil import fit_soil_plane
 from ys3am_edge.geometry.stem import GeometryParams, model_stem
+from ys3am_edge.harvest.gates import Reason
 from ys3am_edge.types import Intrinsics
 
 INTR = Intrinsics(640, 480, 615.9, 616.1, 320.5, 243.1, "inverse_brown_conrady")
@@ -132,7 +133,11 @@ def test_process_command_prints_the_json_contract(tmp_path, frames):
              "--json", "--overlay", "over.png")
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)
-    assert set(out) == {"stems", "soil_plane", "timing_ms"}
+    assert set(out) == {"stems", "soil_plane", "timing_ms", "instances"}
+    # a label image from outside carries no detector score: never a target
+    ok_ids = {s["id"] for s in out["stems"] if s["status"] == "ok"}
+    assert out["instances"] and all(i["score"] is None and i["verdict"] != "harvestable" for i in out["instances"])
+    assert all(i["verdict"] == "no_detection" for i in out["instances"] if i["label"] in ok_ids)
     stem = next(s for s in out["stems"] if s["status"] == "ok")
     for key in ("id", "status", "length_m", "top_m", "bottom_m", "base_seen", "cut_point_m", "approach", "radius_m",
                 "n_sections", "max_rmse_m", "sections"):
@@ -148,6 +153,10 @@ def test_process_without_labels_uses_the_shipped_models(tmp_path, frames):
     out = json.loads(p.stdout)
     assert len(out["stems"]) >= 1 and any(s["status"] == "ok" for s in out["stems"])
     assert out["soil_plane"] is not None
+    inst = out["instances"]
+    assert inst and all(len(i["box"]) == 4 and 0 < i["score"] <= 1 and i["mask"]["pixels"] > 0 for i in inst)
+    assert {i["label"] for i in inst} >= {s["id"] for s in out["stems"]}  # one identity, detection to stem
+    assert all(i["verdict"] == "harvestable" or i["verdict"] in {r.value for r in Reason} for i in inst)
 
 
 @pytest.mark.parametrize("change, needle", [

@@ -399,23 +399,39 @@ def _cmd_process(args) -> int:
     from ys3am_edge.geometry.process import draw_overlay, load_capture, process_capture
     from ys3am_edge.geometry.stem import params_from_config
 
+    from ys3am_edge.harvest.inspect import single_frame_verdicts
+    from ys3am_edge.harvest.instance import attach_stems, instances_from_labels
+    from ys3am_edge.harvest.select import SelectionRules
+
     cfg = load_config(args.config)
     color, depth, intr, labels = load_capture(args.color, args.depth, args.intrinsics, args.labels)
+    card = None
     if labels is None:
         from ys3am_edge.runtime.perception import Perception
 
         perception = Perception.from_config(cfg.models)
-        labels = perception.segment(color, perception.detect(color))
+        labels, instances = perception.segment_instances(color, perception.detect(color))
+        card = perception.card
+    else:
+        instances = instances_from_labels(labels)  # no detections: no score, never a target
     geo = process_capture(color, depth, intr, labels, params_from_config(cfg))
+    verdicts = single_frame_verdicts(attach_stems(instances, geo.stems), geo.soil_plane, None,
+                                     SelectionRules.from_config(cfg.harvest, card))
     if args.overlay:
         try:
             args.overlay.parent.mkdir(parents=True, exist_ok=True)
         except OSError as err:
             raise UserError(f"--overlay {args.overlay}: cannot create its folder ({err.strerror or err})") from None
-        cv2_write(args.overlay, draw_overlay(color, geo, intr), "--overlay")
+        cv2_write(args.overlay, draw_overlay(color, geo, intr, verdicts), "--overlay")
     if args.json:
-        print(json.dumps(geo.to_json()))
+        print(json.dumps({**geo.to_json(), "instances": [v.to_json() for v in verdicts]}))
     else:
+        for v in verdicts:
+            if v.instance.detection is not None:
+                d = v.instance.detection
+                print(f"detection {v.instance.label}: score {d.score:.2f}, box "
+                      f"({', '.join(f'{x:.0f}' for x in d.box_xyxy)}), mask {v.instance.mask.pixels} px: "
+                      f"{'harvestable' if v.reason is None else v.reason.value}{' (over-ripe)' if v.over_ripe else ''}")
         plane = "none found" if geo.soil_plane is None else ", ".join(f"{x:.4f}" for x in geo.soil_plane)
         print(f"soil plane: {plane}")
         for st in geo.stems:
