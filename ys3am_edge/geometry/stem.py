@@ -59,10 +59,11 @@ class GeometryParams:
     base_gap_m: float = 0.015  # the visible spear reaches within this of the soil: base seen
     max_base_gap_m: float = 0.10  # a base further than this below the visible part is not guessed
     local_soil_radius_m: float = 0.05
-    # A spear whose tip runs out of the image (a tall, ripe spear under a low camera) is modelled
-    # from its visible part, its length a lower bound (`StemModel.tip_seen` False); one whose mask
-    # meets the border elsewhere (its base, its side near the base) is rejected: its cut point is
-    # not seen. False: any mask on the border is rejected (the paper's rule).
+    # A spear whose tip runs out of the top of the image (a tall, ripe spear under a low camera) is
+    # modelled from its visible part, its length a lower bound (`StemModel.tip_seen` False); a mask
+    # that meets the border elsewhere too (its base, a side near the base) or not at the top is
+    # rejected: its cut point is not seen, or it is no upright stem (a blade lying into the view).
+    # False: any mask on the border is rejected (the paper's rule).
     tip_out_of_view: bool = True
     completion: CompletionParams = field(default_factory=CompletionParams)
 
@@ -578,7 +579,7 @@ def model_stems_pixels(spears: list, depth_m: np.ndarray, intr: Intrinsics, plan
             umin, umax, vmin, vmax = int(us.min()), int(us.max()), int(vs.min()), int(vs.max())
         border = None
         if umin == 0 or vmin == 0 or umax == W - 1 or vmax == H - 1:
-            if not params.tip_out_of_view:
+            if not params.tip_out_of_view or vmin != 0:  # a tip leaves an upright camera's view at the top
                 out[slot] = rejected(stem_id, "touches_border")
                 continue
             border = (us == 0) | (vs == 0) | (us == W - 1) | (vs == H - 1)  # which end: decided at the top

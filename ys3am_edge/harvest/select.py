@@ -158,7 +158,7 @@ class TargetSelector:
                                  float(inst.detection.score), capture_time, frame_sequence, s.cut_uncertainty_m,
                                  {"stem_id": inst.label, "track_id": track.track_id, "over_ripe": over,
                                   "box": [round(float(x), 1) for x in inst.detection.box_xyxy],
-                                  "mask_pixels": inst.mask.pixels, "grade": r.grade.name}))
+                                  "mask_pixels": inst.mask.pixels, "grade": r.grade.name, "tip_seen": s.tip_seen}))
             self._next_id += 1
         if r.order == "nearest":
             out.sort(key=lambda t: float(np.linalg.norm(np.array(t.position_m) - self._centre)))
