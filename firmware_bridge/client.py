@@ -15,6 +15,11 @@ Rules it enforces (each one has a test):
   a slow bus) is not taken as the answer to another target, but it is what the controller did:
   it is kept in `late_replies` (`take_late_replies()`), counted and reported as a `late_reply`
   event, so a target logged `gave_up` that the controller accepted is then logged as accepted;
+- a safety refusal (`refuse()`: another controller joined a shared bus — see `own_controller` —
+  or the controller accepted a dry-run target) latches for the life of the client: STOP is sent
+  once, and no target goes out again, whatever `resume()` says;
+- with `dry_run` every target carries the dry-run flag and its expected answer is `dry_run`
+  (outcome status `dry_run`); without it the flag is never set;
 - other replies for another target_id (duplicated or reordered) and frames with a repeated alive
   counter are ignored and counted; CRC failures are counted; error frames (bus errors, bus-off) and
   send failures are reported as events, never swallowed.
@@ -30,6 +35,7 @@ from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from firmware_bridge.ownframes import OwnFrames
 from firmware_bridge.protocol import (
     CAN_ERR_BUSOFF,
     CTRL_STATUS,
@@ -90,15 +96,17 @@ class ClientSettings:
     heartbeat_hz: float = 10.0
     link_timeout_s: float = 0.35
     workspace: Workspace = field(default_factory=Workspace)
+    dry_run: bool = False  # flag every target: a bench test, the controller must not act on it
 
 
 @dataclass(frozen=True)
 class TargetOutcome:
     """What became of one target.
 
-    status: 'acked' (controller queued it), 'rejected' (controller said no: `reason` is its reason),
-    'not_sent' (held back here: stale, out_of_reach, link_down, estop, invalid, bus_error), or
-    'gave_up' (sent `attempts` times, then no_answer, stale, link_down, estop or bus_error).
+    status: 'acked' (controller queued it), 'dry_run' (a dry-run target the controller checked and
+    did not act on), 'rejected' (controller said no: `reason` is its reason),
+    'not_sent' (held back here: stale, out_of_reach, link_down, estop, interlock, invalid, bus_error),
+    or 'gave_up' (sent `attempts` times, then no_answer, stale, link_down, estop, interlock or bus_error).
     `reason` is a code for counting; `detail` is for people."""
 
     status: str
@@ -146,6 +154,9 @@ class ControllerClient(LinkWorker):
         self.status: ControllerStatus | None = None
         self._link_up = False
         self._estop = False
+        self._refused: str | None = None
+        # On a shared bus: what the in-process simulator sent. A controller frame not in it is another controller.
+        self.own_controller: OwnFrames | None = None
         self._last_status = -1e9
         self._started = time.monotonic()
         self._tx_counters = AliveCounters()
@@ -158,6 +169,7 @@ class ControllerClient(LinkWorker):
         self._cond = threading.Condition()
         self._target_lock = threading.Lock()
         self._tx_lock = threading.Lock()  # the alive counters are shared by the worker and the caller
+        self._gate = threading.RLock()  # held from the latch check to the end of each target frame's send
         # What the host heartbeat reports: `health()` when set (asked at every beat, so a stuck caller
         # shows even though this thread still runs), else `host_state`; "stopping" once `stopping()`.
         self.host_state = "ok"
@@ -171,6 +183,11 @@ class ControllerClient(LinkWorker):
     @property
     def estop_latched(self) -> bool:
         return self._estop
+
+    @property
+    def refused(self) -> str | None:
+        """Why a safety refusal stopped all targets (None: none did)."""
+        return self._refused
 
     def wait_link_up(self, timeout: float) -> bool:
         with self._cond:
@@ -196,6 +213,20 @@ class ControllerClient(LinkWorker):
     def latch_estop(self, why: str) -> None:
         """Latch an e-stop from outside (one that outlived a restart): nothing is sent until `resume()`."""
         self._latch_estop(why)
+
+    def refuse(self, why: str) -> None:
+        """A safety refusal: from now on no target goes out (a transfer on its way stops at its next
+        frame), STOP is sent once, the `interlock_refused` event says why. Nothing clears it but a restart."""
+        with self._cond:
+            if self._refused is not None:
+                return
+            self._refused = why
+            self._cond.notify_all()
+        with self._gate:  # a target frame on its way when the flag was set has gone out now; no other will
+            pass
+        self.counters["interlock_refusals"] += 1
+        self._event("interlock_refused", f"{why}; no more targets are sent (STOP sent)")
+        self._send_message(StopResume("stop"))
 
     def current_host_state(self) -> str:
         if self._stopping:
@@ -229,7 +260,7 @@ class ControllerClient(LinkWorker):
                                          detail=f"no acceptance after {attempts} attempts")
                 age = time.monotonic() - target.capture_time
                 wt = WireTarget(wire_id, tuple(target.position_m), tuple(target.approach), target.radius_m,
-                                target.length_m, target.confidence, max(0.0, s.max_target_age_s - age))
+                                target.length_m, target.confidence, max(0.0, s.max_target_age_s - age), s.dry_run)
                 try:
                     with self._tx_lock:
                         frames = encode_target(wt, self._tx_counters)
@@ -242,15 +273,17 @@ class ControllerClient(LinkWorker):
                 t0 = time.monotonic()
                 try:
                     for f in frames:
-                        if self._estop or not self._link_up:  # latched while the frames were going out
-                            break
-                        self.link.send(f)
+                        with self._gate:  # `refuse` waits for this frame: none goes out after its event
+                            if self._estop or self._refused or not self._link_up:  # latched meanwhile
+                                break
+                            self.link.send(f)
                 except LinkError as err:
                     self._event("bus_error", str(err))
                     return self._outcome("not_sent" if attempts == 1 else "gave_up", "bus_error", wire_id, attempts,
                                          detail=str(err))
                 with self._cond:
-                    self._cond.wait_for(lambda p=pending: p.reply is not None or self._estop, s.ack_timeout_s)
+                    self._cond.wait_for(lambda p=pending: p.reply is not None or self._estop or self._refused,
+                                        s.ack_timeout_s)
                     self._pending = None
                     if pending.reply is None:  # unanswered: a reply from now on (no try waiting) is late
                         self._gave_up[wire_id] = time.monotonic()
@@ -259,13 +292,23 @@ class ControllerClient(LinkWorker):
                     self.counters["ack_timeouts"] += 1
                     continue
                 rtt = time.monotonic() - t0
+                if reply.dry_run:
+                    if s.dry_run:
+                        return self._outcome("dry_run", "none", wire_id, attempts, rtt)
+                    return self._outcome("rejected", "dry_run", wire_id, attempts, rtt,
+                                         detail="the controller answered dry_run to a live target: not queued")
                 if reply.accepted:
+                    if s.dry_run:  # `_handle` has sent STOP and refused everything from now on
+                        return self._outcome("acked", "dry_run_ignored", wire_id, attempts, rtt,
+                                             detail="the controller queued a dry-run target")
                     return self._outcome("acked", "none", wire_id, attempts, rtt)
                 if reply.reason == "malformed":
                     continue
                 return self._outcome("rejected", reply.reason, wire_id, attempts, rtt)
 
     def _hold_back_reason(self, target) -> str | None:
+        if self._refused is not None:
+            return "interlock"
         if self._estop:
             return "estop"
         if not self._link_up:
@@ -388,6 +431,12 @@ class ControllerClient(LinkWorker):
             return
         if frame.arbitration_id not in (CTRL_STATUS, TARGET_REPLY):
             return  # our own traffic echoed, or another node's
+        own = self.own_controller
+        if own is not None and not own.claim(frame):  # a controller frame our simulator never sent
+            self.counters["rx_foreign_controller"] += 1
+            what = "heartbeat (CTRL_STATUS)" if frame.arbitration_id == CTRL_STATUS else "TARGET_REPLY"
+            self.refuse(f"another controller joined {self.link.name} (a {what} not from the in-process simulator)")
+            return
         try:
             d = decode(frame)
         except ProtocolError as err:
@@ -404,6 +453,9 @@ class ControllerClient(LinkWorker):
             self._set_link(True, f"controller status {d.message.state}")
         elif isinstance(d.message, TargetReply):
             reply = d.message
+            if reply.accepted and self.settings.dry_run:
+                self.refuse(f"the controller queued dry-run target {reply.target_id}: it does not honour the "
+                            "dry-run flag")
             if reply.reason == "estop":
                 self._latch_estop(f"target {reply.target_id} rejected: e-stop")
             with self._cond:
@@ -414,7 +466,8 @@ class ControllerClient(LinkWorker):
                     return
                 gave_up_at = self._gave_up.pop(reply.target_id, None) if reply.reason != "malformed" else None
             if gave_up_at is not None:
-                late = LateReply(reply.target_id, reply.accepted, reply.reason, time.monotonic() - gave_up_at)
+                late = LateReply(reply.target_id, reply.accepted, "dry_run" if reply.dry_run else reply.reason,
+                                 time.monotonic() - gave_up_at)
                 self.late_replies.append(late)
                 self.counters["late_replies_" + ("accepted" if reply.accepted else "rejected")] += 1
                 self._event("late_reply", f"target {reply.target_id} "

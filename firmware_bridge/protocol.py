@@ -10,7 +10,12 @@ firmware's C from it. This module adds what a DBC cannot say:
 - A cut target is 118 bits of payload, more than one classic 8-byte frame. It travels as four data
   parts and a commit under one multiplexed id (CUT_TARGET, `part` 0..4). The controller applies it
   whole or not at all: only when the four parts came in order with consecutive counters, all carry
-  the same target_id, and the commit's CRC-16 over their payload matches (`TargetAssembler`).
+  the same target_id and dry-run flag, and the commit's CRC-16 over their payload matches
+  (`TargetAssembler`). A broken transfer is answered `malformed` once; its remaining parts are
+  dropped until the next part 0, so one broken transfer never answers a retry of the same id.
+- Dry run (bench test of a real controller with a non-live source): every CUT_TARGET frame of such
+  a target has `dry_run` = 1 (byte 1, bit 7); the controller checks it like any target and answers
+  TARGET_REPLY result `dry_run`, but must never move the arm for it.
   Why not ISO-TP or CAN FD: both would need the firmware to carry a transport stack or FD hardware;
   five classic frames need neither and a commissioning engineer can read each one in candump.
 - SI units in every Python value; millimetres and milliradians only on the wire (DBC scaling).
@@ -39,6 +44,7 @@ HOST_HEARTBEAT = 0x130
 
 CONTROLLER_STATES = ("idle", "moving", "cutting", "done", "fault", "estop")
 REJECT_REASONS = ("none", "unreachable", "busy", "stale", "malformed", "estop")
+REPLY_RESULTS = ("accepted", "rejected", "dry_run")
 HOST_STATES = ("ok", "degraded", "stopping")
 COMMANDS = ("stop", "resume")
 DATA_PARTS = 4
@@ -81,10 +87,14 @@ class StopResume:
 
 @dataclass(frozen=True)
 class TargetReply:
+    """`dry_run`: the answer to a dry-run target the controller would have taken (result 2: checked,
+    not queued, never cut); `accepted` is then False."""
+
     target_id: int
     accepted: bool
     reason: str = "none"  # one of REJECT_REASONS
     queue_depth: int = 0
+    dry_run: bool = False
 
 
 @dataclass(frozen=True)
@@ -109,6 +119,7 @@ class TargetPart:
     target_id: int
     part: int
     signals: dict = field(default_factory=dict)
+    dry_run: bool = False
 
 
 @dataclass(frozen=True)
@@ -122,6 +133,7 @@ class WireTarget:
     length_m: float
     confidence: float  # 0..1
     valid_for_s: float
+    dry_run: bool = False  # a bench test: the controller must not act on it
 
 
 @dataclass(frozen=True)
@@ -191,7 +203,10 @@ def encode_message(message: object, counter: int) -> WireFrame:
     if isinstance(message, StopResume):
         return _encode("STOP_RESUME", {"command": COMMANDS.index(message.command), "reason": message.reason}, counter)
     if isinstance(message, TargetReply):
-        return _encode("TARGET_REPLY", {"target_id": message.target_id, "result": 0 if message.accepted else 1,
+        if message.accepted and message.dry_run:
+            raise ProtocolError("value", f"target {message.target_id}: a dry-run reply is never an acceptance")
+        result = 2 if message.dry_run else 0 if message.accepted else 1
+        return _encode("TARGET_REPLY", {"target_id": message.target_id, "result": result,
                                         "reason": REJECT_REASONS.index(message.reason),
                                         "queue_depth": min(message.queue_depth, 255)}, counter)
     if isinstance(message, ControllerStatus):
@@ -240,10 +255,10 @@ def encode_target(target: WireTarget, counters: AliveCounters) -> list[WireFrame
     if not 0 <= target.target_id <= 0xFFFF:
         raise ProtocolError("value", f"target_id {target.target_id} does not fit 16 bits")
     frames = []
+    head = {"target_id": target.target_id, "dry_run": int(bool(target.dry_run))}
     for part, signals in enumerate(target_signals(target)):
-        frames.append(_encode("CUT_TARGET", {"part": part, "target_id": target.target_id, **signals},
-                              counters.take(CUT_TARGET)))
-    commit = {"part": COMMIT_PART, "target_id": target.target_id, "data_parts": DATA_PARTS,
+        frames.append(_encode("CUT_TARGET", {"part": part, **head, **signals}, counters.take(CUT_TARGET)))
+    commit = {"part": COMMIT_PART, **head, "data_parts": DATA_PARTS,
               "payload_crc": payload_crc([f.data for f in frames])}
     frames.append(_encode("CUT_TARGET", commit, counters.take(CUT_TARGET)))
     return frames
@@ -277,10 +292,10 @@ def decode(frame: WireFrame) -> Decoded:
     if msg.name == "STOP_RESUME":
         m: object = StopResume(_choice(COMMANDS, s["command"], "command"), int(s["reason"]))
     elif msg.name == "TARGET_REPLY":
-        if s["result"] not in (0, 1):
-            raise ProtocolError("value", f"result {s['result']} is not 0 or 1")
+        result = _choice(REPLY_RESULTS, s["result"], "result")
         reason = _choice(REJECT_REASONS, s["reason"], "reason")
-        m = TargetReply(int(s["target_id"]), s["result"] == 0, reason, int(s["queue_depth"]))
+        m = TargetReply(int(s["target_id"]), result == "accepted", reason, int(s["queue_depth"]),
+                        result == "dry_run")
     elif msg.name == "CTRL_STATUS":
         m = ControllerStatus(_choice(CONTROLLER_STATES, s["state"], "state"), int(s["current_target"]),
                              int(s["error_code"]), int(s["queue_depth"]), int(s["cuts_done"]))
@@ -290,8 +305,8 @@ def decode(frame: WireFrame) -> Decoded:
         part = int(s["part"])
         if part > COMMIT_PART:
             raise ProtocolError("value", f"CUT_TARGET part {part} is not 0..4", int(s["target_id"]))
-        signals = {k: int(v) for k, v in s.items() if k not in ("crc", "counter", "part", "target_id")}
-        m = TargetPart(int(s["target_id"]), part, signals)
+        signals = {k: int(v) for k, v in s.items() if k not in ("crc", "counter", "part", "target_id", "dry_run")}
+        m = TargetPart(int(s["target_id"]), part, signals, bool(s["dry_run"]))
     return Decoded(msg.name, counter, m, frame)
 
 
@@ -300,46 +315,56 @@ class TargetAssembler:
 
     `feed` returns the complete `WireTarget` on a valid commit, None while parts are pending, and
     raises ProtocolError("malformed", ..., target_id) when a sequence is broken (the half-built
-    target is discarded; the controller answers `malformed` so the host retries)."""
+    target is discarded; the controller answers `malformed` so the host retries). What is left of
+    a broken transfer (frames of the answered target_id up to the next part 0) is dropped without
+    another answer: a second `malformed` for the same id would be taken as the answer to its retry."""
 
     def __init__(self):
         self._reset()
+        self._discarding: int | None = None  # target_id of a broken transfer whose rest is dropped
 
     def _reset(self) -> None:
         self._id: int | None = None
         self._frames: list[bytes] = []
         self._signals: dict = {}
         self._counter: int | None = None
+        self._dry_run = False
 
     def feed(self, d: Decoded) -> WireTarget | None:
         p: TargetPart = d.message  # type: ignore[assignment]
         if p.part == 0:  # a new target always starts at part 0, abandoning any unfinished one
             self._reset()
-            self._id, self._counter = p.target_id, d.counter
+            self._discarding = None
+            self._id, self._counter, self._dry_run = p.target_id, d.counter, p.dry_run
             self._frames.append(d.frame.data)
             self._signals.update(p.signals)
             return None
+        if self._id is None and p.target_id == self._discarding:
+            return None  # the rest of a transfer already answered `malformed`
         expected_part = len(self._frames)
         broken = (self._id is None or p.target_id != self._id or self._counter is None
-                  or d.counter != (self._counter + 1) & 0xF
+                  or d.counter != (self._counter + 1) & 0xF or p.dry_run != self._dry_run
                   or (p.part != expected_part and not (p.part == COMMIT_PART and expected_part == DATA_PARTS)))
         if broken:
             tid = self._id if self._id is not None else p.target_id
             self._reset()
+            self._discarding = tid
             raise ProtocolError("malformed", f"target {tid}: part {p.part} out of sequence", tid)
         self._counter = d.counter
         if p.part < COMMIT_PART:
             self._frames.append(d.frame.data)
             self._signals.update(p.signals)
             return None
-        frames, s, tid = self._frames, self._signals, self._id
+        frames, s, tid, dry_run = self._frames, self._signals, self._id, self._dry_run
         self._reset()
         if p.signals.get("data_parts") != DATA_PARTS or p.signals.get("payload_crc") != payload_crc(frames):
+            self._discarding = tid
             raise ProtocolError("malformed", f"target {tid}: commit does not match its parts", tid)
         az, el = s["approach_az"] / 1000.0, s["approach_el"] / 1000.0
         direction = (math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el))
         return WireTarget(tid, (s["pos_x"] * 1e-4, s["pos_y"] * 1e-4, s["pos_z"] * 1e-4), direction,
-                          s["radius"] * 1e-4, s["length"] * 1e-4, s["confidence"] * 0.005, s["valid_for"] * 1e-3)
+                          s["radius"] * 1e-4, s["length"] * 1e-4, s["confidence"] * 0.005, s["valid_for"] * 1e-3,
+                          dry_run)
 
 
 # --- for people reading the bus ---------------------------------------------------------------

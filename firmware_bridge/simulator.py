@@ -6,12 +6,16 @@ everything while e-stopped; it works through its queue one cut per `cycle_time_s
 asparagus harvester reports 3.44 s per spear) reporting moving -> cutting -> done; it reports its
 status at `heartbeat_hz` and on every change; it stops when told, and aborts and clears its queue
 when the host's heartbeat is lost. An e-stop holds until the button is released (fault cleared)
-and the host sends resume.
+and the host sends resume. A dry-run target (the `dry_run` flag on its frames) is checked like any
+other and answered `dry_run` when it would have been accepted, but never queued or cut
+(`dry_run_targets`).
 
 Faults (switch them while it runs, `set_fault`): drop / corrupt_crc / duplicate are probabilities
-per outgoing frame, reorder swaps outgoing frames in pairs, delay_s processes every incoming frame
-that late, silent stops the status heartbeat, reject answers every target with that reason,
-estop presses the e-stop, bus_off sends a bus-off error frame and then neither sends nor receives.
+per outgoing frame (corrupt_crc changes byte `corrupt_byte`, 0..7, or a random one with -1),
+reorder swaps outgoing frames in pairs, delay_s processes every incoming frame that late, silent
+stops the status heartbeat, reject answers every target with that reason, estop presses the
+e-stop, bus_off sends a bus-off error frame and then neither sends nor receives. Faults on what
+the host sends are `firmware_bridge.faults.FaultyLink`.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from collections import Counter, deque
 from dataclasses import dataclass, field, fields
 
 from firmware_bridge.client import Workspace
+from firmware_bridge.faults import corrupt
 from firmware_bridge.protocol import (
     CAN_ERR_BUSOFF,
     CAN_ERR_RESTARTED,
@@ -51,6 +56,7 @@ HOST_LOST = 1
 class Faults:
     drop: float = 0.0
     corrupt_crc: float = 0.0
+    corrupt_byte: int = 0  # which byte corrupt_crc changes; -1: a random one per frame
     duplicate: float = 0.0
     reorder: bool = False
     delay_s: float = 0.0
@@ -61,6 +67,14 @@ class Faults:
 
 
 FAULT_NAMES = tuple(f.name for f in fields(Faults))
+FRAME_BYTES = 8  # what the simulator sends (CTRL_STATUS, TARGET_REPLY) is 8 bytes long
+
+
+def _corrupt_byte(value: int) -> int:
+    if not -1 <= value < FRAME_BYTES:
+        raise ValueError(f"fault corrupt_byte={value} must be a byte position 0..{FRAME_BYTES - 1}, or -1 for a "
+                         "random one")
+    return value
 
 
 def parse_fault(text: str) -> tuple[str, object]:
@@ -73,6 +87,12 @@ def parse_fault(text: str) -> tuple[str, object]:
     kind = kinds[name]
     if kind in ("bool", bool):
         return name, value.strip().lower() not in ("0", "false", "off", "no") if value else True
+    if kind in ("int", int):
+        try:
+            return name, _corrupt_byte(int(value))
+        except ValueError as err:
+            raise ValueError(str(err) if "corrupt_byte=" in str(err) else
+                             f"fault {name} needs an integer, e.g. {name}=3") from None
     if kind in ("str", str):
         reason = value.strip() or "busy"
         if reason not in REJECT_REASONS[1:]:
@@ -116,6 +136,7 @@ class ControllerSimulator(LinkWorker):
         self.faults = faults or Faults()
         self.counters: Counter = Counter()
         self.accepted: list[WireTarget] = []
+        self.dry_run: list[WireTarget] = []  # dry-run targets answered `dry_run`: never queued, never cut
         self._rng = random.Random(self.settings.seed)
         self._tx = AliveCounters()
         self._assembler = TargetAssembler()
@@ -137,6 +158,8 @@ class ControllerSimulator(LinkWorker):
     def set_fault(self, name: str, value: object) -> None:
         if name not in FAULT_NAMES:
             raise ValueError(f"unknown fault {name!r}; faults: {', '.join(FAULT_NAMES)}")
+        if name == "corrupt_byte":
+            _corrupt_byte(value)
         with self._lock:
             setattr(self.faults, name, value)
 
@@ -277,7 +300,7 @@ class ControllerSimulator(LinkWorker):
 
         if self._estop or self._state == "estop":
             return no("estop")
-        if t.target_id in self._recent_ids:  # a retry of one already queued: answer again, never cut twice
+        if not t.dry_run and t.target_id in self._recent_ids:  # a retry of one queued: answer, never cut twice
             self.counters["repeated_targets"] += 1
             return TargetReply(t.target_id, True, "none", len(self._queue))
         if self.faults.reject:
@@ -288,6 +311,10 @@ class ControllerSimulator(LinkWorker):
             return no("unreachable")
         if self._error == HOST_LOST or len(self._queue) >= self.settings.queue_size:
             return no("busy")
+        if t.dry_run:  # a bench test: what it would have done, and never a motion
+            self.dry_run.append(t)
+            self.counters["dry_run_targets"] += 1
+            return TargetReply(t.target_id, False, "none", len(self._queue), dry_run=True)
         self._recent_ids.append(t.target_id)
         self._queue.append((t, now))
         self.accepted.append(t)
@@ -309,7 +336,8 @@ class ControllerSimulator(LinkWorker):
             self.counters["dropped"] += 1
             return
         if self._rng.random() < f.corrupt_crc:
-            frame = WireFrame(frame.arbitration_id, bytes((frame.data[0] ^ 0x5A,)) + frame.data[1:])
+            byte = self._rng.randrange(len(frame.data)) if f.corrupt_byte < 0 else f.corrupt_byte
+            frame = corrupt(frame, byte, 0x5A)
             self.counters["corrupted"] += 1
         if f.reorder:
             if self._held is None:

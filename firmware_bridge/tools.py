@@ -71,7 +71,7 @@ def send_one(link: Link, settings: ClientSettings, target: TestTarget, link_wait
         o = client.send_target(replace(target, capture_time=time.monotonic()))
         rtt = f" in {o.round_trip_s * 1000:.2f} ms" if o.round_trip_s is not None else ""
         out.write(f"target {o.wire_id}: {o.status} ({o.detail}) after {o.attempts} attempt(s){rtt}\n")
-        return 0 if o.acked else 1
+        return 0 if o.acked or o.status == "dry_run" else 1
 
 
 def run_sim_controller(link: Link, settings: SimulatorSettings, faults: Faults, duration_s: float | None,

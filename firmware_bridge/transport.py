@@ -129,6 +129,26 @@ class Link:
         pass
 
 
+class WrappedLink(Link):
+    """A link around another one (host-side fault injection, a record of what a simulator sent):
+    frames pass through to `inner`, whose counters and taps see what really went on the wire;
+    this link's taps see what its user sent. It may reach hardware exactly when `inner` may."""
+
+    def __init__(self, inner: Link, name: str):
+        super().__init__(name)
+        self.inner = inner
+        self.hardware = inner.hardware
+
+    def _send_raw(self, frame: WireFrame) -> None:
+        self.inner.send(frame)
+
+    def _recv_raw(self, timeout: float) -> WireFrame | None:
+        return self.inner.recv(timeout)
+
+    def _close_raw(self) -> None:
+        self.inner.close()
+
+
 class CanLink(Link):
     """python-can: socketcan, pcan, slcan, virtual, udp_multicast ... (classic or FD frames)."""
 

@@ -57,7 +57,7 @@ def _python_line(f: WireFrame) -> str:
         status = "crc" if err.kind == "crc" else "ok"
     msg = database().get_message_by_frame_id(f.arbitration_id)
     raw = msg.decode(f.data, decode_choices=False, scaling=False)
-    head = ["counter", "crc", "part", "target_id"] if msg.name == "CUT_TARGET" else []
+    head = ["counter", "crc", "dry_run", "part", "target_id"] if msg.name == "CUT_TARGET" else []
     rest = sorted(k for k in raw if k not in head)
     parts = [f"{k}={raw[k]}" for k in head] + [f"{k}={raw[k]}" for k in rest]
     if msg.name == "STOP_RESUME":
@@ -72,13 +72,14 @@ def _frames(seed: int, n: int) -> tuple[list[WireFrame], list[WireTarget]]:
     for _ in range(n):
         t = WireTarget(rng.randrange(0x10000), tuple(rng.uniform(-3.2, 3.2) for _ in range(3)),
                        (rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(-1, -0.1)), rng.uniform(0, 0.025),
-                       rng.uniform(0, 0.6), rng.random(), rng.uniform(0, 1))
+                       rng.uniform(0, 0.6), rng.random(), rng.uniform(0, 1), rng.random() < 0.5)
         targets.append(t)
         frames += encode_target(t, counters)
         c = rng.randrange(16)
         frames.append(encode_message(rng.choice([
             StopResume(rng.choice(["stop", "resume"]), rng.randrange(256)),
             TargetReply(rng.randrange(0x10000), rng.random() < 0.5, rng.choice(REJECT_REASONS), rng.randrange(256)),
+            TargetReply(rng.randrange(0x10000), False, "none", rng.randrange(256), dry_run=True),
             ControllerStatus(rng.choice(CONTROLLER_STATES), rng.randrange(0x10000), rng.randrange(256),
                              rng.randrange(256), rng.randrange(0x10000)),
             HostHeartbeat(rng.choice(["ok", "degraded", "stopping"]), rng.randrange(0x10000))]), c))
@@ -110,7 +111,8 @@ def test_c_and_python_agree_bit_for_bit(harness):
         expected_targets.append(
             f"TARGET target_id={t.target_id} pos_x={s['pos_x']} pos_y={s['pos_y']} pos_z={s['pos_z']} "
             f"radius={s['radius']} confidence={s['confidence']} approach_az={s['approach_az']} "
-            f"approach_el={s['approach_el']} length={s['length']} valid_for={s['valid_for']}")
+            f"approach_el={s['approach_el']} length={s['length']} valid_for={s['valid_for']} "
+            f"dry_run={int(t.dry_run)}")
     assert target_lines == expected_targets
 
     stdin = "".join(f"{f.arbitration_id:X} {f.data.hex()}\n" for f in corrupted)
@@ -126,3 +128,21 @@ def test_c_assembler_rejects_broken_sequences(harness):
     stdin = "".join(f"{f.arbitration_id:X} {f.data.hex()}\n" for f in broken)
     out = subprocess.run([str(harness)], input=stdin, capture_output=True, text=True, check=True).stdout
     assert "TARGET malformed target_id=5" in out and "TARGET target_id" not in out
+    assert out.count("TARGET malformed") == 1  # answered once: the rest of the transfer is dropped unanswered
+
+
+def _c_targets(harness, frames) -> list[str]:
+    stdin = "".join(f"{f.arbitration_id:X} {f.data.hex()}\n" for f in frames)
+    out = subprocess.run([str(harness)], input=stdin, capture_output=True, text=True, check=True).stdout
+    return [ln for ln in out.splitlines() if ln.startswith("TARGET")]
+
+
+@needs_gcc
+def test_c_assembler_keeps_the_dry_run_flag_and_refuses_a_mixed_transfer(harness):
+    t = WireTarget(9, (0.1, 0.2, -0.4), (0, 0, -1), 0.006, 0.2, 0.9, 0.2, dry_run=True)
+    assert _c_targets(harness, encode_target(t, AliveCounters()))[0].endswith("dry_run=1")
+    # one live part among dry-run ones (each frame sealed correctly): never applied, either way
+    live = encode_target(WireTarget(9, (0.1, 0.2, -0.4), (0, 0, -1), 0.006, 0.2, 0.9, 0.2), AliveCounters())
+    mixed = encode_target(t, AliveCounters())
+    mixed[2] = live[2]
+    assert _c_targets(harness, mixed) == ["TARGET malformed target_id=9"]

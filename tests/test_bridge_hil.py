@@ -17,7 +17,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from firmware_bridge.client import ClientSettings, ControllerClient, Workspace
-from firmware_bridge.protocol import CUT_TARGET, ProtocolError, TargetAssembler, decode
+from firmware_bridge.protocol import CTRL_STATUS, CUT_TARGET, STOP_RESUME, ProtocolError, TargetAssembler, decode
 from firmware_bridge.ptycable import PtyCable
 from firmware_bridge.simulator import ControllerSimulator, SimulatorSettings
 from firmware_bridge.transport import LinkSettings, open_link
@@ -74,7 +74,9 @@ def rig(request):
 def test_target_is_acknowledged_and_queued(rig):
     sim, client = rig
     o = client.send_target(fresh(position_m=(0.05, -0.02, -0.45)))
-    assert o.status == "acked" and o.attempts == 1 and o.round_trip_s < 0.08
+    # answered within the first try (how fast is `bench bridge`'s figure, not this test's)
+    assert o.status == "acked" and o.attempts == 1 and client.counters["ack_timeouts"] == 0
+    assert o.round_trip_s is not None and o.round_trip_s > 0
     got = sim.accepted[-1]
     assert got.target_id == o.wire_id
     assert all(abs(a - b) < 1e-4 for a, b in zip(got.position_m, (0.05, -0.02, -0.45)))
@@ -102,8 +104,10 @@ def test_partly_dropped_replies_recover_with_retries(rig):
     assert len({t.target_id for t in sim.accepted}) == len(outcomes)
 
 
-def test_corrupt_crc_is_counted_and_retried(rig):
+@pytest.mark.parametrize("byte", [0, 1, 4, 7, -1])
+def test_corrupt_crc_is_counted_and_retried(rig, byte):
     sim, client = rig
+    sim.set_fault("corrupt_byte", byte)  # any position: the CRC-8 catches a change anywhere in the frame
     sim.set_fault("corrupt_crc", 1.0)
     o = client.send_target(fresh())
     assert o.status in ("gave_up", "not_sent") and client.counters["rx_crc"] >= 1
@@ -134,8 +138,7 @@ def test_late_reply_for_an_old_target_is_ignored(rig):
     sim.set_fault("delay_s", 0.0)
     assert o.attempts >= 2
     assert o.status in ("acked", "gave_up", "rejected")
-    time.sleep(0.3)
-    assert client.counters["rx_unexpected_replies"] >= 1  # the late duplicate answers were not taken
+    assert wait_for(lambda: client.counters["rx_unexpected_replies"] >= 1)  # the late answers were not taken
 
 
 def test_controller_rejects_what_it_got_too_late(rig):
@@ -168,9 +171,12 @@ def test_estop_latches_until_resume(rig):
     sim.set_fault("estop", True)
     assert wait_for(lambda: client.estop_latched)
     assert client.send_target(fresh()).reason == "estop"
+    after = []
+    client.link.add_tap(lambda d, f: after.append(decode(f).message.state)
+                        if d == "rx" and f.arbitration_id == CTRL_STATUS else None)
     sim.set_fault("estop", False)  # button released: the controller stays e-stopped until resumed
-    time.sleep(0.3)
-    assert client.estop_latched and client.status.state == "estop"
+    assert wait_for(lambda: len(after) >= 4)  # status reports after the release ...
+    assert set(after) == {"estop"} and client.estop_latched  # ... all still e-stopped
     assert client.send_target(fresh()).status == "not_sent"
     client.resume()
     assert wait_for(lambda: client.status.state == "idle")
@@ -231,6 +237,55 @@ def test_queue_full_answers_busy(rig):
     assert results == ["acked", "acked", "acked", "rejected"]  # one cutting, two queued, one refused
 
 
+# --- dry run ---------------------------------------------------------------------------------------
+def test_a_dry_run_target_is_answered_and_never_cut(rig):
+    sim, client = rig
+    client.settings = ClientSettings(ack_timeout_s=0.08, dry_run=True)
+    outcomes = [client.send_target(fresh()) for _ in range(3)]
+    assert [(o.status, o.reason, o.attempts) for o in outcomes] == [("dry_run", "none", 1)] * 3
+    assert [t.target_id for t in sim.dry_run] == [o.wire_id for o in outcomes] and all(t.dry_run for t in sim.dry_run)
+    assert sim.accepted == [] and sim.counters["accepted"] == 0
+    states = []
+    client.link.add_tap(lambda d, f: states.append(decode(f).message)
+                        if d == "rx" and f.arbitration_id == CTRL_STATUS else None)
+    assert wait_for(lambda: len(states) >= 3)  # a cycle is 0.02 s: three reports, and still nothing moved
+    assert all(st.state == "idle" and st.queue_depth == 0 and st.cuts_done == 0 for st in states)
+    # what the controller would have refused, it still refuses: the bench test shows its verdicts
+    sim.settings = SimulatorSettings(workspace=Workspace(-0.1, 0.1, -0.1, 0.1, -0.6, -0.3), cycle_time_s=0.02)
+    o = client.send_target(fresh(position_m=(0.2, 0.0, -0.5)))
+    assert (o.status, o.reason, sim.counters["dry_run_targets"]) == ("rejected", "unreachable", 3)
+
+
+class _FlagBlindSimulator(ControllerSimulator):
+    """A controller that ignores the dry-run flag: what the host must catch."""
+
+    def _judge(self, t, received, now):
+        from dataclasses import replace
+
+        return super()._judge(replace(t, dry_run=False), received, now)
+
+
+def test_a_controller_that_queues_a_dry_run_target_is_stopped_and_refused():
+    ls = LinkSettings(interface="virtual", channel=f"blind-{uuid.uuid4().hex}")
+    with _FlagBlindSimulator(open_link(ls), SimulatorSettings(cycle_time_s=5.0)) as sim, \
+            ControllerClient(open_link(ls), ClientSettings(ack_timeout_s=0.2, dry_run=True)) as client:
+        assert client.wait_link_up(2.0)
+        sent = []
+        client.link.add_tap(lambda d, f: sent.append(f.arbitration_id) if d == "tx" else None)
+        o = client.send_target(fresh())
+        assert (o.status, o.reason) == ("acked", "dry_run_ignored")
+        assert client.refused is not None and "does not honour the dry-run flag" in client.refused
+        assert wait_for(lambda: sim.counters["stops"] == 1)  # STOP went out: its queue is cleared
+        assert wait_for(lambda: client.status.queue_depth == 0 and client.status.current_target == 0)
+        n = len(sent)
+        assert STOP_RESUME in sent[:n]
+        assert (client.send_target(fresh()).status, client.send_target(fresh()).reason) == ("not_sent", "interlock")
+        client.resume()  # an operator's resume clears an e-stop, never a safety refusal
+        assert client.send_target(fresh()).reason == "interlock"
+        assert CUT_TARGET not in sent[n:]
+        assert client.counters["interlock_refusals"] == 1
+
+
 # --- the safety property ----------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def can_rig():
@@ -288,12 +343,13 @@ def test_two_processes_over_udp_multicast_in_a_private_netns(tmp_path):
 set -e
 ip link set lo up multicast on
 ip route add 224.0.0.0/4 dev lo
-{' '.join(exe)} sim-controller {link} --cycle-time 0.05 --duration 6 > {tmp_path}/sim.log 2>&1 &
+{' '.join(exe)} sim-controller {link} --cycle-time 0.05 --duration 20 > {tmp_path}/sim.log 2>&1 &
 sim=$!
-sleep 1.5
+{' '.join(exe)} monitor {link} --count 1 --duration 15 > {tmp_path}/first.log 2>&1   # returns once it talks
 {' '.join(exe)} send {link} --x 0.05 --y 0.0 --z -0.5 > {tmp_path}/send.log 2>&1
 rc=$?
 {' '.join(exe)} send {link} --x 2.0 --y 0.0 --z -0.5 > {tmp_path}/far.log 2>&1 || echo far=$? >> {tmp_path}/far.log
+kill -TERM $sim
 wait $sim
 exit $rc
 """
@@ -304,3 +360,18 @@ exit $rc
     far = (tmp_path / "far.log").read_text()
     assert "not_sent (out_of_reach)" in far and "far=1" in far
     assert "accepted 1" in (tmp_path / "sim.log").read_text()
+
+
+def test_corrupt_byte_is_a_byte_position_or_random():
+    from firmware_bridge.simulator import parse_fault
+
+    assert parse_fault("corrupt_byte=5") == ("corrupt_byte", 5) and parse_fault("corrupt_byte=-1")[1] == -1
+    for bad in ("corrupt_byte=8", "corrupt_byte=-2", "corrupt_byte=x"):
+        with pytest.raises(ValueError, match="corrupt_byte"):
+            parse_fault(bad)
+    sim = ControllerSimulator(open_link(LinkSettings(channel=f"cb-{uuid.uuid4().hex}")))
+    try:
+        with pytest.raises(ValueError, match="byte position"):
+            sim.set_fault("corrupt_byte", 8)
+    finally:
+        sim.close()

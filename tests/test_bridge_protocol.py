@@ -66,6 +66,8 @@ single = st.one_of(
     st.builds(StopResume, st.sampled_from(["stop", "resume"]), st.integers(0, 255)),
     st.builds(TargetReply, st.integers(0, 0xFFFF), st.booleans(), st.sampled_from(REJECT_REASONS),
               st.integers(0, 255)),
+    st.builds(TargetReply, st.integers(0, 0xFFFF), st.just(False), st.just("none"), st.integers(0, 255),
+              st.just(True)),
     st.builds(ControllerStatus, st.sampled_from(CONTROLLER_STATES), st.integers(0, 0xFFFF), st.integers(0, 255),
               st.integers(0, 255), st.integers(0, 0xFFFF)),
     st.builds(HostHeartbeat, st.sampled_from(["ok", "degraded", "stopping"]), st.integers(0, 0xFFFF)),
@@ -89,7 +91,7 @@ def unit_vectors():
 targets = st.builds(
     WireTarget, st.integers(0, 0xFFFF),
     st.tuples(st.floats(-3.2, 3.2), st.floats(-3.2, 3.2), st.floats(-3.2, 3.2)), unit_vectors(),
-    st.floats(0, 0.025), st.floats(0, 0.6), st.floats(0, 1), st.floats(0, 60))
+    st.floats(0, 0.025), st.floats(0, 0.6), st.floats(0, 1), st.floats(0, 60), st.booleans())
 
 
 @given(targets, st.integers(0, 15))
@@ -111,6 +113,31 @@ def test_target_round_trip_within_wire_resolution(t, start):
     assert abs(got.radius_m - t.radius_m) <= 0.5e-4 + 1e-12 and abs(got.length_m - t.length_m) <= 0.5e-4 + 1e-12
     assert abs(got.confidence - t.confidence) <= 0.0025 + 1e-12
     assert abs(got.valid_for_s - min(t.valid_for_s, 65.535)) <= 0.0005 + 1e-12
+    # the dry-run flag: byte 1 bit 7 of every frame, set exactly when the target is a dry run
+    assert got.dry_run == t.dry_run
+    assert [bool(f.data[1] & 0x80) for f in frames] == [t.dry_run] * 5
+    assert all(decode(f).message.dry_run == t.dry_run for f in frames)
+
+
+def test_a_dry_run_reply_is_never_an_acceptance():
+    with pytest.raises(ProtocolError, match="never an acceptance"):
+        encode_message(TargetReply(1, True, "none", 0, dry_run=True), 0)
+    d = decode(encode_message(TargetReply(1, False, "none", 3, dry_run=True), 0)).message
+    assert (d.accepted, d.dry_run, d.reason) == (False, True, "none")
+    assert describe(encode_message(TargetReply(1, False, "none", 3, dry_run=True), 0)).count("result=dry_run") == 1
+
+
+def test_a_transfer_mixing_dry_run_and_live_parts_is_never_applied():
+    t = WireTarget(42, (0.1, -0.05, -0.5), (0.0, 0.0, -1.0), 0.006, 0.2, 0.9, 0.2)
+    for flipped in range(1, 5):  # one part of a live target flagged, and one part of a dry run not
+        for dry in (False, True):
+            frames = encode_target(WireTarget(**{**t.__dict__, "dry_run": dry}), AliveCounters())
+            other = encode_target(WireTarget(**{**t.__dict__, "dry_run": not dry}), AliveCounters())
+            frames[flipped] = other[flipped]
+            asm = TargetAssembler()
+            with pytest.raises(ProtocolError, match="malformed"):
+                for f in frames:
+                    asm.feed(decode(f))
 
 
 def _frames():
@@ -148,7 +175,7 @@ def test_broken_target_sequences_are_never_applied(mangle):
             continue
         if r is not None:
             applied.append(r)
-    assert applied == [] and malformed >= 1
+    assert applied == [] and malformed == 1  # answered once: the rest of a broken transfer is dropped unanswered
 
 
 def test_new_part0_abandons_an_unfinished_target():

@@ -1,7 +1,9 @@
-"""The safety interlock (issue 11 item 1): nothing synthetic or replayed reaches a real controller,
-the controller simulator never opens a hardware interface and never shares a bus with another
-controller. Every combination of source x controller x bus, the bus probe in one process, and a
-second controller process on a shared udp_multicast bus in a private network namespace."""
+"""The safety interlock (issue 11 item 1): nothing synthetic or replayed reaches a real controller
+(except as a dry run, every target flagged), the controller simulator never opens a hardware
+interface and never shares a bus with another controller, at start or later. Every combination of
+source x controller x bus x dry run, the bus probe in one process, a controller that joins later on
+one bus, and a second controller process on a shared udp_multicast bus in a private network
+namespace."""
 
 from __future__ import annotations
 
@@ -10,19 +12,24 @@ import os
 import shutil
 import subprocess
 import sys
+import threading
+import time
 import uuid
 from pathlib import Path
 
 import pytest
 
-from firmware_bridge.protocol import HostHeartbeat, encode_message
+from firmware_bridge.client import ControllerClient
+from firmware_bridge.protocol import CUT_TARGET, STOP_RESUME, HostHeartbeat, decode, encode_message
 from firmware_bridge.ptycable import PtyCable
 from firmware_bridge.simulator import ControllerSimulator, SimulatorSettings
+from firmware_bridge.tools import TestTarget as HandTarget  # (not collected as a test class)
 from firmware_bridge.transport import Link, LinkError, LinkSettings, hardware_reason, open_link
 from ys3am_edge.cli import main
 from ys3am_edge.config import parse_config
 from ys3am_edge.errors import UserError
 from ys3am_edge.runtime import interlock
+from ys3am_edge.runtime.bridge import client_settings
 
 BUSES = {
     "virtual": {"transport": "can", "can_interface": "virtual", "can_channel": "x"},
@@ -31,32 +38,34 @@ BUSES = {
     "pcan": {"transport": "can", "can_interface": "pcan", "can_channel": "PCAN_USBBUS1"},
     "serial": {"transport": "serial", "serial_url": "/dev/ttyACM0"},
 }
-# The specification, written out: (source, simulate_controller, bus) -> what must happen.
+# The specification, written out: (source, simulate_controller, bus, dry_run) -> what must happen.
 # "real": allowed, real controller; "sim": allowed, simulator, private by construction;
 # "sim+probe": allowed, simulator, after listening for other nodes; "R:<words>": refused, saying so.
+# A dry run changes one thing: a real controller with a non-live source, every target flagged.
 EXPECTED = {}
 for bus in BUSES:
-    EXPECTED[("realsense", False, bus)] = "real"
-    for src in ("sim", "recording"):
-        EXPECTED[(src, False, bus)] = "R:not a live camera"
-    for src in ("realsense", "sim", "recording"):
-        EXPECTED[(src, True, bus)] = {"virtual": "sim", "udp_multicast": "sim+probe",
-                                      "socketcan": "R:never opens a hardware interface",
-                                      "pcan": "R:never opens a hardware interface",
-                                      "serial": "R:never opens a serial port"}[bus]
+    for dry in (False, True):
+        EXPECTED[("realsense", False, bus, dry)] = "real"
+        for src in ("sim", "recording"):
+            EXPECTED[(src, False, bus, dry)] = "real" if dry else "R:not a live camera"
+        for src in ("realsense", "sim", "recording"):
+            EXPECTED[(src, True, bus, dry)] = {"virtual": "sim", "udp_multicast": "sim+probe",
+                                               "socketcan": "R:never opens a hardware interface",
+                                               "pcan": "R:never opens a hardware interface",
+                                               "serial": "R:never opens a serial port"}[bus]
 
 
-def _cfg(source, simulate, bus):
+def _cfg(source, simulate, bus, dry_run=False):
     cam = {"source": source}
     if source == "recording":
         cam["recording_path"] = "/somewhere/field.db3"
-    return {"camera": cam, "bridge": {"simulate_controller": simulate, **BUSES[bus]}}
+    return {"camera": cam, "bridge": {"simulate_controller": simulate, "dry_run": dry_run, **BUSES[bus]}}
 
 
-@pytest.mark.parametrize("source, simulate, bus", sorted(EXPECTED))
-def test_every_combination_of_source_controller_and_bus(source, simulate, bus):
-    want = EXPECTED[(source, simulate, bus)]
-    data = _cfg(source, simulate, bus)
+@pytest.mark.parametrize("source, simulate, bus, dry_run", sorted(EXPECTED))
+def test_every_combination_of_source_controller_bus_and_dry_run(source, simulate, bus, dry_run):
+    want = EXPECTED[(source, simulate, bus, dry_run)]
+    data = _cfg(source, simulate, bus, dry_run)
     if want.startswith("R:"):
         with pytest.raises(UserError) as err:  # the config itself is refused, as `config check` does
             parse_config(data)
@@ -72,6 +81,99 @@ def test_every_combination_of_source_controller_and_bus(source, simulate, bus):
     assert d.controller == ("real" if want == "real" else "simulated")
     assert d.probe == (want == "sim+probe")
     assert d.source_kind == {"realsense": "live", "recording": "replay", "sim": "synthetic"}[source]
+    assert d.dry_run == dry_run and ("DRY RUN" in d.line()) == dry_run
+
+
+def test_dry_run_is_off_by_default():
+    assert parse_config({}).bridge.dry_run is False
+    with pytest.raises(UserError, match="not a live camera"):
+        parse_config({"bridge": {"simulate_controller": False}})
+
+
+@pytest.mark.parametrize("dry_run", [True, False])
+def test_a_dry_run_config_flags_every_target_the_client_sends_and_only_then(dry_run):
+    """The bench test: the interlock lets a sim source reach a "real" controller (here the simulator
+    on its own bus, standing in for it) only with dry_run, and then every CUT_TARGET frame carries the
+    flag and nothing is queued; without dry_run not one frame carries it."""
+    cfg = parse_config(_cfg("sim", False, "virtual", dry_run)) if dry_run else parse_config(_cfg("realsense", False,
+                                                                                                   "virtual"))
+    assert interlock.decide(cfg).controller == "real"
+    ls = LinkSettings(channel=f"dry-{uuid.uuid4().hex}")
+    flags = []
+    with ControllerSimulator(open_link(ls), SimulatorSettings(cycle_time_s=0.02)) as sim, \
+            ControllerClient(open_link(ls), client_settings(cfg.bridge)) as client:
+        client.link.add_tap(lambda d, f: flags.append(decode(f).message.dry_run)
+                            if d == "tx" and f.arbitration_id == CUT_TARGET else None)
+        assert client.wait_link_up(2.0)
+        outcomes = [client.send_target(_target(time.monotonic())) for _ in range(4)]
+    assert len(flags) == 5 * 4 and set(flags) == {dry_run}
+    if dry_run:
+        assert {o.status for o in outcomes} == {"dry_run"} and sim.accepted == [] and len(sim.dry_run) == 4
+    else:
+        assert {o.status for o in outcomes} == {"acked"} and len(sim.accepted) == 4 and sim.dry_run == []
+
+
+def _target(capture_time: float) -> HandTarget:
+    return HandTarget((0.0, 0.0, -0.5), capture_time=capture_time)
+
+
+# --- a controller that joins the bus after the start-up check ----------------------------------------
+SHARED = interlock.Decision("sim", "synthetic", "simulated", "can:udp_multicast:x", probe=True)
+
+
+def _watched_pair(ch: str):
+    """The in-process simulator and its client as `run` builds them on a shared bus: watched."""
+    client = ControllerClient(open_link(LinkSettings(channel=ch)))
+    refused = threading.Event()
+    client.add_event_hook(lambda kind, detail: refused.set() if kind == "interlock_refused" else None)
+    sim = ControllerSimulator(interlock.watch_for_other_controllers(SHARED, open_link(LinkSettings(channel=ch)),
+                                                                    client), SimulatorSettings(cycle_time_s=0.02))
+    return sim.start(), client.start(), refused
+
+
+def test_our_own_simulator_is_never_taken_for_another_controller():
+    sim, client, refused = _watched_pair(f"own-{uuid.uuid4().hex}")
+    try:
+        assert client.wait_link_up(2.0)
+        outcomes = [client.send_target(_target(time.monotonic())) for _ in range(5)]
+        heard = client.link.counters["rx"]
+        deadline = time.monotonic() + 30
+        while client.link.counters["rx"] < heard + 20 and time.monotonic() < deadline:  # 20 more of its frames
+            time.sleep(0.01)
+        assert client.link.counters["rx"] >= heard + 20
+    finally:
+        client.close()
+        sim.close()
+    assert all(o.acked for o in outcomes) and not refused.is_set() and client.refused is None
+    assert client.counters["rx_foreign_controller"] == 0
+
+
+def test_a_controller_that_joins_later_stops_every_target_at_once():
+    ch = f"late-{uuid.uuid4().hex}"
+    sim, client, refused = _watched_pair(ch)
+    sent = []
+    client.link.add_tap(lambda d, f: sent.append(f.arbitration_id) if d == "tx" else None)
+    late = None
+    try:
+        assert client.wait_link_up(2.0)
+        assert client.send_target(_target(time.monotonic())).acked
+        late = ControllerSimulator(open_link(LinkSettings(channel=ch)), SimulatorSettings()).start()
+        assert refused.wait(5.0)
+        n = len(sent)
+        outcomes = [client.send_target(_target(time.monotonic())) for _ in range(3)]
+        deadline = time.monotonic() + 10
+        while late.counters["stops"] < 1 and time.monotonic() < deadline:
+            time.sleep(0.01)
+    finally:
+        if late is not None:
+            late.close()
+        client.close()
+        sim.close()
+    assert "another controller joined" in client.refused and "CTRL_STATUS" in client.refused
+    assert [(o.status, o.reason, o.attempts) for o in outcomes] == [("not_sent", "interlock", 0)] * 3
+    assert CUT_TARGET not in sent[n:] and STOP_RESUME in sent  # nothing more went out, STOP did
+    assert late.counters["stops"] == 1 and late.accepted == []  # the newcomer was told to stop
+    assert client.counters["interlock_refusals"] == 1 and client.counters["event_interlock_refused"] == 1
 
 
 def test_the_probe_hears_another_controller_and_a_quiet_bus_passes():
@@ -211,6 +313,53 @@ wait
     assert not [ln for ln in witness if any(n in ln for n in ("HOST_HEARTBEAT", "CUT_TARGET", "STOP_RESUME"))]
     summary = next(ln for ln in (tmp_path / "ctrl.log").read_text().splitlines() if ln.startswith("summary:"))
     assert "accepted" not in summary
+
+
+@pytest.mark.skipif(not CAN_NETNS, reason="needs root, unshare and ip (iproute2) for a private network namespace")
+def test_a_controller_process_that_joins_a_running_bus_stops_the_run(tmp_path):
+    """`run` with the in-process simulator on udp_multicast passes the start-up check alone and has
+    targets acknowledged (its own simulator is not taken for another controller); then `bridge
+    sim-controller` joins as a second process. The run refuses from its first heartbeat on: one
+    line, STOP to the bus, no target after it, exit 1; the newcomer was told to stop."""
+    cfg = _run_config(tmp_path, "joined", True)
+    summary = tmp_path / "s.json"
+    cli = f"{sys.executable} -m ys3am_edge.cli"
+    link = "--interface udp_multicast --channel 239.74.163.2"
+    script = f"""
+ip link set lo up multicast on
+ip route add 224.0.0.0/4 dev lo
+{cli} run --config {cfg} --duration 30 --summary-json {summary} > {tmp_path}/run.out 2> {tmp_path}/run.err &
+run=$!
+i=0
+until grep -Eq "acked [1-9]" {tmp_path}/run.out || [ $i -ge 1200 ]; do sleep 0.1; i=$((i+1)); done
+{cli} bridge sim-controller {link} --cycle-time 0.05 --duration 300 > {tmp_path}/ctrl.log 2>&1 &
+ctrl=$!
+i=0
+until grep -q "safety interlock:" {tmp_path}/run.err || [ $i -ge 300 ]; do sleep 0.1; i=$((i+1)); done
+kill -TERM $run
+wait $run
+echo $? > {tmp_path}/run.rc
+kill -TERM $ctrl
+wait
+"""
+    subprocess.run(["unshare", "-n", "sh", "-c", script], capture_output=True, text=True, timeout=240, cwd=REPO)
+    err = (tmp_path / "run.err").read_text()
+    lines = [ln for ln in err.splitlines() if "safety interlock:" in ln]
+    assert len(lines) == 1 and "another controller joined" in lines[0] and "CTRL_STATUS" in lines[0], err[-3000:]
+    assert (tmp_path / "run.rc").read_text().strip() == "1" and "Traceback" not in err
+    s = json.loads(summary.read_text())
+    assert "another controller joined" in s["interlock_refused"] and s["link"]["interlock_refusals"] == 1
+    assert s["targets_acked"] >= 1  # before the newcomer: the run's own simulator answered, unrefused
+    from ys3am_edge.fieldlog import read_records
+
+    refusal = [r for r in read_records(s["fieldlog"], "event") if r["kind"] == "interlock_refused"]
+    assert len(refusal) == 1
+    after = [r for r in read_records(s["fieldlog"], "bus") if r["dir"] == "tx" and r["t"] >= refusal[0]["t"]]
+    assert not [r for r in after if r["id"] == CUT_TARGET]  # not one target frame after the refusal
+    assert [r for r in after if r["id"] == STOP_RESUME]
+    ctrl = next(ln for ln in (tmp_path / "ctrl.log").read_text().splitlines() if ln.startswith("summary:"))
+    counts = dict(kv.rsplit(" ", 1) for kv in ctrl.removeprefix("summary: ").split(", "))
+    assert int(counts.get("stops", 0)) >= 1, ctrl  # the newcomer heard the STOP
 
 
 @pytest.mark.skipif(not CAN_NETNS, reason="needs root, unshare and ip (iproute2) for a private network namespace")

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import replace
 
@@ -101,33 +102,57 @@ def test_a_source_that_stops_entirely_keeps_returning_none():
     assert src.stats.timeouts == 6
 
 
-class Fast(FrameSource):
-    name = "fast"
+class Gated(FrameSource):
+    """A camera that makes a frame only when the test allows one (`allow(n)`), and says when it is
+    waiting again: then every frame it made has been handed to LatestFrame (its loop stores a frame
+    before it reads the next). No clock decides what the test sees."""
+
+    name = "gated"
 
     def __init__(self):
-        super().__init__(frame_timeout_s=0.1)
+        super().__init__(frame_timeout_s=0.2)  # how often an idle read returns None (and close is noticed)
         self.seq = 0
+        self._permits = 0
+        self._waiting = False
+        self._cond = threading.Condition()
 
     def _open(self):
         pass
 
+    def allow(self, n: int) -> None:
+        with self._cond:
+            self._permits += n
+            self._cond.notify_all()
+
+    def wait_idle(self, seq: int, timeout: float = 10.0) -> bool:
+        """Until frame `seq` is made and the camera waits for the next permit."""
+        with self._cond:
+            return self._cond.wait_for(lambda: self._waiting and self.seq == seq and not self._permits, timeout)
+
     def _read_raw(self, timeout):
-        time.sleep(0.002)
-        self.seq += 1
-        return small_frame(self.seq)
+        with self._cond:
+            self._waiting = True
+            self._cond.notify_all()
+            if not self._cond.wait_for(lambda: self._permits > 0, timeout):
+                return None
+            self._waiting = False
+            self._permits -= 1
+            self.seq += 1
+            return small_frame(self.seq)
 
 
 def test_latest_frame_hands_over_only_the_newest_and_counts_the_rest():
-    lf = LatestFrame(Fast())
+    cam = Gated()
+    lf = LatestFrame(cam)
     try:
         seqs = []
-        for _ in range(5):
-            time.sleep(0.03)  # the "loop" is slower than the camera
-            f = lf.take(1.0)
-            seqs.append(f.sequence)
-        assert seqs == sorted(seqs) and len(set(seqs)) == 5
-        assert lf.skipped >= 20  # frames produced while the loop was busy were dropped, not queued
-        assert lf.source.seq - lf.skipped - 5 <= 2
+        for burst in range(1, 6):  # the camera makes 7 frames while the "loop" is busy, then the loop takes one
+            cam.allow(7)
+            assert cam.wait_idle(7 * burst)
+            seqs.append(lf.take(1.0).sequence)
+        assert seqs == [7, 14, 21, 28, 35]  # the newest each time
+        assert lf.skipped == 5 * 6  # the other six of each burst were dropped, not queued
+        assert lf.take(0.05) is None  # nothing left over: a taken frame is not handed over twice
     finally:
         lf.close()
 

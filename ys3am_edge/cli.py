@@ -398,7 +398,6 @@ def _cmd_run(args) -> int:
 def _cmd_process(args) -> int:
     from ys3am_edge.geometry.process import draw_overlay, load_capture, process_capture
     from ys3am_edge.geometry.stem import params_from_config
-
     from ys3am_edge.harvest.inspect import single_frame_verdicts
     from ys3am_edge.harvest.instance import attach_stems, instances_from_labels
     from ys3am_edge.harvest.select import SelectionRules

@@ -222,6 +222,10 @@ class CameraConfig:
                                    range=(0, 1000))
     sim_pool_frames: int = _f(32, "frames the simulated camera renders at start and then serves in a loop",
                               range=(1, 10000))
+    sim_mode: str = _f("pool", "the simulated camera's frames: pool (independent random scenes) or sequence (one "
+                       "driving sequence along the ridge, with the odometry the harvester would report)",
+                       choices=("pool", "sequence"))
+    sim_speed_mps: float = _f(0.2, "sim_mode = sequence: driving speed along the ridge", range=(0.0, 0.5))
 
 
 @dataclass
@@ -304,6 +308,9 @@ class BridgeConfig:
     link_timeout_s: float = _f(0.35, "link is down after this long without controller status", range=(0.05, 10.0))
     simulate_controller: bool = _f(True, "run the controller simulator in this process on the configured bus "
                                    "(the embedded default; false on the harvester)")
+    dry_run: bool = _f(False, "bench test: every target carries the dry-run flag, which a controller must never act "
+                       "on (no motion, no cut); only with it may a real controller take targets from a sim, "
+                       "recording or replay source")
     workspace: WorkspaceConfig = _f(None, "reachable workspace", factory=WorkspaceConfig)
     simulator: ControllerSimConfig = _f(None, "controller simulator", factory=ControllerSimConfig)
 

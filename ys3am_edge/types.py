@@ -192,7 +192,8 @@ class StemModel:
             vals = [n(x) for x in v]
             return None if any(x is None for x in vals) else vals
         return {"id": self.stem_id, "status": self.status, "length_m": n(self.length_m),
-                "top_m": r(self.top_m), "bottom_m": r(self.bottom_m), "base_seen": self.base_seen, "tip_seen": self.tip_seen,
+                "top_m": r(self.top_m), "bottom_m": r(self.bottom_m), "base_seen": self.base_seen,
+                "tip_seen": self.tip_seen,
                 "cut_point_m": r(self.cut_point_m), "approach": r(self.approach),
                 "radius_m": n(self.cut_radius_m), "uncertainty_m": n(self.cut_uncertainty_m),
                 "n_sections": self.n_sections, "max_rmse_m": n(self.max_rmse_m), "base_gap_m": n(self.base_gap_m),

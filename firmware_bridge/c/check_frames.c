@@ -54,7 +54,8 @@ int main(void)
             struct ys3am_cut_target_t m;
             memset(&m, 0, sizeof m);
             if (ys3am_cut_target_unpack(&m, d, (size_t)n) == 0) {
-                printf(" counter=%u crc=%u part=%u target_id=%u", m.counter, m.crc, m.part, m.target_id);
+                printf(" counter=%u crc=%u dry_run=%u part=%u target_id=%u", m.counter, m.crc, m.dry_run, m.part,
+                       m.target_id);
                 switch (m.part) {
                 case 0: printf(" pos_x=%d pos_y=%d", m.pos_x, m.pos_y); break;
                 case 1: printf(" confidence=%u pos_z=%d radius=%u", m.confidence, m.pos_z, m.radius); break;
@@ -106,8 +107,8 @@ int main(void)
             int s = ys3am_target_feed(&as, d, &t);
             if (s == YS3AM_TARGET_COMPLETE) {
                 printf("TARGET target_id=%u pos_x=%d pos_y=%d pos_z=%d radius=%u confidence=%u approach_az=%d "
-                       "approach_el=%d length=%u valid_for=%u\n", t.target_id, t.pos_x, t.pos_y, t.pos_z, t.radius,
-                       t.confidence, t.approach_az, t.approach_el, t.length, t.valid_for);
+                       "approach_el=%d length=%u valid_for=%u dry_run=%u\n", t.target_id, t.pos_x, t.pos_y, t.pos_z,
+                       t.radius, t.confidence, t.approach_az, t.approach_el, t.length, t.valid_for, t.dry_run);
             } else if (s == YS3AM_TARGET_MALFORMED) {
                 printf("TARGET malformed target_id=%u\n", as.rejected_id);
             }

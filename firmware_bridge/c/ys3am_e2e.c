@@ -57,6 +57,8 @@ static int broken(struct ys3am_target_assembler *a, uint16_t frame_target_id)
     uint16_t id = a->active ? a->target_id : frame_target_id;
     ys3am_target_reset(a);
     a->rejected_id = id;
+    a->discarding = 1;
+    a->discarding_id = id;
     return YS3AM_TARGET_MALFORMED;
 }
 
@@ -72,11 +74,16 @@ int ys3am_target_feed(struct ys3am_target_assembler *a, const uint8_t data[8], s
         a->active = 1;
         a->target_id = m.target_id;
         a->counter = m.counter;
+        a->dry_run = m.dry_run;
         memcpy(a->frames[0], data, 8);
         a->parts = 1;
         return YS3AM_TARGET_PENDING;
     }
-    if (!a->active || m.target_id != a->target_id || m.counter != ((a->counter + 1u) & 0x0Fu)) {
+    if (!a->active && a->discarding && m.target_id == a->discarding_id) {
+        return YS3AM_TARGET_PENDING; /* the rest of a transfer already answered malformed */
+    }
+    if (!a->active || m.target_id != a->target_id || m.counter != ((a->counter + 1u) & 0x0Fu)
+        || m.dry_run != a->dry_run) {
         return broken(a, m.target_id);
     }
     a->counter = m.counter;
@@ -111,6 +118,7 @@ int ys3am_target_feed(struct ys3am_target_assembler *a, const uint8_t data[8], s
     out->approach_el = p2.approach_el;
     out->length = p3.length;
     out->valid_for = p3.valid_for;
+    out->dry_run = a->dry_run;
     ys3am_target_reset(a);
     return YS3AM_TARGET_COMPLETE;
 }

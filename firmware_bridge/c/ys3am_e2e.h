@@ -6,6 +6,8 @@
  *   1..DLC-1; the low nibble of byte 1 is an alive counter, +1 mod 16 per frame of one id.
  * - CUT_TARGET comes as parts 0..3 and a commit (part 4). Apply a target only when
  *   ys3am_target_feed() returns YS3AM_TARGET_COMPLETE.
+ * - dry_run (byte 1, bit 7, the same in all five frames): a bench test. Check such a target as any
+ *   other and answer TARGET_REPLY result 2 (dry_run), but never move the arm for it.
  */
 #ifndef YS3AM_E2E_H
 #define YS3AM_E2E_H
@@ -34,12 +36,16 @@ struct ys3am_target {
     uint8_t radius, confidence;
     int16_t approach_az, approach_el;
     uint16_t length, valid_for;
+    uint8_t dry_run; /* 1: never act on it (no motion, no cut); reply result dry_run */
 };
 
 struct ys3am_target_assembler {
     uint16_t rejected_id; /* after YS3AM_TARGET_MALFORMED: the target_id to put in the reply */
     int active;
     uint16_t target_id;
+    uint16_t discarding_id; /* with discarding: the rest of a broken transfer, dropped unanswered */
+    int discarding;
+    uint8_t dry_run;
     uint8_t counter;
     uint8_t parts;
     uint8_t frames[4][8];
@@ -48,8 +54,10 @@ struct ys3am_target_assembler {
 void ys3am_target_reset(struct ys3am_target_assembler *a);
 /* Feed one E2E-checked CUT_TARGET frame (8 bytes). On YS3AM_TARGET_COMPLETE *out holds the target;
  * on YS3AM_TARGET_MALFORMED the half-built target was discarded: answer TARGET_REPLY rejected,
- * malformed, with target_id = a->rejected_id. Drop frames whose alive counter repeats the previous
- * one before feeding them (CAN can deliver a frame twice). */
+ * malformed, with target_id = a->rejected_id; the rest of that transfer (frames of that id up to
+ * the next part 0) then returns YS3AM_TARGET_PENDING, unanswered, so one broken transfer is answered
+ * once. Drop frames whose alive counter repeats the previous one before feeding them (CAN can
+ * deliver a frame twice). */
 int ys3am_target_feed(struct ys3am_target_assembler *a, const uint8_t data[8], struct ys3am_target *out);
 
 #endif

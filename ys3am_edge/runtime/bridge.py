@@ -26,7 +26,7 @@ def link_settings(cfg: BridgeConfig) -> LinkSettings:
 
 def client_settings(cfg: BridgeConfig) -> ClientSettings:
     return ClientSettings(cfg.max_target_age_s, cfg.ack_timeout_s, cfg.retries, cfg.heartbeat_hz,
-                          cfg.link_timeout_s, workspace(cfg))
+                          cfg.link_timeout_s, workspace(cfg), dry_run=cfg.dry_run)
 
 
 def simulator_settings(cfg: BridgeConfig) -> SimulatorSettings:

@@ -1,22 +1,25 @@
 """The safety interlock: may this configuration talk to a real end-effector controller?
 
-The one place that decides, before any link opens (`decide`), and again on the bus itself before
-the in-process controller simulator starts (`check_bus_is_private`):
+The one place that decides, before any link opens (`decide`), again on the bus itself before
+the in-process controller simulator starts (`check_bus_is_private`), and for as long as it runs
+(`watch_for_other_controllers`):
 
 - a real controller (`bridge.simulate_controller = false`) only with a live camera
   (`camera.source = "realsense"`): synthetic (`sim`) or replayed (`recording`) scenes must never
-  reach a real arm as fresh targets;
+  reach a real arm as fresh targets — unless `bridge.dry_run = true`, a bench test in which every
+  target carries the dry-run flag the controller must never act on (the client sets it on every
+  target, and refuses everything from the moment a controller queues one);
 - the controller simulator only on a software bus (`can_interface = "virtual"` or
   `"udp_multicast"`), never on a hardware interface or a serial port (the simulator enforces this
   too, `firmware_bridge.simulator.ControllerSimulator`); a `virtual` bus is private to this process,
   on any other bus the interlock listens first and refuses to start when another node is there
   (a controller's heartbeat, CTRL_STATUS, above all): both would answer, and the real one would
-  act on what it hears.
+  act on what it hears. While it runs, a controller frame the simulator did not send (one that
+  joined later) latches a refusal in the client: STOP, and no target goes out again.
 
-A refusal is one line (`InterlockRefused`, a `UserError`: exit status 2). `config check` and `run`
-apply the configuration rules the same way (`ys3am_edge.config_rules`). What is not covered: a
-real controller that joins a shared software bus after the start-up check, and a bench test of a
-real controller with a non-live source (no dry-run flag on the wire yet).
+A refusal before the start is one line (`InterlockRefused`, a `UserError`: exit status 2); one
+while running is one log line and the `interlock_refused` event, and `run` then exits 1. `config check`
+and `run` apply the configuration rules the same way (`ys3am_edge.config_rules`).
 """
 
 from __future__ import annotations
@@ -42,11 +45,13 @@ class Decision:
     source_kind: str  # live, replay or synthetic
     controller: str  # "real" or "simulated"
     bus: str  # what the link is, for people
-    probe: bool  # listen on the bus for other nodes before the simulator starts
+    probe: bool  # listen on the bus for other nodes before the simulator starts, and watch it after
+    dry_run: bool = False  # every target flagged: the controller must not act on it
 
     def line(self) -> str:
-        probe = ", checked free of other nodes at start" if self.probe else ""
-        return f"{self.source_kind} source ({self.source}) -> {self.controller} controller on {self.bus}{probe}"
+        probe = ", checked free of other nodes at start and watched" if self.probe else ""
+        dry = ", DRY RUN (every target flagged: the controller must not act on it)" if self.dry_run else ""
+        return f"{self.source_kind} source ({self.source}) -> {self.controller} controller on {self.bus}{probe}{dry}"
 
 
 def _bus(b) -> str:
@@ -58,11 +63,11 @@ def static_refusal(cfg) -> str | None:
     from firmware_bridge.transport import SOFTWARE_CAN_INTERFACES
 
     source, b = cfg.camera.source, cfg.bridge
-    if source not in LIVE_SOURCES and not b.simulate_controller:
+    if source not in LIVE_SOURCES and not b.simulate_controller and not b.dry_run:
         return (f"camera.source = {source!r} is not a live camera, and bridge.simulate_controller = false would "
                 f"send its {SOURCE_KINDS.get(source, 'non-live')} scenes to a real arm as fresh targets; a real "
                 "controller only with camera.source = 'realsense', otherwise set bridge.simulate_controller = true "
-                "(on a private bus)")
+                "(on a private bus), or bridge.dry_run = true for a bench test the controller must not act on")
     if b.simulate_controller and b.transport != "can":
         return ("bridge.simulate_controller = true needs bridge.transport = 'can' on a software bus: the in-process "
                 "controller simulator never opens a serial port")
@@ -80,7 +85,8 @@ def decide(cfg) -> Decision:
     b = cfg.bridge
     sim = b.simulate_controller
     return Decision(cfg.camera.source, SOURCE_KINDS.get(cfg.camera.source, "unknown"),
-                    "simulated" if sim else "real", _bus(b), probe=sim and b.can_interface not in PRIVATE_INTERFACES)
+                    "simulated" if sim else "real", _bus(b), probe=sim and b.can_interface not in PRIVATE_INTERFACES,
+                    dry_run=b.dry_run)
 
 
 def foreign_traffic(link, window_s: float = PROBE_S) -> str | None:
@@ -102,6 +108,19 @@ def foreign_traffic(link, window_s: float = PROBE_S) -> str | None:
             name = "unknown"
         return f"another node is on {link.name} (frame 0x{frame.arbitration_id:03X} {name} was heard)"
     return None
+
+
+def watch_for_other_controllers(decision: Decision, sim_link, client) -> object:
+    """After the start-up check, on a shared bus: the simulator's link (returned, to build the
+    simulator on) records what it sends, and `client` latches a refusal (`client.refuse`) at the
+    first controller frame that is not in that record — a controller that joined later."""
+    if not decision.probe:
+        return sim_link
+    from firmware_bridge.ownframes import OwnFrames, RecordingLink
+
+    own = OwnFrames()
+    client.own_controller = own
+    return RecordingLink(sim_link, own)
 
 
 def check_bus_is_private(link, decision: Decision, window_s: float = PROBE_S) -> None:

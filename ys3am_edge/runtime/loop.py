@@ -247,9 +247,10 @@ class HarvestLoop:
         if outcome.attempts > 0:
             st.add("targets_sent")
             st.sent(sent.capture_to_send_ms)
-        if outcome.acked or (outcome.status == "gave_up" and outcome.attempts > 0):
+        if outcome.acked or outcome.status == "dry_run" or (outcome.status == "gave_up" and outcome.attempts > 0):
             # acked, or sent and unanswered (its reply may be what was lost): either way the
-            # controller may hold it, so the same spear is not sent again under a new id
+            # controller may hold it, so the same spear is not sent again under a new id; a dry
+            # run's answer stands for an acceptance, so a bench run chooses what a live one would
             self.selector.accepted(target)
         else:
             self.selector.released(target)  # not sent or refused: it may be chosen again
@@ -259,6 +260,8 @@ class HarvestLoop:
                 del self._gave_up[next(iter(self._gave_up))]
         if outcome.acked:
             st.add("targets_acked")
+        elif outcome.status == "dry_run":
+            st.add("targets_dry_run")
         elif outcome.status == "rejected":
             st.add("targets_rejected")
         elif outcome.status == "not_sent":

@@ -115,20 +115,22 @@ def run(cfg: Config, duration_s: float | None = None, summary_json: Path | None 
             client_link = open_link(ls)
         except LinkError as err:
             raise UserError(str(err)) from None
+        client = ControllerClient(client_link, client_settings(cfg.bridge),
+                                  on_event=lambda k, d: (flog.record("event", kind=k, detail=d),
+                                                         _log(_event_line(k, d))))
         try:
-            # a simulated controller on a shared bus: nobody else may be there (listened to before it starts)
+            # a simulated controller on a shared bus: nobody else may be there (listened to before it
+            # starts), and a controller that joins later stops every target (watched while it runs)
             interlock.check_bus_is_private(client_link, decision)
             if cfg.bridge.simulate_controller:
-                sim = ControllerSimulator(open_link(ls), simulator_settings(cfg.bridge)).start()
+                sim_link = interlock.watch_for_other_controllers(decision, open_link(ls), client)
+                sim = ControllerSimulator(sim_link, simulator_settings(cfg.bridge)).start()
         except LinkError as err:
             client_link.close()
             raise UserError(str(err)) from None
         except BaseException:
             client_link.close()
             raise
-        client = ControllerClient(client_link, client_settings(cfg.bridge),
-                                  on_event=lambda k, d: (flog.record("event", kind=k, detail=d),
-                                                         _log(f"controller link: {k}: {d}")))
         estop.attach(client)  # before the client's thread starts: an e-stop at start-up is latched too
 
         def health() -> str:
@@ -193,6 +195,9 @@ def run(cfg: Config, duration_s: float | None = None, summary_json: Path | None 
         summary = loop.summary(elapsed)
         summary["stopped_by"] = stop.why or ("end of recording" if ended else "duration")
         summary["interlock"] = decision.line()
+        summary["interlock_refused"] = client.refused  # a refusal while running: why (None: none)
+        if client.refused is not None:
+            exit_code = exit_code or 1  # a run the interlock stopped is not a success
         summary["estop_latched"] = estop.latched
         summary["source"] = source.stats.to_json()
         integrity = getattr(source, "integrity", None)  # a recording: what played against what it holds
@@ -243,6 +248,11 @@ def run(cfg: Config, duration_s: float | None = None, summary_json: Path | None 
     return exit_code
 
 
+def _event_line(kind: str, detail: str) -> str:
+    """The log line of a link event; a safety refusal while running says so first."""
+    return f"safety interlock: {detail}" if kind == "interlock_refused" else f"controller link: {kind}: {detail}"
+
+
 def _restore(previous: dict) -> None:
     for s, h in previous.items():
         signal.signal(s, h)
@@ -276,7 +286,8 @@ class _StatusLine:
         frames = snap.counts["frames"]
         fps = (frames - self._frames) / max(now - self._t, 1e-6)
         self._frames, self._t = frames, now
-        link = "e-stop" if client.estop_latched else ("up" if client.link_up else "DOWN")
+        link = ("REFUSED" if client.refused else "e-stop" if client.estop_latched
+                else "up" if client.link_up else "DOWN")
         log = {"paused": " | FIELD LOG PAUSED", "images_paused": " | field log: images paused"}.get(log_state, "")
         text = snap.status_text(fps) + f" | link {link}" + (" | CAPTURE STALLED" if stalled else "") + log
         self.count += 1

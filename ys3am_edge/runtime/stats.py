@@ -28,6 +28,7 @@ COUNTERS = (
     "targets_handover_refused",       # the sender's queue was full: not handed over
     "targets_sent",                   # targets on the bus at least once
     "targets_acked",                  # the controller queued them
+    "targets_dry_run",                # dry run: the controller checked them and did not act on them
     "targets_rejected",               # the controller said no
     "targets_held_back",              # not sent: e-stop, link down, stale, out of reach, busy, ...
     "targets_late_acked",             # given up on, then the controller's late reply said accepted
