@@ -147,7 +147,7 @@ def test_process_command_prints_the_json_contract(tmp_path, frames):
 
 
 def test_process_without_labels_uses_the_shipped_models(tmp_path, frames):
-    _write_capture(tmp_path, frames[1])
+    _write_capture(tmp_path, frames[2])  # a frame where the shipped detector finds spears above its threshold
     p = _run(tmp_path, "--color", "c.png", "--depth", "d.png", "--intrinsics", "i.json", "--json")
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)
