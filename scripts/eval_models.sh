@@ -18,7 +18,7 @@ corr=docs/label-corrections/asparagus-rgb-valid.json
   echo "# Detection and segmentation figures"
   echo
   echo "Produced by \`bash scripts/eval_models.sh\` on $(date -u +%Y-%m-%d) ($(nproc) cores)."
-  echo "Held-out simulator set: \`ys3am-edge sim render --count 150 --seed 901\` (40 % low views; training used seeds 100 and 200)."
+  echo "Held-out simulator set: \`ys3am-edge sim render --count 150 --seed 901\` (40 % low views; training used seeds 100, 200 and 300)."
   echo "Real set: \`$real\` (labels incomplete in clusters: raw precision is a lower bound; the label-corrected"
   echo "precision counts the false positives judged unlabelled spears in \`$corr\`)."
   echo "Confidence: the detector card's operating threshold unless a line says otherwise."
