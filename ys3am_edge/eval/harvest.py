@@ -324,7 +324,8 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
                     row = {"sequence": q, "frame": k, "kind": v.kind, "spear_id": v.spear_id, "error_m": v.error_m,
                            "status": outcome.status, "position_m": [round(x, 4) for x in target.position_m],
                            "track_id": target.extras.get("track_id"), "tip_seen": target.extras.get("tip_seen"),
-                           "score": round(float(target.confidence), 3), "verified": None}
+                           "score": round(float(target.confidence), 3), "length_m": round(float(target.length_m), 4),
+                           "verified": None}
                     seq_targets.append(row)
                     dup = v.spear_id is not None and v.spear_id in targeted
                     if v.spear_id is not None:
