@@ -63,6 +63,16 @@ from firmware_bridge.worker import LinkWorker
 _ids = {StopResume: STOP_RESUME, HostHeartbeat: HOST_HEARTBEAT}
 
 
+def drain(items: deque) -> list:
+    """Everything in a deque another thread appends to, oldest first, without a lock: popleft is
+    atomic, and an item appended meanwhile is either taken now or left for the next call."""
+    out = []
+    while True:
+        try:
+            out.append(items.popleft())
+        except IndexError:
+            return out
+
 @dataclass(frozen=True)
 class Workspace:
     """Axis-aligned reachable box in the robot base frame, metres."""
@@ -324,12 +334,7 @@ class ControllerClient(LinkWorker):
 
     def take_late_replies(self) -> list[LateReply]:
         """The late replies that came since the last call (oldest first)."""
-        out = []
-        while True:
-            try:
-                out.append(self.late_replies.popleft())
-            except IndexError:
-                return out
+        return drain(self.late_replies)
 
     def _outcome(self, status: str, reason: str, wire_id: int, attempts: int, rtt: float | None = None,
                  detail: str = "") -> TargetOutcome:

@@ -22,15 +22,13 @@ from ys3am_edge.progress import Progress
 from ys3am_edge.types import Frame
 
 _SETTINGS = None
+_SEQUENCE = None  # SequenceSettings in sequence mode (set per worker by _init)
 
 
 def _init(settings, sequence=None) -> None:
     global _SETTINGS, _SEQUENCE
     cv2.setNumThreads(1)
     _SETTINGS, _SEQUENCE = settings, sequence
-
-
-_SEQUENCE = None
 
 
 def _render(args):

@@ -10,8 +10,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ys3am_edge.harvest.gates import Reason, check, soil_reason
+from ys3am_edge.harvest.gates import Reason, soil_reason
 from ys3am_edge.harvest.instance import Instance
+from ys3am_edge.harvest.select import single_frame_reason
 
 
 @dataclass(frozen=True)
@@ -26,21 +27,11 @@ class Verdict:
 
 
 def single_frame_verdicts(instances: list[Instance], soil_plane, gravity, rules) -> list[Verdict]:
-    """`rules` a `select.SelectionRules`. The order of the checks is the selector's."""
+    """`rules` a `select.SelectionRules`; the checks are the selector's (`single_frame_reason`)."""
     frame_reason = soil_reason(soil_plane, gravity, rules.gates)
     out = []
     for inst in instances:
-        why = check(inst, soil_plane, gravity, rules.gates)
-        if why is None and frame_reason is not None:
-            why = frame_reason
-        s = inst.stem
-        if why is None:
-            if s.length_m < rules.grade.min_length_m:
-                why = Reason.TOO_SHORT_TO_HARVEST
-            elif 2.0 * s.cut_radius_m < rules.grade.min_base_diameter_m:
-                why = Reason.THIN_BASE
-            elif not (s.cut_uncertainty_m <= rules.max_cut_uncertainty_m):
-                why = Reason.UNCERTAIN_CUT_POINT
-        over = why is None and bool(s.length_m > rules.grade.max_length_m)
+        why = single_frame_reason(inst, soil_plane, gravity, rules, frame_reason)
+        over = why is None and bool(inst.stem.length_m > rules.grade.max_length_m)
         out.append(Verdict(inst, why, over))
     return out

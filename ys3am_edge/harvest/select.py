@@ -70,6 +70,26 @@ class SelectionRules:
                    h.track_forget_frames, h.order)
 
 
+def single_frame_reason(inst: Instance, soil_plane, gravity, rules: SelectionRules,
+                        frame_reason: Reason | None = None) -> Reason | None:
+    """What one frame alone says against cutting `inst`: the plausibility gates, the frame's soil
+    (`frame_reason`, from `soil_reason`), then the grade (length window, base diameter) and the
+    cut point's certainty. None: a candidate for the workspace and the tracker."""
+    why = check(inst, soil_plane, gravity, rules.gates)
+    if why is None and frame_reason is not None:
+        why = frame_reason
+    if why is not None:
+        return why
+    s = inst.stem
+    if s.length_m < rules.grade.min_length_m:
+        return Reason.TOO_SHORT_TO_HARVEST
+    if 2.0 * s.cut_radius_m < rules.grade.min_base_diameter_m:
+        return Reason.THIN_BASE
+    if not (s.cut_uncertainty_m <= rules.max_cut_uncertainty_m):
+        return Reason.UNCERTAIN_CUT_POINT
+    return None
+
+
 @dataclass
 class Choice:
     targets: list[CutTarget]
@@ -110,22 +130,11 @@ class TargetSelector:
         rot_f, t_f = rot_f @ he_r @ levelling(gravity, he_r), rot_f @ he_t + t_f  # camera -> field
         candidates, observations = {}, []
         for inst in instances:
-            why = check(inst, soil_plane, gravity, r.gates)
-            if why is None and frame_reason is not None and inst.stem is not None and inst.stem.ok:
-                why = frame_reason
+            why = single_frame_reason(inst, soil_plane, gravity, r, frame_reason)
             if why is not None:
                 skip(inst, why)
                 continue
             s = inst.stem
-            if s.length_m < r.grade.min_length_m:
-                skip(inst, Reason.TOO_SHORT_TO_HARVEST)
-                continue
-            if 2.0 * s.cut_radius_m < r.grade.min_base_diameter_m:
-                skip(inst, Reason.THIN_BASE)
-                continue
-            if not (s.cut_uncertainty_m <= r.max_cut_uncertainty_m):
-                skip(inst, Reason.UNCERTAIN_CUT_POINT)
-                continue
             p = self.hand_eye.point(s.cut_point_m)
             if not self.workspace.contains(p):
                 skip(inst, Reason.OUT_OF_REACH)

@@ -20,7 +20,7 @@ import time
 from collections import deque
 from dataclasses import dataclass
 
-from firmware_bridge.client import TargetOutcome
+from firmware_bridge.client import TargetOutcome, drain
 
 
 @dataclass(frozen=True)
@@ -71,12 +71,7 @@ class TargetSender:
 
     def take_outcomes(self) -> list[Sent]:
         """Outcomes that came since the last call, oldest first."""
-        out = []
-        while True:
-            try:
-                out.append(self._done.popleft())
-            except IndexError:
-                return out
+        return drain(self._done)
 
     @property
     def waiting(self) -> int:
