@@ -27,6 +27,10 @@ ROOT = Path(__file__).resolve().parents[1]
     ("[sim]\naugment = ['gamma', 'snow']\n", "sim.augment"),
     ("[kamera]\nfps = 30\n", "kamera"),
     ("[camera]\nfps = 31\n", "camera.fps = 31"),
+    ("[camera]\nsim_mode = 'drive'\n", "camera.sim_mode"),
+    ("[camera]\nsim_speed_mps = 0.9\n", "camera.sim_speed_mps"),
+    ("[geometry]\ntip_out_of_view = 'yes'\n", "geometry.tip_out_of_view"),
+    ("[bridge]\ndry_run = 1\n", "bridge.dry_run"),
     ("sim = 3\n", "sim"),
     ("[sim\n", "not valid TOML"),
 ])
