@@ -58,6 +58,10 @@ def test_train_export_quantize_run_eval(tmp_path, capsys):
     assert res["images"] == 6 and res["instances"] > 0
     assert {"precision", "recall", "f1", "map50", "map20", "per_conf"} <= set(res)
     assert np.isfinite(res["map50"]) and "mask_miou" in res
+    assert main(["eval", "segment", "--data", str(sim / "yolo"), "--model",
+                 str(tmp_path / "models" / "tinyseg-int8.onnx"), "--json"]) == 0
+    seg = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert seg["instances"] == res["instances"] and 0.0 <= seg["mask_miou"] <= 1.0
 
 
 def test_resume_refuses_changed_settings(tmp_path):
@@ -153,3 +157,40 @@ def test_teacher_keeps_only_detections_no_label_explains():
     det = np.array([[1, 2, 10, 98], [50, 0, 60, 100], [2, 10, 9, 40], [5, 0, 30, 100]], float)
     assert unexplained(det, gt).tolist() == [False, True, False, True]
     assert unexplained(det, np.zeros((0, 4))).all()
+
+
+def test_lite0_segmenter_loads_imagenet_encoder_and_exports_exactly(tmp_path):
+    """The pretrained-encoder segmenter starts from the ImageNet stem and blocks, and its ONNX
+    export (normalisation folded into the stem) computes what the trained model computes on the
+    runtime's five-channel crops."""
+    import onnxruntime as ort
+
+    from ys3am_edge.train.backbone import pretrained_weights_path
+    from ys3am_edge.train.segmenter import BoxSegmenterLite0, export_segmenter
+
+    torch.manual_seed(0)
+    m = BoxSegmenterLite0(cin=5)
+    state = torch.load(pretrained_weights_path(), map_location="cpu", weights_only=True)
+    assert torch.equal(m.enc._blocks[4]._project_conv.weight, state["_blocks.4._project_conv.weight"])
+    assert len(m.enc._blocks) == 5  # the stride-8 stage is the deepest it keeps
+    _randomize_bn(m)
+    ck = tmp_path / "seg.pt"
+    torch.save({"model": m.state_dict(), "config": {"arch": "lite0", "crop": 32, "channels": 16, "context": True}}, ck)
+    x = torch.rand(3, 5, 32, 32)
+    x[:, 3:] = (x[:, 3:] > 0.5).float()
+    m.eval()
+    with torch.no_grad():
+        ref = torch.sigmoid(m(x)).numpy()
+    path = export_segmenter(ck, tmp_path / "seg.onnx")
+    got = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(None, {"crops": x.numpy()})[0]
+    assert got.shape == (3, 1, 32, 32) and np.abs(got - ref).max() < 1e-4
+
+
+def test_lite0_segmenter_refuses_a_crop_its_encoder_cannot_halve_three_times(tmp_path, capsys):
+    sim = tmp_path / "sim"
+    assert main(["sim", "render", "--count", "2", "--seed", "5", "--out", str(sim), "--workers", "1"]) == 0
+    capsys.readouterr()
+    assert main(["train", "segmenter", "--data", str(sim / "yolo"), "--epochs", "1", "--out", str(tmp_path / "r"),
+                 "--arch", "lite0", "--crop", "36", "--max-steps", "1"]) == 2
+    assert "--arch lite0 needs --crop a multiple of 8" in capsys.readouterr().err
+    assert not (tmp_path / "r" / "last.pt").exists()

@@ -190,6 +190,11 @@ def build_parser() -> argparse.ArgumentParser:
     ed.add_argument("--corrections", type=Path, help="reviewed false positives (JSON, see "
                     "docs/label-corrections/): adds the label-corrected precision")
     ed.add_argument("--worst", type=_int_in(1, 100), default=12, help="images per overlay sheet of --report")
+    es = esub.add_parser("segment", help="the segmenter alone: labelled boxes as prompts, mask IoU against "
+                         "the polygons")
+    es.add_argument("--data", required=True, help="DIR[,DIR...] or COCO JSON")
+    es.add_argument("--model", type=Path, default=Path("models/ys3am-seg5-48-int8.onnx"))
+    es.add_argument("--json", action="store_true")
     erv = esub.add_parser("review", help="contact sheets of the false positives in a false-positives.json, "
                           "numbered, to set their verdicts by eye")
     erv.add_argument("--fps", type=Path, required=True, help="false-positives.json from eval detect --report")
@@ -260,6 +265,10 @@ def build_parser() -> argparse.ArgumentParser:
     ts.add_argument("--context", action="store_true", help="a fifth input channel with the frame's other boxes "
                     "(separates touching spears)")
     ts.add_argument("--lr", dest="seg_lr", type=_float_in(1e-5, 1.0), default=3e-3, help="learning rate")
+    ts.add_argument("--arch", dest="seg_arch", choices=("unet", "lite0"), default="unet",
+                    help="unet: from scratch; lite0: ImageNet-pretrained EfficientNet-Lite0 encoder (crop multiple of 8)")
+    ts.add_argument("--color-jitter", type=_float_in(0.0, 0.5), default=0.0,
+                    help="RGB gain and brightness jitter of each crop, +- this fraction")
     ts.add_argument("--init", dest="seg_init", type=Path, help="start from this checkpoint's weights (fine-tune)")
 
     ex = sub.add_parser("export", help="export a trained model to ONNX (fp32 and int8) with model cards")
@@ -474,7 +483,7 @@ def _cmd_train(args) -> int:
             raise UserError(f"train segmenter: --crop {args.crop} must be a multiple of 4")
         scfg = SegConfig(epochs=args.epochs, batch=args.batch, seed=args.seed, max_steps=args.max_steps,
                          crop=args.crop, channels=args.channels, context=args.context, lr=args.seg_lr,
-                         init=str(args.seg_init or ""))
+                         init=str(args.seg_init or ""), arch=args.seg_arch, color_jitter=args.color_jitter)
         print(json.dumps(train_segmenter(args.data, args.out, scfg, resume=not args.no_resume)))
         return 0
     cfg = TrainConfig(size=args.size, epochs=args.epochs, batch=args.batch, seed=args.seed, max_steps=args.max_steps,
@@ -539,6 +548,14 @@ def _cmd_eval(args) -> int:
 
         for p in review_sheets(args.fps, args.data, args.out):
             print(p)
+        return 0
+    if args.eval_command == "segment":
+        from ys3am_edge.eval.segment import eval_segment
+
+        res = eval_segment(args.data, args.model)
+        print(json.dumps(res) if args.json else
+              f"{res['instances']} instances: mask mIoU {res['mask_miou']:.4f}, median {res['median']:.4f}, "
+              f"p10 {res['p10']:.4f}, {100 * res['under_0_5']:.1f} % under 0.5")
         return 0
     if args.eval_command == "detect":
         from ys3am_edge.eval.detect import run_detector, summarise

@@ -177,7 +177,8 @@ def run_detector(data: str, model: Path, conf: float = 0.5, threads: int = 2,
                  segmenter: Path | None = None) -> DetectRun:
     """Run the detector over every image of `data`; with `segmenter`, also mask IoUs: each
     ground-truth spear matched (IoU 0.5) by a detection at `conf` is segmented from that detection's
-    box and compared with its polygon. No readable image at all is a UserError."""
+    box, with all the image's detections at `conf` as its neighbours (as the loop does), and
+    compared with its polygon. No readable image at all is a UserError."""
     from ys3am_edge.data import read_any
     from ys3am_edge.perception.detector import Detector
     from ys3am_edge.perception.segmenter import Segmenter
@@ -209,7 +210,8 @@ def run_detector(data: str, model: Path, conf: float = 0.5, threads: int = 2,
                 j = iou.argmax(axis=0)  # best detection for each ground truth
                 ok = iou[j, np.arange(len(gt))] >= 0.5
                 if ok.any():
-                    masks = seg(rgb, pb[sel][j[ok]])
+                    # every box at conf goes in, as in the loop: each mask is cut against its neighbours
+                    masks = seg(rgb, pb[sel])[j[ok]]
                     for m, inst in zip(masks, [s.instances[i] for i in np.nonzero(ok)[0]]):
                         g = polygon_mask(inst.polygon, w, h)
                         run.mask_ious.append(float((m & g).sum() / max((m | g).sum(), 1)))

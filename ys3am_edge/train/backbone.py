@@ -97,12 +97,16 @@ class EfficientNetLite0(nn.Module):
         conv.bias.copy_(-(w * MEAN[0]).sum(dim=(1, 2, 3)))
         self.folded_stem = conv
 
-    def forward(self, x):
+    def stem(self, x):
+        """[0, 1] RGB to the stride-2, 32-channel map the blocks start from."""
         if self.folded_stem is not None:
             x = self.folded_stem(F.pad(x, (1, 1, 1, 1), value=MEAN[0]))
         else:
             x = self._conv_stem((x - self.mean) / self.std)
-        x = self.act(self._bn0(x))
+        return self.act(self._bn0(x))
+
+    def forward(self, x):
+        x = self.stem(x)
         feats = []
         for i, block in enumerate(self._blocks):
             x = block(x)

@@ -1,5 +1,7 @@
-"""Box-prompted segmenter (extra `train`): a small U-Net on 64x64 crops with the box as a fourth
-input channel; trained on instance polygons with jittered boxes (as a detector would give them).
+"""Box-prompted segmenter (extra `train`): a small U-Net from scratch, or a decoder on a pretrained
+EfficientNet-Lite0 encoder (`arch`), on square crops with the box as a fourth input channel and the
+frame's other boxes as an optional fifth; trained on instance polygons with jittered boxes (as a
+detector would give them).
 Same checkpoint/resume/log conventions as the detector trainer."""
 
 from __future__ import annotations
@@ -45,6 +47,63 @@ class BoxSegmenter(nn.Module):
         return self.out(e)
 
 
+def _cbr(cin, cout, k=3):
+    return nn.Sequential(nn.Conv2d(cin, cout, k, 1, k // 2, bias=False), nn.BatchNorm2d(cout), nn.ReLU())
+
+
+class BoxSegmenterLite0(nn.Module):
+    """The same box-prompted contract on a pretrained encoder: EfficientNet-Lite0's stem and first
+    five blocks (ImageNet weights) encode the RGB crop at strides 2, 4 and 8, where a 4 000-crop
+    training set cannot teach a from-scratch U-Net what a spear's edge is against leaves and a
+    touching neighbour. The prompt channels (the box, the other boxes) are pooled into every decoder
+    level, so which spear to segment is decided at each scale; a full-resolution branch over all
+    input channels keeps thin spears' edges. ReLU throughout: it folds into int8 convolutions."""
+
+    BLOCKS = (0, 2, 4)  # last block at stride 2 (16 ch), 4 (24 ch), 8 (40 ch)
+
+    def __init__(self, cin: int = 5, c: int = 16, pretrained: bool = True):
+        super().__init__()
+        from ys3am_edge.train.backbone import EfficientNetLite0
+
+        self.cin = cin
+        enc = EfficientNetLite0(depth=2)
+        if pretrained:
+            enc.load_pretrained()
+        enc._blocks = enc._blocks[: self.BLOCKS[-1] + 1]
+        self.enc = enc
+        k = cin - 3  # prompt channels
+        self.full = _cbr(cin, c)
+        self.d8 = _cbr(40 + k, 40)
+        self.d4 = _cbr(40 + 24 + k, 32)
+        self.d2 = _cbr(32 + 16 + k, 24)
+        self.d1 = _cbr(24 + c, c)
+        self.out = nn.Conv2d(c, 1, 1)
+
+    def forward(self, x):
+        p = x[:, 3:]
+        y = self.enc.stem(x[:, :3])
+        feats = []
+        for i, block in enumerate(self.enc._blocks):
+            y = block(y)
+            if i in self.BLOCKS:
+                feats.append(y)
+        f2, f4, f8 = feats
+        up = lambda t: F.interpolate(t, scale_factor=2.0, mode="nearest")  # noqa: E731
+        d = self.d8(torch.cat([f8, F.avg_pool2d(p, 8)], 1))
+        d = self.d4(torch.cat([up(d), f4, F.avg_pool2d(p, 4)], 1))
+        d = self.d2(torch.cat([up(d), f2, F.avg_pool2d(p, 2)], 1))
+        d = self.d1(torch.cat([up(d), self.full(x)], 1))
+        return self.out(d)
+
+
+def build_segmenter(arch: str, channels: int, cin: int, pretrained: bool = True) -> nn.Module:
+    if arch == "unet":
+        return BoxSegmenter(channels, cin)
+    if arch == "lite0":
+        return BoxSegmenterLite0(cin, channels, pretrained=pretrained)
+    raise UserError(f"segmenter arch {arch!r}: 'unet' or 'lite0'")
+
+
 class Probabilities(nn.Module):
     def __init__(self, m):
         super().__init__()
@@ -67,6 +126,8 @@ class SegConfig:
     channels: int = 10  # width of the first level (the U-Net doubles it twice)
     context: bool = False  # a fifth input channel with the frame's other boxes (touching spears)
     init: str = ""  # start from this checkpoint's weights (e.g. fine-tune a sim+real model on real crops)
+    arch: str = "unet"  # "unet" (from scratch) or "lite0" (ImageNet-pretrained encoder; crop a multiple of 8)
+    color_jitter: float = 0.0  # per-channel gain and brightness shift of the RGB crop, +- this fraction
 
 
 def _instances(samples, rng: random.Random, jitter: float, cache: dict, crop: int = CROP, context: bool = False):
@@ -119,6 +180,11 @@ def _batches(samples, cfg: SegConfig, rng, augment: bool):
     for x, y in _instances(order, rng, cfg.jitter if augment else 0.05, {}, cfg.crop, cfg.context):
         if augment and rng.random() < 0.5:
             x, y = x[:, :, ::-1].copy(), y[:, :, ::-1].copy()
+        if augment and cfg.color_jitter:
+            j = cfg.color_jitter
+            gain = np.array([rng.uniform(1 - j, 1 + j) for _ in range(3)], np.float32)[:, None, None]
+            x = x.copy()
+            x[:3] = np.clip(x[:3] * gain + np.float32(rng.uniform(-j, j)), 0.0, 1.0)
         xs.append(x)
         ys.append(y)
         if len(xs) == cfg.batch:
@@ -129,6 +195,8 @@ def _batches(samples, cfg: SegConfig, rng, augment: bool):
 
 
 def train_segmenter(data: str, out: Path, cfg: SegConfig, resume: bool = True) -> dict:
+    if cfg.arch == "lite0" and cfg.crop % 8:
+        raise UserError(f"train segmenter: --arch lite0 needs --crop a multiple of 8 (got {cfg.crop})")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
@@ -138,7 +206,7 @@ def train_segmenter(data: str, out: Path, cfg: SegConfig, resume: bool = True) -
     if not ds.n_instances:
         raise UserError(f"--data {data}: no labelled instances")
     train, val = split_by_blocks(ds.samples, 0.1, seed=cfg.seed)
-    model = BoxSegmenter(cfg.channels, 5 if cfg.context else 4)
+    model = build_segmenter(cfg.arch, cfg.channels, 5 if cfg.context else 4, pretrained=not cfg.init)
     if cfg.init:
         try:
             model.load_state_dict(torch.load(cfg.init, map_location="cpu", weights_only=False)["model"])
@@ -203,9 +271,11 @@ def export_segmenter(checkpoint: Path, out: Path, int8_friendly: bool = False) -
     cfg = ck.get("config", {})
     crop = cfg.get("crop", 64)  # checkpoints from before crop was configurable used 64
     cin = 5 if cfg.get("context") else 4
-    m = BoxSegmenter(cfg.get("channels", 16), cin)
+    m = build_segmenter(cfg.get("arch", "unet"), cfg.get("channels", 16), cin, pretrained=False)
     m.load_state_dict(ck["model"])
     m.eval()
+    if isinstance(m, BoxSegmenterLite0):
+        m.enc.fold_input_normalization()  # the graph starts with a convolution, not a float Sub/Div
     if int8_friendly:
         from ys3am_edge.train.model import int8_friendly_activations
 
