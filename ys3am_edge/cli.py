@@ -266,7 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "(separates touching spears)")
     ts.add_argument("--lr", dest="seg_lr", type=_float_in(1e-5, 1.0), default=3e-3, help="learning rate")
     ts.add_argument("--arch", dest="seg_arch", choices=("unet", "lite0"), default="unet",
-                    help="unet: from scratch; lite0: ImageNet-pretrained EfficientNet-Lite0 encoder (crop multiple of 8)")
+                    help="unet: from scratch; lite0: ImageNet-pretrained Lite0 encoder (crop: multiple of 8)")
     ts.add_argument("--color-jitter", type=_float_in(0.0, 0.5), default=0.0,
                     help="RGB gain and brightness jitter of each crop, +- this fraction")
     ts.add_argument("--init", dest="seg_init", type=Path, help="start from this checkpoint's weights (fine-tune)")
