@@ -9,7 +9,7 @@ out=${1:-docs/detection.md}
 fp32=${2:-}
 bin=.venv/bin/ys3am-edge
 det=models/ys3am-lite0-320-int8.onnx
-seg=models/ys3am-seg5-48-int8.onnx
+seg=models/ys3am-seg5-lite0-64-int8.onnx
 tmp=$(mktemp -d)
 $bin sim render --count 150 --seed 901 --out "$tmp/simval" --workers 2 >/dev/null 2>&1
 real=../shared/datasets/asparagus-rgb/valid
@@ -41,7 +41,7 @@ corr=docs/label-corrections/asparagus-rgb-valid.json
   echo '```'
   if [ -n "$fp32" ]; then $bin bench detect --model "$fp32" --model "$det" --ops 2>/dev/null
   else $bin bench detect --model "$det" --ops 2>/dev/null; fi
-  $bin bench segment --model models/ys3am-seg5-48-fp32.onnx --model "$seg" 2>/dev/null
+  $bin bench segment --model models/ys3am-seg5-lite0-64-fp32.onnx --model "$seg" 2>/dev/null
   echo '```'
 } > "$out"
 rm -rf "$tmp"

@@ -19,7 +19,7 @@ from ys3am_edge.perception.session import open_session
 
 REPO = Path(__file__).resolve().parents[1]
 MODELS = REPO / "models"
-DET, SEG = MODELS / "ys3am-lite0-320-int8.onnx", MODELS / "ys3am-seg5-48-int8.onnx"
+DET, SEG = MODELS / "ys3am-lite0-320-int8.onnx", MODELS / "ys3am-seg5-lite0-64-int8.onnx"
 OTHER_UID = 54321  # the checkout's owner: a normal user, not root, not the service user
 IGNORED = shutil.ignore_patterns(".venv", ".git", "*.egg-info", "__pycache__", ".pytest_cache", ".ruff_cache",
                                  ".hypothesis", "ys3am-output")

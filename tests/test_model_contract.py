@@ -16,7 +16,7 @@ from ys3am_edge.errors import UserError
 from ys3am_edge.perception.session import open_session, sha256_of
 
 MODELS = Path(__file__).resolve().parents[1] / "models"
-DET, SEG = MODELS / "ys3am-lite0-320-int8.onnx", MODELS / "ys3am-seg5-48-int8.onnx"
+DET, SEG = MODELS / "ys3am-lite0-320-int8.onnx", MODELS / "ys3am-seg5-lite0-64-int8.onnx"
 
 
 def _copy(model: Path, tmp_path: Path, **card_changes) -> Path:

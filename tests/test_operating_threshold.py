@@ -20,7 +20,7 @@ from ys3am_edge.runtime.perception import Perception
 
 MODELS = Path(__file__).resolve().parents[1] / "models"
 DET = MODELS / "ys3am-lite0-320-int8.onnx"
-SEG = MODELS / "ys3am-seg5-48-int8.onnx"
+SEG = MODELS / "ys3am-seg5-lite0-64-int8.onnx"
 
 
 # --- choosing -----------------------------------------------------------------------------------

@@ -193,7 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
     es = esub.add_parser("segment", help="the segmenter alone: labelled boxes as prompts, mask IoU against "
                          "the polygons")
     es.add_argument("--data", required=True, help="DIR[,DIR...] or COCO JSON")
-    es.add_argument("--model", type=Path, default=Path("models/ys3am-seg5-48-int8.onnx"))
+    es.add_argument("--model", type=Path, default=Path("models/ys3am-seg5-lite0-64-int8.onnx"))
     es.add_argument("--json", action="store_true")
     erv = esub.add_parser("review", help="contact sheets of the false positives in a false-positives.json, "
                           "numbered, to set their verdicts by eye")
@@ -267,6 +267,8 @@ def build_parser() -> argparse.ArgumentParser:
     ts.add_argument("--lr", dest="seg_lr", type=_float_in(1e-5, 1.0), default=3e-3, help="learning rate")
     ts.add_argument("--arch", dest="seg_arch", choices=("unet", "lite0"), default="unet",
                     help="unet: from scratch; lite0: ImageNet-pretrained Lite0 encoder (crop: multiple of 8)")
+    ts.add_argument("--jitter", dest="box_jitter", type=_float_in(0.0, 0.5), default=0.1,
+                    help="each box edge moved by up to this fraction of its side (a detector's box error)")
     ts.add_argument("--color-jitter", type=_float_in(0.0, 0.5), default=0.0,
                     help="RGB gain and brightness jitter of each crop, +- this fraction")
     ts.add_argument("--init", dest="seg_init", type=Path, help="start from this checkpoint's weights (fine-tune)")
@@ -284,7 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "size (the network is fully convolutional; multiple of 32)")
     xs = xsub.add_parser("segmenter")
     xs.add_argument("--checkpoint", type=Path, required=True)
-    xs.add_argument("--out", type=Path, required=True, help="file stem, e.g. models/ys3am-seg5-48")
+    xs.add_argument("--out", type=Path, required=True, help="file stem, e.g. models/ys3am-seg5-lite0-64")
     xs.add_argument("--calib", required=True, help="DIR[,DIR...] with labelled instances for int8 calibration")
     xs.add_argument("--calib-crops", type=_int_in(1, 5000), default=256)
     xs.add_argument("--data-note", default=None)
@@ -483,7 +485,8 @@ def _cmd_train(args) -> int:
             raise UserError(f"train segmenter: --crop {args.crop} must be a multiple of 4")
         scfg = SegConfig(epochs=args.epochs, batch=args.batch, seed=args.seed, max_steps=args.max_steps,
                          crop=args.crop, channels=args.channels, context=args.context, lr=args.seg_lr,
-                         init=str(args.seg_init or ""), arch=args.seg_arch, color_jitter=args.color_jitter)
+                         init=str(args.seg_init or ""), arch=args.seg_arch, color_jitter=args.color_jitter,
+                         jitter=args.box_jitter)
         print(json.dumps(train_segmenter(args.data, args.out, scfg, resume=not args.no_resume)))
         return 0
     cfg = TrainConfig(size=args.size, epochs=args.epochs, batch=args.batch, seed=args.seed, max_steps=args.max_steps,

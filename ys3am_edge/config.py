@@ -239,7 +239,7 @@ class ModelsConfig:
 
     detector: str = _f("models/ys3am-lite0-320-int8.onnx", "detector model (relative paths: from the "
                        "package's install folder first, then the working directory)")
-    segmenter: str = _f("models/ys3am-seg5-48-int8.onnx", "box-prompted segmenter model")
+    segmenter: str = _f("models/ys3am-seg5-lite0-64-int8.onnx", "box-prompted segmenter model")
     provider: str = _f("cpu", "ONNX Runtime execution provider", choices=("cpu", "cuda", "tensorrt", "openvino"))
     detector_threads: int = _f(2, "intra-op threads of the detector session (EfficientNet-Lite0 int8 at 320 px on "
                                "2 cores: 8.3 ms with 2 threads, 11.5 ms with 1; docs/loop-speed.md)", range=(1, 64))

@@ -37,6 +37,13 @@ BACKBONE_PROVENANCE = {
     "licence": "model weights derived from Apache-2.0 weights (keep the notice); trained on CC BY 4.0 data "
                "(attribution below)",
 }
+SEGMENTER_ENCODER_PROVENANCE = {
+    **BACKBONE_PROVENANCE,
+    "backbone": "EfficientNet-Lite0 (Tan & Le; Google's TensorFlow EfficientNet-Lite release), stem and blocks "
+                "0-4 (to stride 8) as the encoder of the RGB crop",
+    "fine_tuned_here": "the whole network (encoder from the ImageNet weights, decoder from scratch), ys3am-edge "
+                       "train segmenter --arch lite0",
+}
 
 CONTRACT = {"input": "RGB, letterboxed to size x size (aspect kept, centred, grey 114 padding), "
                      "NCHW float32 in [0, 1]",
@@ -230,7 +237,10 @@ def export_segmenter_models(checkpoint: Path, out: str, calib: str, calib_crops:
     export_segmenter(checkpoint, fp32)
     n = _int8_from_decomposed(out, lambda p: export_segmenter(checkpoint, p, int8_friendly=True),
                               lambda p: quantize_segmenter_int8(p, int8, calib, calib_crops, crop, context))
-    common = {"model": "box-prompted segmenter", "input_size": crop, "classes": ["asparagus_spear"],
+    lite0 = seg_cfg.get("arch", "unet") == "lite0"
+    common = {"model": ("box-prompted segmenter (EfficientNet-Lite0 encoder, blocks 0-4, U-Net decoder)" if lite0
+                        else "box-prompted segmenter (U-Net from scratch)"),
+              "input_size": crop, "classes": ["asparagus_spear"],
               "contract": {"input": f"[B, {5 if context else 4}, {crop}, {crop}]: RGB crop of the box grown by "
                            "15 % (at least 3 px), resized, in [0, 1], plus a channel that is 1 inside the box"
                            + (" and one that is 1 inside the frame's other boxes" if context else ""),
@@ -238,6 +248,8 @@ def export_segmenter_models(checkpoint: Path, out: str, calib: str, calib_crops:
               "training_config": seg_cfg,
               "training": {"data": data_note or "see train.log", "attribution": ATTRIBUTION},
               "metrics": {"validation_at_training": _training_report(checkpoint)}}
+    if lite0:
+        common["provenance"] = SEGMENTER_ENCODER_PROVENANCE
     write_card(fp32, precision="fp32", **common)
     write_card(int8, precision=f"int8 static QDQ, per-channel, MinMax on {n} crops", **common)
     return fp32, int8
