@@ -9,6 +9,7 @@ import os
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from ys3am_edge.cli import main
@@ -94,3 +95,25 @@ def test_a_card_that_is_a_list_or_not_utf8_is_one_line_in_run_and_doctor(tmp_pat
     assert needle in err[-1] and "Traceback" not in "\n".join(err)
     assert main(["doctor", "--config", str(cfg)]) == 1
     assert any(ln.startswith("[FAIL] model detector") and needle in ln for ln in capsys.readouterr().out.splitlines())
+
+
+def test_the_segmenter_crops_with_the_margin_its_card_was_trained_with(tmp_path):
+    """The crop window is the box grown by the card's `crop_margin` (0.15 for cards without one);
+    a margin that is not a fraction is refused in one line naming the key."""
+    from ys3am_edge.perception.segmenter import Segmenter
+
+    rgb = np.zeros((200, 200, 3), np.uint8)
+    box = np.array([[90.0, 40.0, 110.0, 160.0]])
+    assert json.loads(SEG.with_suffix(".json").read_text())["crop_margin"] == 0.15
+    shipped = Segmenter.open(SEG).windows(rgb, box)[0][0].tolist()
+    legacy_card = json.loads(SEG.with_suffix(".json").read_text())
+    legacy_card.pop("crop_margin")
+    legacy = tmp_path / "legacy"
+    legacy.mkdir()
+    shutil.copy(SEG, legacy / SEG.name)
+    (legacy / SEG.with_suffix(".json").name).write_text(json.dumps(legacy_card))
+    assert Segmenter.open(legacy / SEG.name).windows(rgb, box)[0][0].tolist() == shipped == [87, 22, 113, 178]
+    wide = Segmenter.open(_copy(SEG, tmp_path, crop_margin=0.3)).windows(rgb, box)[0][0].tolist()
+    assert wide == [84, 4, 116, 196]
+    with pytest.raises(UserError, match="crop_margin 'wide' is not a fraction"):
+        Segmenter.open(_copy(SEG, tmp_path, crop_margin="wide"))

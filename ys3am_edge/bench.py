@@ -379,7 +379,8 @@ def loop_report(runs: list[dict], command: str) -> str:
 LOOP_DESIGN = """## How the loop spends its time (the parts these figures measure)
 
 - **Perception** (`runtime/loop.py: perceive`): the detector (EfficientNet-Lite0 int8, 320 px, 2 ORT
-  threads) and the segmenter (one batch of 48 px crops, 2 threads). Masks stay in their crop
+  threads) and the segmenter (one batch of crops at its input size, 64 px for the shipped
+  pretrained-encoder model, 2 threads). Masks stay in their crop
   windows: the label image is written window by window and each spear's pixels are found in its
   window (a full 640x480 mask per spear cost ~0.3 ms each time it was written or searched).
 - **Geometry** (`geometry/`): the soil plane (reused between frames while a check on a few

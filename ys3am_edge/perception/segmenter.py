@@ -1,8 +1,8 @@
 """Box-prompted segmenter on ONNX Runtime: the paper's SAM stage sized for the edge.
 
-Each box is grown by a margin, cropped, resized to a fixed CROP x CROP and stacked with a fourth
-channel marking the box inside the crop (the prompt) and, for models with five input channels, a
-fifth marking the *other* boxes of the frame inside the crop (the neighbours in a cluster: what the
+Each box is grown by a margin (the card's `crop_margin`: the one the model was trained with),
+cropped, resized to the model's square input and stacked with a fourth channel marking the box
+inside the crop (the prompt) and, for models with five input channels, a fifth marking the *other* boxes of the frame inside the crop (the neighbours in a cluster: what the
 mask must not bleed into); all boxes of a frame go through one batched call; each mask is resized
 back and pasted at full resolution.
 """
@@ -18,6 +18,19 @@ from ys3am_edge.perception.session import Session, open_session
 
 CROP = 48  # default crop side; a model's own input size wins at run time
 MARGIN = 0.15
+
+
+def crop_margin(card: dict | None) -> float:
+    """The margin the model was trained with (its card's `crop_margin`; cards from before it was
+    configurable: MARGIN). A value outside [0, 1] is a broken card, said in one line."""
+    if not card or "crop_margin" not in card:
+        return MARGIN
+    m = card["crop_margin"]
+    if isinstance(m, bool) or not isinstance(m, (int, float)) or not 0.0 <= m <= 1.0:
+        from ys3am_edge.errors import UserError
+
+        raise UserError(f"segmenter model card: crop_margin {m!r} is not a fraction in [0, 1]")
+    return float(m)
 
 
 def _box_in_crop(box, x0, y0, sx, sy, crop) -> tuple[int, int, int, int]:
@@ -77,6 +90,7 @@ class Segmenter:
         self.session = session
         self.crop = int(session.input_shape[-1])
         self.context = len(session.input_shape) == 4 and session.input_shape[1] == 5
+        self.margin = crop_margin(session.card)
 
     @classmethod
     def open(cls, model: Path, provider: str = "cpu", threads: int = 2, require_card: bool = True) -> Segmenter:
@@ -97,6 +111,6 @@ class Segmenter:
         x1, y1 (clipped to the image) and one bool mask per window."""
         if len(boxes) == 0:
             return np.zeros((0, 4), np.int64), []
-        x, win = crop_boxes(rgb, boxes, self.crop, context=self.context)
+        x, win = crop_boxes(rgb, boxes, self.crop, margin=self.margin, context=self.context)
         probs = self.session.sess.run(None, {self.session.input_name: x})[0][:, 0]
         return win, window_masks(probs, win)

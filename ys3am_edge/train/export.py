@@ -160,7 +160,7 @@ def postprocess_tail(model_path: Path) -> list[str]:
 
 
 def quantize_segmenter_int8(fp32: Path, out: Path, calib_data: str, n: int, crop: int = 64,
-                            context: bool = False) -> int:
+                            context: bool = False, margin: float = 0.15) -> int:
     """The segmenter, calibrated on crops of labelled instances. Returns how many crops."""
     import random
 
@@ -168,7 +168,7 @@ def quantize_segmenter_int8(fp32: Path, out: Path, calib_data: str, n: int, crop
     from ys3am_edge.train.segmenter import _instances
 
     crops = []
-    for x, _ in _instances(read_any(calib_data).samples, random.Random(0), 0.05, {}, crop, context):
+    for x, _ in _instances(read_any(calib_data).samples, random.Random(0), 0.05, {}, crop, context, margin):
         crops.append(x[None])
         if len(crops) >= n:
             break
@@ -234,15 +234,18 @@ def export_segmenter_models(checkpoint: Path, out: str, calib: str, calib_crops:
     seg_cfg = torch.load(checkpoint, weights_only=False).get("config", {})
     crop = seg_cfg.get("crop", 64)
     context = bool(seg_cfg.get("context", False))
+    margin = float(seg_cfg.get("margin", 0.15))
     export_segmenter(checkpoint, fp32)
     n = _int8_from_decomposed(out, lambda p: export_segmenter(checkpoint, p, int8_friendly=True),
-                              lambda p: quantize_segmenter_int8(p, int8, calib, calib_crops, crop, context))
+                              lambda p: quantize_segmenter_int8(p, int8, calib, calib_crops, crop, context,
+                                                                 margin))
     lite0 = seg_cfg.get("arch", "unet") == "lite0"
     common = {"model": ("box-prompted segmenter (EfficientNet-Lite0 encoder, blocks 0-4, U-Net decoder)" if lite0
                         else "box-prompted segmenter (U-Net from scratch)"),
-              "input_size": crop, "classes": ["asparagus_spear"],
+              "input_size": crop, "classes": ["asparagus_spear"], "crop_margin": margin,
               "contract": {"input": f"[B, {5 if context else 4}, {crop}, {crop}]: RGB crop of the box grown by "
-                           "15 % (at least 3 px), resized, in [0, 1], plus a channel that is 1 inside the box"
+                           f"{100 * margin:g} % (at least 3 px), resized, in [0, 1], plus a channel that is 1 "
+                           "inside the box"
                            + (" and one that is 1 inside the frame's other boxes" if context else ""),
                            "output": f"[B, 1, {crop}, {crop}] mask probabilities; resize to the crop and paste"},
               "training_config": seg_cfg,

@@ -20,7 +20,7 @@ from torch import nn
 
 from ys3am_edge.data import read_any, split_by_blocks
 from ys3am_edge.errors import UserError
-from ys3am_edge.perception.segmenter import CROP, crop_boxes
+from ys3am_edge.perception.segmenter import CROP, MARGIN, crop_boxes
 from ys3am_edge.progress import Progress
 from ys3am_edge.train.checkpoint import resume_state, save_atomic
 
@@ -128,9 +128,11 @@ class SegConfig:
     init: str = ""  # start from this checkpoint's weights (e.g. fine-tune a sim+real model on real crops)
     arch: str = "unet"  # "unet" (from scratch) or "lite0" (ImageNet-pretrained encoder; crop a multiple of 8)
     color_jitter: float = 0.0  # per-channel gain and brightness shift of the RGB crop, +- this fraction
+    margin: float = MARGIN  # the box grown by this fraction of its side on each edge before cropping
 
 
-def _instances(samples, rng: random.Random, jitter: float, cache: dict, crop: int = CROP, context: bool = False):
+def _instances(samples, rng: random.Random, jitter: float, cache: dict, crop: int = CROP, context: bool = False,
+               margin: float = MARGIN):
     """(crop input, crop mask) pairs for every instance of the samples, boxes jittered; with
     `context` the other labelled boxes of the image, jittered too, fill the fifth channel."""
     for s in samples:
@@ -156,7 +158,7 @@ def _instances(samples, rng: random.Random, jitter: float, cache: dict, crop: in
             if len(others):
                 ow = np.maximum(others[:, 2:] - others[:, :2], 1.0)
                 others = others + np.array([rng.uniform(-jitter, jitter) for _ in range(4)]) * np.tile(ow, 2)
-            x, win = crop_boxes(img, box, crop, context=context, others=others)
+            x, win = crop_boxes(img, box, crop, margin=margin, context=context, others=others)
             wx0, wy0, wx1, wy1 = win[0]
             if wx1 - wx0 < 2 or wy1 - wy0 < 2:
                 continue
@@ -177,7 +179,7 @@ def _batches(samples, cfg: SegConfig, rng, augment: bool):
     if augment:
         rng.shuffle(order)
     xs, ys = [], []
-    for x, y in _instances(order, rng, cfg.jitter if augment else 0.05, {}, cfg.crop, cfg.context):
+    for x, y in _instances(order, rng, cfg.jitter if augment else 0.05, {}, cfg.crop, cfg.context, cfg.margin):
         if augment and rng.random() < 0.5:
             x, y = x[:, :, ::-1].copy(), y[:, :, ::-1].copy()
         if augment and cfg.color_jitter:
