@@ -2,9 +2,10 @@
 
 Each box is grown by a margin (the card's `crop_margin`: the one the model was trained with),
 cropped, resized to the model's square input and stacked with a fourth channel marking the box
-inside the crop (the prompt) and, for models with five input channels, a fifth marking the *other* boxes of the frame inside the crop (the neighbours in a cluster: what the
-mask must not bleed into); all boxes of a frame go through one batched call; each mask is resized
-back and pasted at full resolution.
+inside the crop (the prompt) and, for models with five input channels, a fifth marking the *other*
+boxes of the frame inside the crop (the neighbours in a cluster: what the mask must not bleed
+into); all boxes of a frame go through one batched call; each mask is resized back and pasted at
+full resolution.
 """
 
 from __future__ import annotations
