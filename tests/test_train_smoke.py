@@ -194,3 +194,10 @@ def test_lite0_segmenter_refuses_a_crop_its_encoder_cannot_halve_three_times(tmp
                  "--arch", "lite0", "--crop", "36", "--max-steps", "1"]) == 2
     assert "--arch lite0 needs --crop a multiple of 8" in capsys.readouterr().err
     assert not (tmp_path / "r" / "last.pt").exists()
+
+
+def test_segmenter_refuses_a_crop_the_unet_cannot_halve_twice(tmp_path, capsys):
+    assert main(["train", "segmenter", "--data", str(tmp_path / "none"), "--epochs", "1", "--out",
+                 str(tmp_path / "r"), "--crop", "50"]) == 2
+    assert "--crop 50 must be a multiple of 4" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()  # refused before anything is written

@@ -483,8 +483,6 @@ def _cmd_train(args) -> int:
     except ImportError as err:
         raise UserError(f"train: needs the `train` extra ({err}); pip install torch==2.13.0") from None
     if args.train_command == "segmenter":
-        if args.crop % 4:
-            raise UserError(f"train segmenter: --crop {args.crop} must be a multiple of 4")
         scfg = SegConfig(epochs=args.epochs, batch=args.batch, seed=args.seed, max_steps=args.max_steps,
                          crop=args.crop, channels=args.channels, context=args.context, lr=args.seg_lr,
                          init=str(args.seg_init or ""), arch=args.seg_arch, color_jitter=args.color_jitter,

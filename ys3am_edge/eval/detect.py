@@ -213,8 +213,7 @@ def run_detector(data: str, model: Path, conf: float = 0.5, threads: int = 2,
                     # every box at conf goes in, as in the loop: each mask is cut against its neighbours
                     masks = seg(rgb, pb[sel])[j[ok]]
                     for m, inst in zip(masks, [s.instances[i] for i in np.nonzero(ok)[0]]):
-                        g = polygon_mask(inst.polygon, w, h)
-                        run.mask_ious.append(float((m & g).sum() / max((m | g).sum(), 1)))
+                        run.mask_ious.append(mask_iou(m, inst.polygon))
     if not run.images:
         first = run.unreadable[0] if run.unreadable else data
         raise UserError(f"--data {data}: not one of its {len(ds.samples)} image files could be read (first: {first})")
@@ -226,6 +225,12 @@ def polygon_mask(polygon: np.ndarray, w: int, h: int) -> np.ndarray:
     g = np.zeros((h, w), np.uint8)
     cv2.fillPoly(g, [np.round(np.asarray(polygon) * [w, h]).astype(np.int32)], 1)
     return g.astype(bool)
+
+
+def mask_iou(mask: np.ndarray, polygon: np.ndarray) -> float:
+    """IoU of a boolean (h, w) mask with a normalised polygon on the same image."""
+    g = polygon_mask(polygon, mask.shape[1], mask.shape[0])
+    return float((mask & g).sum() / max((mask | g).sum(), 1))
 
 
 def summarise(run: DetectRun, iou_thr: float = 0.5, conf: float = 0.5) -> dict:

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 
 from ys3am_edge.errors import UserError
-from ys3am_edge.eval.detect import polygon_mask
+from ys3am_edge.eval.detect import mask_iou
 from ys3am_edge.progress import Progress
 
 
@@ -37,9 +37,7 @@ def eval_segment(data: str, model: Path, threads: int = 2) -> dict:
         rgb = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
         h, w = rgb.shape[:2]
         boxes = np.array([i.box for i in s.instances], float).reshape(-1, 4) * [w, h, w, h]
-        for m, inst in zip(seg(rgb, boxes), s.instances):
-            g = polygon_mask(inst.polygon, w, h)
-            ious.append(float((m & g).sum() / max((m | g).sum(), 1)))
+        ious += [mask_iou(m, inst.polygon) for m, inst in zip(seg(rgb, boxes), s.instances)]
     if not ious:
         raise UserError(f"--data {data}: not one labelled image could be read")
     a = np.array(ious)

@@ -197,7 +197,9 @@ def _batches(samples, cfg: SegConfig, rng, augment: bool):
 
 
 def train_segmenter(data: str, out: Path, cfg: SegConfig, resume: bool = True) -> dict:
-    if cfg.arch == "lite0" and cfg.crop % 8:
+    if cfg.crop % 4:  # the U-Net halves it twice
+        raise UserError(f"train segmenter: --crop {cfg.crop} must be a multiple of 4")
+    if cfg.arch == "lite0" and cfg.crop % 8:  # the encoder halves it three times
         raise UserError(f"train segmenter: --arch lite0 needs --crop a multiple of 8 (got {cfg.crop})")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
