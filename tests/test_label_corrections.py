@@ -91,4 +91,42 @@ def test_bad_ignore_file_is_a_clear_error(tmp_path):
     p.write_text(json.dumps({"regions": [1, 2]}))
     with pytest.raises(UserError, match="expected"):
         read_ignore(str(p))
-    assert read_ignore("") == {}
+    assert read_ignore("").regions == {} and read_ignore("").pseudo == {}
+
+
+def test_teacher_splits_unexplained_detections_into_pseudo_labels_and_ignore_regions(tmp_path, frames):
+    """The shipped detector as teacher on unlabelled frames: every detection it makes at --conf is
+    unexplained; the surest become pseudo labels, the rest ignore regions, and the trainer's loader
+    trains the pseudo ones as spears and the rest as no-loss boxes."""
+    pytest.importorskip("torch", reason="torch (the `train` extra) is not installed")
+    import cv2
+
+    from ys3am_edge.data import read_any
+    from ys3am_edge.perception.detector import Detector
+    from ys3am_edge.train.detector import _one, read_ignore
+    from ys3am_edge.train.teacher import ignore_regions
+
+    (tmp_path / "d" / "images").mkdir(parents=True)
+    for i, f in enumerate(frames):
+        cv2.imwrite(str(tmp_path / "d" / "images" / f"{i}.png"), cv2.cvtColor(f.color, cv2.COLOR_RGB2BGR))
+    model = Path(__file__).parents[1] / "models" / "ys3am-lite0-320-int8.onnx"
+    det = Detector.open(model, conf=0.3, require_card=False)
+    scores = {str(tmp_path / "d" / "images" / f"{i}.png"): sorted(d.score for d in det(f.color))
+              for i, f in enumerate(frames)}
+    n_sure = sum(s >= 0.6 for v in scores.values() for s in v)
+    n_all = sum(len(v) for v in scores.values())
+    assert 0 < n_sure < n_all  # the frames give both kinds
+    with pytest.raises(UserError, match="below --conf"):
+        ignore_regions(str(tmp_path / "d"), model, tmp_path / "t.json", conf=0.3, pseudo_conf=0.2)
+    summary = ignore_regions(str(tmp_path / "d"), model, tmp_path / "t.json", conf=0.3, pseudo_conf=0.6)
+    assert summary["pseudo_labels"] == n_sure and summary["ignore_regions"] == n_all - n_sure
+    labels = read_ignore(str(tmp_path / "t.json"))
+    assert sum(map(len, labels.pseudo.values())) == n_sure
+    plain = ignore_regions(str(tmp_path / "d"), model, tmp_path / "p.json", conf=0.3)
+    assert plain["pseudo_labels"] == 0 and plain["ignore_regions"] == n_all
+    import random
+
+    for s in read_any(str(tmp_path / "d")).samples:
+        _, boxes, ign = _one(s, 320, random.Random(0), False, labels)
+        assert len(boxes) == len(labels.pseudo.get(str(s.image), []))  # no label of its own: only pseudo
+        assert len(ign) == len(labels.regions.get(str(s.image), []))

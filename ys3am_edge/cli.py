@@ -241,8 +241,8 @@ def build_parser() -> argparse.ArgumentParser:
     td.add_argument("--freeze-blocks", type=_int_in(0, 16), default=3,
                     help="lite0: keep the stem and this many first backbone blocks frozen (CPU time)")
     td.add_argument("--mosaic", type=_float_in(0.0, 1.0), default=0.3, help="probability of a 2x2 mosaic")
-    td.add_argument("--ignore", type=Path, help="ignore regions (JSON from `train ignore-regions`): no "
-                    "background loss on unlabelled spears a teacher found")
+    td.add_argument("--ignore", type=Path, help="a teacher's labels (JSON from `train ignore-regions`): no "
+                    "loss in its ignore regions, its pseudo labels trained as spears")
 
     ti = tsub.add_parser("ignore-regions", help="a teacher's confident detections no label explains -> ignore "
                          "regions for `train detector --ignore` (no torch needed)")
@@ -251,6 +251,9 @@ def build_parser() -> argparse.ArgumentParser:
     ti.add_argument("--out", type=Path, required=True, help="JSON file to write")
     ti.add_argument("--conf", type=_float_in(0.05, 0.99), default=0.5, help="teacher score at least this")
     ti.add_argument("--iou", type=_float_in(0.0, 1.0), default=0.3, help="explained by a label at this IoU")
+    ti.add_argument("--pseudo-conf", type=_float_in(0.05, 0.99), default=None,
+                    help="unexplained detections scored at least this become pseudo labels (trained as "
+                    "spears) instead of ignore regions; default: none")
 
     ts = tsub.add_parser("segmenter", help="the box-prompted segmenter")
     ts.add_argument("--data", required=True, help="DIR[,DIR...]: YOLO-seg folders or COCO JSON")
@@ -475,7 +478,8 @@ def _cmd_train(args) -> int:
 
         if not args.teacher.is_file():
             raise UserError(f"--teacher {args.teacher}: no such file")
-        print(json.dumps(ignore_regions(args.data, args.teacher, args.out, args.conf, args.iou)))
+        print(json.dumps(ignore_regions(args.data, args.teacher, args.out, args.conf, args.iou,
+                                        pseudo_conf=args.pseudo_conf)))
         return 0
     try:
         from ys3am_edge.train.detector import TrainConfig, train_detector

@@ -11,7 +11,7 @@ import json
 import math
 import random
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import cv2
@@ -47,7 +47,7 @@ class TrainConfig:
     backbone_lr: float = 0.3  # lite0: the backbone's learning rate as a fraction of --lr
     mosaic: float = 0.3  # probability of a 2x2 mosaic (four images at half scale: far, small spears)
     scale: tuple = (0.6, 1.4)  # random zoom range (with random shift)
-    ignore: str = ""  # JSON {image path: [[x0,y0,x1,y1] normalised], ...}: no background loss there
+    ignore: str = ""  # JSON from `train ignore-regions`: "regions" get no loss, "pseudo" boxes are positives
 
 
 def _hsv_flip(rgb: np.ndarray, boxes: np.ndarray, rng: random.Random) -> tuple[np.ndarray, np.ndarray]:
@@ -67,14 +67,17 @@ def _read(sample: Sample):
     return None if img is None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-def _one(sample: Sample, size: int, rng: random.Random, augment: bool, ignore: dict):
-    """One letterboxed uint8 image (size x size x 3), its boxes and ignore boxes in its pixels."""
+def _one(sample: Sample, size: int, rng: random.Random, augment: bool, ignore: TeacherLabels):
+    """One letterboxed uint8 image (size x size x 3), its boxes (labels, then the teacher's pseudo
+    labels) and ignore boxes in its pixels."""
     rgb = _read(sample)
     if rgb is None:
         return None
     h, w = rgb.shape[:2]
-    boxes = np.array([i.box for i in sample.instances], np.float32).reshape(-1, 4) * [w, h, w, h]
-    ign = np.array(ignore.get(str(sample.image), []), np.float32).reshape(-1, 4) * [w, h, w, h]
+    key = str(sample.image)
+    boxes = np.array([i.box for i in sample.instances] + ignore.pseudo.get(key, []), np.float32).reshape(-1, 4)
+    boxes = boxes * [w, h, w, h]
+    ign = np.array(ignore.regions.get(key, []), np.float32).reshape(-1, 4) * [w, h, w, h]
     n = len(boxes)
     allb = np.concatenate([boxes, ign])
     if augment:
@@ -85,7 +88,8 @@ def _one(sample: Sample, size: int, rng: random.Random, augment: bool, ignore: d
     return img, allb[:n], allb[n:]
 
 
-def _load(samples: list[Sample], j: int, cfg: TrainConfig, rng: random.Random, augment: bool, ignore: dict):
+def _load(samples: list[Sample], j: int, cfg: TrainConfig, rng: random.Random, augment: bool,
+          ignore: TeacherLabels):
     """The training view of sample j: zoomed, sometimes a mosaic of it and three random others.
     Returns (CHW float32 in [0, 1], boxes (K,4), ignore boxes (M,4)) in input pixels, or None."""
     size = cfg.size
@@ -215,14 +219,14 @@ def detector_loss(logits, ltrb, cls_t, box_t, weight=None, stride: int = YS3AMLi
     return loss_cls + 2.0 * loss_box, float(loss_cls.detach()), float(loss_box.detach())
 
 
-def _batches(samples, cfg: TrainConfig, rng: random.Random, augment: bool, ignore: dict | None = None):
+def _batches(samples, cfg: TrainConfig, rng: random.Random, augment: bool, ignore: TeacherLabels | None = None):
     order = list(range(len(samples)))
     if augment:
         rng.shuffle(order)
     for i in range(0, len(order), cfg.batch):
         xs, bs, gs = [], [], []
         for j in order[i:i + cfg.batch]:
-            got = _load(samples, j, cfg, rng, augment, ignore or {})
+            got = _load(samples, j, cfg, rng, augment, ignore or TeacherLabels())
             if got is not None:
                 xs.append(got[0])
                 bs.append(got[1])
@@ -231,17 +235,28 @@ def _batches(samples, cfg: TrainConfig, rng: random.Random, augment: bool, ignor
             yield torch.from_numpy(np.stack(xs)), bs, gs
 
 
-def read_ignore(path: str) -> dict:
-    """Ignore regions per image (see `TrainConfig.ignore`), written by `train teacher-ignore`."""
+@dataclass
+class TeacherLabels:
+    """What a teacher adds to incomplete labels, per image path (normalised xyxy boxes): `regions`
+    get no loss at all, `pseudo` boxes are trained as spears (the teacher was sure of them)."""
+
+    regions: dict = field(default_factory=dict)
+    pseudo: dict = field(default_factory=dict)
+
+
+def read_ignore(path: str) -> TeacherLabels:
+    """The teacher's labels written by `train ignore-regions` (see `TeacherLabels`)."""
     if not path:
-        return {}
+        return TeacherLabels()
     try:
         data = json.loads(Path(path).read_text())
     except (OSError, ValueError) as err:
         raise UserError(f"--ignore {path}: not a readable JSON file ({err})") from None
-    if not isinstance(data, dict) or not isinstance(data.get("regions"), dict):
-        raise UserError(f"--ignore {path}: expected {{\"regions\": {{image: [[x0, y0, x1, y1], ...]}}}}")
-    return data["regions"]
+    if (not isinstance(data, dict) or not isinstance(data.get("regions"), dict)
+            or not isinstance(data.get("pseudo", {}), dict)):
+        raise UserError(f"--ignore {path}: expected {{\"regions\": {{image: [[x0, y0, x1, y1], ...]}}, "
+                        "\"pseudo\": {...} (optional)}")
+    return TeacherLabels(data["regions"], data.get("pseudo", {}))
 
 
 @torch.no_grad()
@@ -307,7 +322,7 @@ def train_detector(data: str, out: Path, cfg: TrainConfig, resume: bool = True) 
             if cfg.max_steps and step >= cfg.max_steps:
                 break
         mean = np.mean(losses, axis=0) if losses else np.zeros(3)
-        v = validate(model, val, cfg) if val else {"f1": 0.0, "precision": 0.0, "recall": 0.0}
+        v = validate(model, val, cfg, ignore=ignore) if val else {"f1": 0.0, "precision": 0.0, "recall": 0.0}
         rec = {"epoch": epoch, "step": step, "loss": float(mean[0]), "loss_cls": float(mean[1]),
                "loss_box": float(mean[2]), "val_p": round(v["precision"], 4), "val_r": round(v["recall"], 4),
                "val_f1": round(v["f1"], 4), "seconds": round(time.time() - t0, 1)}
@@ -322,18 +337,20 @@ def train_detector(data: str, out: Path, cfg: TrainConfig, resume: bool = True) 
         if cfg.max_steps and step >= cfg.max_steps:
             break
     log.close()
-    report = validate(model, val, cfg)
+    report = validate(model, val, cfg, ignore=ignore)
     (out / "report.json").write_text(json.dumps(report, indent=2))
     return report
 
 
-def validate(model: YS3AMLite, samples: list[Sample], cfg: TrainConfig, conf: float = 0.5) -> dict:
-    """Precision/recall at IoU 0.5 on the held-out samples (greedy matching by score)."""
+def validate(model: YS3AMLite, samples: list[Sample], cfg: TrainConfig, conf: float = 0.5,
+             ignore: TeacherLabels | None = None) -> dict:
+    """Precision/recall at IoU 0.5 on the held-out samples (greedy matching by score); the teacher's
+    pseudo labels count as labels here too, so the best epoch is not the one that unlearns them."""
     from ys3am_edge.eval.detect import match_counts
 
     model.eval()
     tp = fp = fn = 0
-    for x, boxes, _ in _batches(samples, cfg, random.Random(0), augment=False):
+    for x, boxes, _ in _batches(samples, cfg, random.Random(0), augment=False, ignore=ignore):
         for (pb, _, _), gt in zip(predict(model, x, conf), boxes):
             a, b, c = match_counts(pb, gt, 0.5)
             tp, fp, fn = tp + a, fp + b, fn + c
