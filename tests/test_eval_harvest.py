@@ -11,7 +11,9 @@ import numpy as np
 import pytest
 
 from ys3am_edge.config import Config
-from ys3am_edge.eval.harvest import TruthSpear, run, score_target, summarise
+from ys3am_edge.eval.harvest import TruthSpear, run, score_target, spear_of_instances, summarise, why_missed
+from ys3am_edge.harvest.instance import Instance
+from ys3am_edge.types import Detection
 
 KEYS = {"sequences", "frames", "harvestable", "targets", "true_targets", "wrong_spear", "immature", "not_a_spear",
         "duplicates", "false_cut_rate", "harvest_recall", "cut_error_mm", "verified"}
@@ -58,6 +60,25 @@ def test_the_summary_counts_duplicates_and_false_cuts():
     assert s["harvest_recall"] == pytest.approx(2 / 3, abs=1e-4)
 
 
+def test_each_missed_spear_is_put_on_the_stage_that_lost_it():
+    seen = {1: {"target": 2}, 2: {"radius_out_of_range": 3, "too_few_depth": 1}, 3: {"not_confirmed": 2,
+            "low_score": 5}, 5: {"target": 1}}
+    # 1: a true target (not missed); 2: only single-frame rejections; 3: passed them, never confirmed;
+    # 4: never detected; 5: targeted, but not within the tolerance; 6: not harvestable
+    got = why_missed(seen, targeted={1, 5}, true_hit={1}, harvestable={1, 2, 3, 4, 5})
+    assert got == {"not_confirmed": 1, "not_detected": 1, "off_target": 1, "rejected:radius_out_of_range": 1}
+    assert why_missed(seen, {1}, {1}, {1}) == {}
+
+
+def test_instances_are_put_on_the_truth_spear_their_box_overlaps_most():
+    truth = [{"id": 7, "visible_box": [10, 10, 20, 100]}, {"id": 8, "visible_box": [18, 10, 30, 100]},
+             {"id": 9, "visible_box": None}]
+    inst = [Instance(1, Detection((11, 12, 21, 98), 0.9)), Instance(2, Detection((19, 10, 30, 90), 0.8)),
+            Instance(3, Detection((200, 10, 210, 90), 0.8)), Instance(4, None)]
+    assert spear_of_instances(inst, truth) == {1: 7, 2: 8}
+    assert spear_of_instances(inst, []) == {} and spear_of_instances([], truth) == {}
+
+
 @pytest.fixture(scope="module")
 def standing_true_masks():
     """One standing sequence (speed 0): the same view every frame, the loop on the truth's masks."""
@@ -72,6 +93,7 @@ def test_with_true_masks_a_standing_sequence_gives_targets_within_10_mm_and_no_d
     assert all(t["error_m"] <= 0.010 for t in detail["targets"])
     assert len({t["spear_id"] for t in detail["targets"]}) == res["targets"]
     assert res["verified"] >= 1 and res["not_verified"] == 0  # cut spears are gone in the next frames
+    assert sum(res["missed"].values()) == res["harvestable"] - res["true_targets"]  # every miss has a stage
 
 
 def test_the_cli_prints_the_json_keys_and_writes_the_report(tmp_path):

@@ -211,7 +211,7 @@ class PoolSource:
 
 
 def bench_loop(frames: int = 60, max_spears: int = 10, seed: int = 3000, live_seconds: float = 0.0,
-               detector: str | None = None, paper: bool = True) -> dict:
+               detector: str | None = None, paper: bool = True, base=None) -> dict:
     """The benchmark of record for the harvest loop (docs/loop-speed.md): 640x480 simulated frames of
     fixed seeds, the shipped int8 models, at most `max_spears` detections per frame, the controller
     simulator on a virtual CAN bus in this process (as in the embedded default). The loop is the
@@ -223,7 +223,9 @@ def bench_loop(frames: int = 60, max_spears: int = 10, seed: int = 3000, live_se
     method (`geometry/paper.py`) in place of ours. With `live_seconds`: the real loop against the
     30 fps simulated camera (newest-frame hand-over), both ways: live fps, frames skipped, and
     latency including the wait for the loop. Latency is capture -> targets handed to the sender;
-    `capture_to_send_ms` is capture -> the sender's thread put the target on the bus."""
+    `capture_to_send_ms` is capture -> the sender's thread put the target on the bus. `base`: the
+    Config whose models (files, ORT threads) and run settings are measured (default: the embedded
+    default); the camera, controller and seed are always the benchmark's own."""
     import uuid
     from dataclasses import replace
 
@@ -233,7 +235,7 @@ def bench_loop(frames: int = 60, max_spears: int = 10, seed: int = 3000, live_se
     from ys3am_edge.runtime import build
     from ys3am_edge.runtime.perception import Perception
 
-    cfg = Config()
+    cfg = base if base is not None else Config()
     models = replace(cfg.models, max_spears=max_spears, **({"detector": detector} if detector else {}))
     cfg = replace(cfg, sim=replace(cfg.sim, seed=seed), models=models,
                   bridge=replace(cfg.bridge, can_channel=f"bench-{uuid.uuid4().hex}",

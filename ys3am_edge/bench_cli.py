@@ -41,6 +41,8 @@ def register(sub) -> None:
     blp.add_argument("--detector", help="another detector model (default: config models.detector, int8)")
     blp.add_argument("--runs", type=_int_in(1, 10), default=1, help="repeat the whole benchmark (ranges reported)")
     blp.add_argument("--no-paper", action="store_true", help="leave out the run with the paper's geometry")
+    blp.add_argument("--config", type=Path, help="TOML config whose [models] and [run] settings (ORT threads, "
+                     "pipeline) are measured; default: the embedded default")
     blp.add_argument("--out", type=Path, help="write the report (Markdown) here, e.g. docs/loop-speed.md")
     blp.add_argument("--json", action="store_true")
     bbr = bsub.add_parser("bridge", help="target -> acknowledgement round trip and bus load (virtual CAN bus)")
@@ -78,13 +80,15 @@ def run(args) -> int:
         return 0
     if args.bench_command == "loop":
         from ys3am_edge.bench import bench_loop
+        from ys3am_edge.config import load_config
 
+        base = load_config(args.config)
         runs = []
         for k in range(args.runs):
             if args.runs > 1:
                 print(f"run {k + 1} of {args.runs}", file=sys.stderr)
             runs.append(bench_loop(args.frames, args.max_spears, args.seed, args.live_seconds, args.detector,
-                                   paper=not args.no_paper))
+                                   paper=not args.no_paper, base=base))
         if args.out:
             from ys3am_edge.bench import loop_report
 

@@ -197,6 +197,43 @@ def harvestable_ids(truths: list[dict], rot: np.ndarray, ws, min_length_m: float
     return {i for i, n in frames.items() if n >= k and lengths[i] >= min_length_m}
 
 
+def spear_of_instances(instances, truth_spears: list[dict], min_iou: float = 0.3) -> dict[int, int]:
+    """Instance label -> the truth spear id its detection box overlaps most (box IoU with the
+    spear's visible box at least `min_iou`); instances on no spear are left out."""
+    from ys3am_edge.eval.detect import iou_matrix
+
+    with_box = [i for i in instances if i.detection is not None]
+    vis = [(t["id"], t["visible_box"]) for t in truth_spears if t.get("visible_box")]
+    if not with_box or not vis:
+        return {}
+    iou = iou_matrix(np.array([i.detection.box_xyxy for i in with_box]), np.array([b for _, b in vis]))
+    best = iou.argmax(axis=1)
+    return {i.label: vis[j][0] for i, j, v in zip(with_box, best, iou.max(axis=1)) if v >= min_iou}
+
+
+def why_missed(seen: dict, targeted: set, true_hit: set, harvestable: set) -> dict:
+    """For each harvestable spear without a true target, the stage that lost it: `not_detected`
+    (no instance on it in any frame), `rejected:<reason>` (instances, none passed the single-frame
+    gates; the most frequent reason), `not_confirmed` (passed them, but the tracker never confirmed
+    it or the selector held it back: the most frequent later reason), `off_target` (a target went
+    to it, not within the true tolerance). `seen`: spear id -> {reason or "target": frames}."""
+    single = {"not_confirmed", "already_sent", "in_flight", "inconsistent_length", "target"}
+    out: dict[str, int] = {}
+    for sid in sorted(harvestable - true_hit):
+        reasons = seen.get(sid, {})
+        if sid in targeted:
+            key = "off_target"
+        elif not reasons:
+            key = "not_detected"
+        elif not any(r in single for r in reasons):
+            key = "rejected:" + max(reasons, key=reasons.get)
+        else:
+            later = {r: n for r, n in reasons.items() if r in single}
+            key = max(later, key=later.get)
+        out[key] = out.get(key, 0) + 1
+    return dict(sorted(out.items()))
+
+
 @dataclass
 class _Tap:
     """Wraps the selector: keeps the instances the loop handed it (what the harvester saw this frame,
@@ -267,6 +304,7 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
                                      host_timeout_s=30.0)
     scored, harvest_sets, false_frames, per_seq = [], [], [], []
     rejections: dict[str, int] = {}
+    missed: dict[str, int] = {}
     verified = not_verified = errors = pending_at_end = 0
     progress = Progress(sequences * frames, "eval harvest", "frames")
     number = 0
@@ -286,6 +324,7 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
             truths = []
             seq_targets = []
             targeted: set[int] = set()
+            seen_as: dict[int, dict[str, int]] = {}  # truth spear -> {why not a target / "target": frames}
             for k in range(frames):
                 f = render_sequence_frame(seed, q, k, settings, seq, cut=frozenset(cut))
                 truth = f.truth
@@ -302,6 +341,12 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
                 # whose arm cuts a spear before the camera sees that place again
                 arrived = res.arrived + loop.drain(5.0)
                 errors += res.error is not None
+                if res.choice is not None:
+                    sent = {t.extras.get("stem_id") for t in res.choice.targets}
+                    for label, sid in spear_of_instances(res.instances, truth["spears"]).items():
+                        why = "target" if label in sent else getattr(res.choice.reasons.get(label), "value", "unknown")
+                        seen_as.setdefault(sid, {})
+                        seen_as[sid][why] = seen_as[sid].get(why, 0) + 1
                 # verification: is an acknowledged spear still standing where it was cut? (the stub
                 # below the cut stays: only a stem taller than it counts)
                 seen = [_field(odo, hand_eye.point(i.stem.cut_point_m)) for i in tap.instances
@@ -351,6 +396,9 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
         harv = harvestable_ids(truths, rot, ws, grade.min_length_m, rules.confirm_frames,
                                cfg.sim.min_visible_fraction, cfg.sim.min_visible_pixels)
         harvest_sets.append(harv)
+        true_hit = {t["spear_id"] for t in seq_targets if t["kind"] == "true"}
+        for key, n in why_missed(seen_as, targeted, true_hit, harv).items():
+            missed[key] = missed.get(key, 0) + n
         scored += seq_targets
         s1 = summarise([{**t, "sequence": 0} for t in seq_targets], [harv], 1, frames)
         per_seq.append({"sequence": q, "spears": len(truths[0]["spears"]) if truths else 0,
@@ -361,7 +409,8 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
                 "masks": "true" if true_masks else "detected", "grade": grade.name,
                 "min_length_m": grade.min_length_m, "confirm_frames": rules.confirm_frames,
                 "workspace_m": [ws.x_min, ws.x_max, ws.y_min, ws.y_max, ws.z_min, ws.z_max],
-                "rejections": dict(sorted(rejections.items())), "frame_errors": errors,
+                "rejections": dict(sorted(rejections.items())), "missed": dict(sorted(missed.items())),
+                "frame_errors": errors,
                 "per_sequence": per_seq})
     detail = {"errors_mm": [t["error_m"] * 1e3 for t in scored if t["error_m"] is not None],
               "false_frames": false_frames, "targets": scored}
@@ -472,6 +521,8 @@ def write_report(out: Path, res: dict, detail: dict, command: str) -> list[Path]
               f"| cuts verified / not verified | {res['verified']} / {res['not_verified']} |", "",
               f"![cut-point errors]({hist.name})", "", "## Why stems did not become targets (stem-frames)", ""]
     lines += [f"- {k}: {v}" for k, v in res["rejections"].items()] or ["- none"]
+    lines += ["", "## Where the harvestable spears without a true target were lost (spears)", ""]
+    lines += [f"- {k}: {v}" for k, v in res.get("missed", {}).items()] or ["- none"]
     lines += ["", "## Per sequence", "", "| sequence | spears | harvestable | targets | true | wrong_spear | "
               "immature | not_a_spear | duplicates | recall |", "|---|---|---|---|---|---|---|---|---|---|"]
     for s in res["per_sequence"]:
