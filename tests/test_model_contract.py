@@ -49,6 +49,10 @@ def test_the_card_role_and_input_size_are_checked_against_the_graph(tmp_path):
     other.mkdir()
     with pytest.raises(UserError, match="does not match the card's input_size 640"):
         open_session(_copy(DET, other, input_size=640), role="detector")
+    hw = tmp_path / "hw"
+    hw.mkdir()
+    with pytest.raises(UserError, match=r"does not match the card's input_hw \[256, 320\]"):
+        open_session(_copy(DET, hw, input_hw=[256, 320]), role="detector")
 
 
 def _cfg(tmp_path: Path, models: str, extra: str = "") -> Path:

@@ -76,6 +76,17 @@ def test_letterbox_round_trip():
     assert np.allclose(lb.to_image(b), [[10, 20, 110, 220]])
 
 
+def test_a_4_3_frame_in_a_320_by_256_canvas_keeps_the_square_canvas_scale():
+    rgb = np.full((480, 640, 3), 200, np.uint8)
+    x, lb = letterbox(rgb, 320, 256)
+    sq, lb_sq = letterbox(rgb, 320)
+    assert x.shape == (1, 3, 256, 320) and lb.scale == lb_sq.scale == 0.5 and (lb.pad_x, lb.pad_y) == (0, 8)
+    assert np.array_equal(x[0, :, 8:248], sq[0, :, 40:280])  # the same pixels, less grey around them
+    assert np.allclose(x[0, :, :8], 114 / 255) and np.allclose(x[0, :, 248:], 114 / 255)
+    _, tall = letterbox(np.zeros((640, 640, 3), np.uint8), 320, 256)  # a square photo: the height decides
+    assert tall.scale == 0.4 and (tall.pad_x, tall.pad_y) == (32, 0)
+
+
 def test_model_card_problems_are_one_line(tmp_path):
     model = _constant_model(tmp_path / "det.onnx", _boxes_v8())
     open_session(model)  # fine

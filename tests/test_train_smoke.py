@@ -46,6 +46,17 @@ def test_train_export_quantize_run_eval(tmp_path, capsys):
     for kind in ("fp32", "int8"):
         card = json.loads((tmp_path / "models" / f"tiny-{kind}.json").read_text())
         assert card["input_size"] == 64 and len(card["sha256"]) == 64
+    # a rectangular input (a 4:3 camera frame without the square canvas's grey rows)
+    assert main(["export", "detector", "--checkpoint", str(out / "best.pt"), "--out", str(tmp_path / "models" / "wide"),
+                 "--calib", str(sim / "yolo"), "--calib-images", "4", "--height", "96", "--size", "128"]) == 0
+    from ys3am_edge.perception.detector import Detector
+
+    wide = Detector.open(tmp_path / "models" / "wide-int8.onnx")
+    assert (wide.height, wide.size) == (96, 128)
+    assert json.loads((tmp_path / "models" / "wide-int8.json").read_text())["input_hw"] == [96, 128]
+    assert isinstance(wide(np.zeros((480, 640, 3), np.uint8)), list)
+    assert main(["export", "detector", "--checkpoint", str(out / "best.pt"), "--out", str(tmp_path / "models" / "bad"),
+                 "--calib", str(sim / "yolo"), "--height", "100"]) == 2
     seg_run = tmp_path / "segrun"
     assert main(["train", "segmenter", "--data", str(sim / "yolo"), "--epochs", "1", "--out", str(seg_run),
                  "--batch", "8", "--max-steps", "2"]) == 0

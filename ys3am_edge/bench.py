@@ -165,8 +165,8 @@ def op_time_shares(model, runs: int = 20, threads: int = 2) -> dict:
     opts.enable_profiling = True
     opts.profile_file_prefix = os.path.join(tempfile.mkdtemp(), "ys3am")
     sess = ort.InferenceSession(str(model), opts, providers=["CPUExecutionProvider"])
-    size = sess.get_inputs()[0].shape[-1]
-    x, _ = letterbox(render_frame(5, 0).color, int(size))
+    height, size = sess.get_inputs()[0].shape[-2:]
+    x, _ = letterbox(render_frame(5, 0).color, int(size), int(height))
     for _ in range(runs):
         sess.run(None, {sess.get_inputs()[0].name: x})
     trace = _json.loads(open(sess.end_profiling()).read())

@@ -288,7 +288,9 @@ def build_parser() -> argparse.ArgumentParser:
     xd.add_argument("--calib-images", type=_int_in(1, 5000), default=200)
     xd.add_argument("--data-note", default=None, help="training data, for the model card")
     xd.add_argument("--size", type=_int_in(64, 1280), help="export at this input size instead of the training "
-                    "size (the network is fully convolutional; multiple of 32)")
+                    "size (the network is fully convolutional; multiple of 32); the width with --height")
+    xd.add_argument("--height", type=_int_in(64, 1280), help="input height, if not square (multiple of 32): "
+                    "320 x 256 holds a 4:3 frame at the scale of 320 x 320 with a fifth fewer pixels")
     xs = xsub.add_parser("segmenter")
     xs.add_argument("--checkpoint", type=Path, required=True)
     xs.add_argument("--out", type=Path, required=True, help="file stem, e.g. models/ys3am-seg5-lite0-64")
@@ -514,7 +516,7 @@ def _cmd_export(args) -> int:
         fp32, int8 = export_segmenter_models(args.checkpoint, args.out, args.calib, args.calib_crops, args.data_note)
     else:
         fp32, int8 = export_detector_models(args.checkpoint, args.out, args.calib, args.calib_images, args.size,
-                                            args.data_note)
+                                            args.data_note, height=args.height)
     print(f"wrote {fp32} and {int8} with their model cards")
     return 0
 

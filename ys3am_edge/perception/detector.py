@@ -18,7 +18,8 @@ from ys3am_edge.types import Detection
 class Detector:
     def __init__(self, session: Session, conf: float = 0.25, iou: float = 0.5):
         self.session = session
-        self.size = int(session.input_shape[-1])
+        self.size = int(session.input_shape[-1])  # input width
+        self.height = int(session.input_shape[-2])  # input height: the width for square models
         self.conf = conf
         self.iou = iou
 
@@ -28,7 +29,7 @@ class Detector:
         return cls(open_session(model, provider, threads, require_card), conf, iou)
 
     def __call__(self, rgb: np.ndarray) -> list[Detection]:
-        x, lb = letterbox(rgb, self.size)
+        x, lb = letterbox(rgb, self.size, self.height)
         out = self.session.run(x)[0]
         boxes, scores, classes = decode(out, self.conf, self.iou)
         boxes = lb.to_image(boxes)

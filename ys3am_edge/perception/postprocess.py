@@ -22,7 +22,8 @@ class Letterbox:
     scale: float
     pad_x: float
     pad_y: float
-    size: int
+    size: int  # canvas width
+    height: int | None = None  # canvas height (None: square, `size`)
 
     def to_image(self, boxes: np.ndarray) -> np.ndarray:
         """Boxes (N,4) xyxy in letterboxed pixels -> original image pixels."""
@@ -32,17 +33,19 @@ class Letterbox:
         return b
 
 
-def letterbox(rgb: np.ndarray, size: int) -> tuple[np.ndarray, Letterbox]:
-    """Resize keeping the aspect ratio into a size x size canvas (grey 114 padding, centred);
-    returns NCHW float32 in [0, 1] and the mapping back."""
+def letterbox(rgb: np.ndarray, size: int, height: int | None = None) -> tuple[np.ndarray, Letterbox]:
+    """Resize keeping the aspect ratio into a `height` x `size` canvas (default square; grey 114
+    padding, centred); returns NCHW float32 in [0, 1] and the mapping back. A 4:3 camera frame in a
+    320 x 256 canvas keeps the scale of a 320 x 320 one with a fifth fewer pixels to run."""
     h, w = rgb.shape[:2]
-    s = size / max(h, w)
+    ch = size if height is None else int(height)
+    s = min(size / w, ch / h)
     nw, nh = int(round(w * s)), int(round(h * s))
-    canvas = np.full((size, size, 3), 114, np.uint8)
-    px, py = (size - nw) // 2, (size - nh) // 2
+    canvas = np.full((ch, size, 3), 114, np.uint8)
+    px, py = (size - nw) // 2, (ch - nh) // 2
     canvas[py:py + nh, px:px + nw] = cv2.resize(rgb, (nw, nh), interpolation=cv2.INTER_LINEAR)
     x = canvas.astype(np.float32).transpose(2, 0, 1)[None] * np.float32(1 / 255)
-    return np.ascontiguousarray(x), Letterbox(s, px, py, size)
+    return np.ascontiguousarray(x), Letterbox(s, px, py, size, None if height is None else ch)
 
 
 def detect_layout(out: np.ndarray) -> str:

@@ -45,7 +45,8 @@ SEGMENTER_ENCODER_PROVENANCE = {
                        "train segmenter --arch lite0",
 }
 
-CONTRACT = {"input": "RGB, letterboxed to size x size (aspect kept, centred, grey 114 padding), "
+CONTRACT = {"input": "RGB, letterboxed to input_hw (height x width; input_size x input_size where the card "
+                     "has no input_hw), aspect kept, centred, grey 114 padding, "
                      "NCHW float32 in [0, 1]",
             "output": "[1, 4 + C, N]: cx, cy, w, h in letterboxed input pixels, then per-class sigmoid "
                       "scores (the YOLOv8 layout); decode with a confidence threshold and per-class NMS"}
@@ -67,7 +68,8 @@ def write_card(model_path: Path, **fields) -> dict:
     return card
 
 
-def export_onnx(model: torch.nn.Module, size: int, out: Path, int8_friendly: bool = True) -> Path:
+def export_onnx(model: torch.nn.Module, size: int, out: Path, int8_friendly: bool = True,
+                height: int | None = None) -> Path:
     """ONNX of the re-parameterized model; with `int8_friendly` HardSwish is written as
     x * clip(x + 3, 0, 6) / 6 (same function) so its int8 copy has no float island."""
     import copy
@@ -78,7 +80,7 @@ def export_onnx(model: torch.nn.Module, size: int, out: Path, int8_friendly: boo
     if int8_friendly:
         int8_friendly_activations(model)
     head = ExportHead(model).eval()
-    x = torch.zeros(1, 3, size, size)
+    x = torch.zeros(1, 3, height or size, size)
     out.parent.mkdir(parents=True, exist_ok=True)
     torch.onnx.export(head, (x,), str(out), input_names=["images"], output_names=["output0"], opset_version=17,
                       dynamo=False)
@@ -122,7 +124,7 @@ def _quantize_static(fp32: Path, out: Path, reader: _Reader, exclude_tail: bool,
     return out
 
 
-def quantize_int8(fp32: Path, out: Path, calib_images: list[Path], size: int) -> Path:
+def quantize_int8(fp32: Path, out: Path, calib_images: list[Path], size: int, height: int | None = None) -> Path:
     """The detector, calibrated on letterboxed training images; its decoding tail stays float."""
     calib_images = [Path(p).resolve() for p in calib_images]  # calibration runs in a scratch directory
 
@@ -130,7 +132,7 @@ def quantize_int8(fp32: Path, out: Path, calib_images: list[Path], size: int) ->
         for path in calib_images:
             img = cv2.imread(str(path), cv2.IMREAD_COLOR)
             if img is not None:
-                yield letterbox(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), size)[0]
+                yield letterbox(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), size, height)[0]
 
     return _quantize_static(fp32, out, _Reader("images", inputs), exclude_tail=True, skip_symbolic=False)
 
@@ -194,27 +196,30 @@ def _training_report(checkpoint: Path) -> dict:
 
 
 def export_detector_models(checkpoint: Path, out: str, calib: str, calib_images: int, size: int | None = None,
-                           data_note: str | None = None) -> tuple[Path, Path]:
-    """`OUT-fp32.onnx` and `OUT-int8.onnx` of a detector checkpoint, each with its model card."""
+                           data_note: str | None = None, height: int | None = None) -> tuple[Path, Path]:
+    """`OUT-fp32.onnx` and `OUT-int8.onnx` of a detector checkpoint, each with its model card.
+    `size` is the input width (default: the training size), `height` its height (default: square);
+    the network is fully convolutional, so a 4:3 camera needs no square canvas."""
     from ys3am_edge.data import read_any
     from ys3am_edge.errors import UserError
 
     model, cfg = load_checkpoint(checkpoint)
     size = size or cfg["size"]
-    if size % 32:
-        raise UserError(f"export: --size {size} must be a multiple of 32")
+    if size % 32 or (height is not None and height % 32):
+        raise UserError(f"export: --size {size} and --height {height} must be multiples of 32")
     fp32, int8 = Path(f"{out}-fp32.onnx"), Path(f"{out}-int8.onnx")
     # fp32 keeps HardSwish as one op (ORT fuses it into the convolution); the int8 copy is quantized
     # from the same weights written as x * clip(x + 3, 0, 6) / 6, which stays int8 end to end.
-    export_onnx(model, size, fp32, int8_friendly=False)
+    export_onnx(model, size, fp32, int8_friendly=False, height=height)
     imgs = [s.image for s in read_any(calib).samples]
     imgs = imgs[:: max(len(imgs) // calib_images, 1)][:calib_images]
-    _int8_from_decomposed(out, lambda p: export_onnx(model, size, p, int8_friendly=True),
-                          lambda p: quantize_int8(p, int8, imgs, size))
+    _int8_from_decomposed(out, lambda p: export_onnx(model, size, p, int8_friendly=True, height=height),
+                          lambda p: quantize_int8(p, int8, imgs, size, height))
     arch = cfg.get("arch", "lite")
     common = {"model": (f"YS3AM-Lite0 detector (EfficientNet-Lite0 backbone, {cfg.get('act', 'hardswish')} neck)"
                         if arch == "lite0" else f"YS3AM-lite detector ({cfg.get('act', 'hardswish')})"),
-              "input_size": size, "classes": ["asparagus_spear"], "contract": CONTRACT,
+              "input_size": size, **({"input_hw": [height, size]} if height else {}),
+              "classes": ["asparagus_spear"], "contract": CONTRACT,
               "training": {"config": cfg, "data": data_note or "see train.log", "attribution": ATTRIBUTION},
               "metrics": {"validation_at_training": _training_report(checkpoint)}}
     if arch == "lite0":
