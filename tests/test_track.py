@@ -42,3 +42,20 @@ def test_a_track_of_lower_bounds_only_confirms_and_a_later_measure_is_free():
     assert t.update([obs(0.16, lower=True)])[1][1] == "confirmed"
     assert t.active[0].lengths == []
     assert t.update([obs(0.35)])[1][1] == "confirmed"  # the first measured length sets the track's
+
+
+def test_a_neighbour_of_a_cut_spear_is_a_new_track_and_the_cut_spear_stays_sent():
+    """A sent track takes only what stands within sent_radius_m: the same spear seen again (within
+    the p99 of a spear's own observations, ~1 cm) stays already_sent; a neighbour from the same
+    crown 2.4 cm away, which the 3 cm radius of unsent tracks would have given to it, starts a track."""
+    t = FieldTracker(radius_m=0.03, k=1, sent_radius_m=0.015)
+    track, state = t.update([obs(0.20)])[1]
+    assert state == "confirmed"
+    t.mark_sent(track.track_id)
+    assert t.update([obs(0.20, base=(0.009, 0.0, 0.0))])[1] == (track, "already_sent")
+    other, state = t.update([obs(0.19, base=(0.024, 0.0, 0.0))])[1]
+    assert other is not track and state == "confirmed"
+    # without a separate radius the neighbour is swallowed by the sent track
+    t2 = FieldTracker(radius_m=0.03, k=1)
+    t2.mark_sent(t2.update([obs(0.20)])[1][0].track_id)
+    assert t2.update([obs(0.19, base=(0.024, 0.0, 0.0))])[1][1] == "already_sent"
