@@ -9,11 +9,12 @@ track is confirmed after `k` frames whose lengths agree (within `length_tol_m` o
 median); a sent track is kept for the whole run (bounded at `max_sent` tracks, far more than one
 run passes), so the same spear is never sent again, however long the run and whatever the time.
 
-Why a sent track has its own, tighter radius: its base is the mean of at least k observations, and
-the spear it stands for was cut, so what shows up near it later is mostly a neighbour from the same
-crown. Measured on the tuning sequences (`eval harvest --seed 77`, truth masks): a spear's own
-observations lie within 9-12 mm (p99) of its track, the neighbours a 30 mm radius gave to sent tracks
-24-29 mm away; each of those was a ripe spear never cut (`missed: already_sent`).
+Why a sent track may have its own radius (`sent_radius_m`, default the same): a spear that was cut
+is gone, so what shows up near its track later can be a neighbour from the same crown. Measured on
+the tuning sequences (`eval harvest --seed 77`): a spear's own observations lie within 9-12 mm (p99)
+of its track, the ones a 30 mm radius gave to sent tracks 18-29 mm away. A 15 mm radius for sent
+tracks won those neighbours back with truth masks, but with detected masks it also let poorly placed
+objects be targeted again (docs/harvest.md), so the default keeps one radius.
 """
 
 from __future__ import annotations
