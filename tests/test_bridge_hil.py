@@ -85,6 +85,9 @@ def test_target_is_acknowledged_and_queued(rig):
 
 def test_dropped_replies_are_retried_and_the_arm_never_cuts_twice(rig):
     sim, client = rig
+    # three 80 ms waits fit a 0.25 s target age with 10 ms to spare; on a loaded machine the third try
+    # found the target stale. The age limit is not what this test is about: give it room.
+    client.settings = ClientSettings(ack_timeout_s=0.08, max_target_age_s=1.0)
     sim.set_fault("drop", 1.0)
     o = client.send_target(fresh())
     assert o.status == "gave_up" and o.reason == "no_answer" and o.attempts == 3
