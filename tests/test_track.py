@@ -59,3 +59,26 @@ def test_a_neighbour_of_a_cut_spear_is_a_new_track_and_the_cut_spear_stays_sent(
     t2 = FieldTracker(radius_m=0.03, k=1)
     t2.mark_sent(t2.update([obs(0.20)])[1][0].track_id)
     assert t2.update([obs(0.19, base=(0.024, 0.0, 0.0))])[1][1] == "already_sent"
+
+
+def test_the_sent_radius_follows_track_radius_unless_set_and_a_bad_one_is_refused(tmp_path):
+    import pytest
+
+    from firmware_bridge.client import Workspace
+    from ys3am_edge.config import HandEyeConfig, load_config
+    from ys3am_edge.errors import UserError
+    from ys3am_edge.harvest.handeye import HandEye
+    from ys3am_edge.harvest.select import SelectionRules, TargetSelector
+
+    def tracker(toml: str) -> FieldTracker:
+        f = tmp_path / "c.toml"
+        f.write_text(toml)
+        rules = SelectionRules.from_config(load_config(f).harvest)
+        return TargetSelector(rules, HandEye.from_config(HandEyeConfig()), Workspace()).tracker
+
+    t = tracker("[harvest]\ntrack_radius_m = 0.05\n")
+    assert t.radius_m == t.sent_radius_m == 0.05
+    t = tracker("[harvest]\ntrack_radius_m = 0.05\ntrack_sent_radius_m = 0.015\n")
+    assert (t.radius_m, t.sent_radius_m) == (0.05, 0.015)
+    with pytest.raises(UserError, match="track_sent_radius_m"):
+        tracker("[harvest]\ntrack_sent_radius_m = 0.0\n")

@@ -217,7 +217,7 @@ def why_missed(seen: dict, targeted: set, true_hit: set, harvestable: set) -> di
     gates; the most frequent reason), `not_confirmed` (passed them, but the tracker never confirmed
     it or the selector held it back: the most frequent later reason), `off_target` (a target went
     to it, not within the true tolerance). `seen`: spear id -> {reason or "target": frames}."""
-    single = {"not_confirmed", "already_sent", "in_flight", "inconsistent_length", "target"}
+    passed_gates = {"not_confirmed", "already_sent", "in_flight", "inconsistent_length", "target"}
     out: dict[str, int] = {}
     for sid in sorted(harvestable - true_hit):
         reasons = seen.get(sid, {})
@@ -225,10 +225,10 @@ def why_missed(seen: dict, targeted: set, true_hit: set, harvestable: set) -> di
             key = "off_target"
         elif not reasons:
             key = "not_detected"
-        elif not any(r in single for r in reasons):
+        elif not any(r in passed_gates for r in reasons):
             key = "rejected:" + max(reasons, key=reasons.get)
         else:
-            later = {r: n for r, n in reasons.items() if r in single}
+            later = {r: n for r, n in reasons.items() if r in passed_gates}
             key = max(later, key=later.get)
         out[key] = out.get(key, 0) + 1
     return dict(sorted(out.items()))

@@ -22,8 +22,7 @@ class Letterbox:
     scale: float
     pad_x: float
     pad_y: float
-    size: int  # canvas width
-    height: int | None = None  # canvas height (None: square, `size`)
+    size: int
 
     def to_image(self, boxes: np.ndarray) -> np.ndarray:
         """Boxes (N,4) xyxy in letterboxed pixels -> original image pixels."""
@@ -45,7 +44,7 @@ def letterbox(rgb: np.ndarray, size: int, height: int | None = None) -> tuple[np
     px, py = (size - nw) // 2, (ch - nh) // 2
     canvas[py:py + nh, px:px + nw] = cv2.resize(rgb, (nw, nh), interpolation=cv2.INTER_LINEAR)
     x = canvas.astype(np.float32).transpose(2, 0, 1)[None] * np.float32(1 / 255)
-    return np.ascontiguousarray(x), Letterbox(s, px, py, size, None if height is None else ch)
+    return np.ascontiguousarray(x), Letterbox(s, px, py, size)
 
 
 def detect_layout(out: np.ndarray) -> str:

@@ -151,7 +151,7 @@ def check_contract(s: Session, role: str) -> None:
         why = f"input {in_shape} is not [N, {' or '.join(map(str, channels))}, H, W]"
     elif len(out_shape) != out_rank or (out_dim1 is not None and out_shape[1] != out_dim1):
         why = f"output {out_shape} is not " + ("[1, 4+C, N] or [1, N, 5+C]" if role == "detector" else "[B, 1, H, W]")
-    elif isinstance(card.get("input_hw"), list) and [d for d in in_shape[2:]] != card["input_hw"]:
+    elif isinstance(card.get("input_hw"), list) and list(in_shape[2:]) != card["input_hw"]:
         why = f"input {in_shape} does not match the card's input_hw {card['input_hw']}"
     elif ("input_hw" not in card and isinstance(card.get("input_size"), int)
           and any(isinstance(d, int) and d != card["input_size"] for d in in_shape[2:])):

@@ -68,11 +68,12 @@ def ignore_regions(data: str, model: Path, out: Path, conf: float = 0.5, iou: fl
         scores = np.array([d.score for d in found], float)
         free = unexplained(boxes, gt, iou)
         sure = free & (scores >= pseudo_conf) if pseudo_conf is not None else np.zeros(len(boxes), bool)
+        ignore = free & ~sure
         n_det += len(boxes)
-        for table, pick in ((regions, free & ~sure), (pseudo, sure)):
+        for table, pick in ((regions, ignore), (pseudo, sure)):
             if pick.any():
                 table[str(s.image)] = np.round(boxes[pick] / [w, h, w, h], 5).tolist()
-        n_ign += int((free & ~sure).sum())
+        n_ign += int(ignore.sum())
         n_pseudo += int(sure.sum())
     summary = {"teacher": str(model), "conf": conf, "iou": iou, "pseudo_conf": pseudo_conf,
                "images": len(ds.samples), "detections": n_det, "ignore_regions": n_ign,
