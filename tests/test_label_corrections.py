@@ -91,6 +91,9 @@ def test_bad_ignore_file_is_a_clear_error(tmp_path):
     p.write_text(json.dumps({"regions": [1, 2]}))
     with pytest.raises(UserError, match="expected"):
         read_ignore(str(p))
+    p.write_text(json.dumps({"regions": {}, "pseudo": [[0.1, 0.1, 0.2, 0.9]]}))  # pseudo labels not per image
+    with pytest.raises(UserError, match="expected"):
+        read_ignore(str(p))
     assert read_ignore("").regions == {} and read_ignore("").pseudo == {}
 
 
