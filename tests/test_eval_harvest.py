@@ -98,6 +98,11 @@ def test_with_true_masks_a_standing_sequence_gives_targets_within_10_mm_and_no_d
 
 def test_the_cli_prints_the_json_keys_and_writes_the_report(tmp_path):
     out = tmp_path / "rep" / "REPORT.md"
+    out.parent.mkdir()
+    stale = tmp_path / "rep" / "REPORT-false-7.png"  # an earlier run's picture: not this report's
+    stale.write_bytes(b"old")
+    keep = tmp_path / "rep" / "OTHER-false-1.png"
+    keep.write_bytes(b"another report's")
     r = subprocess.run([sys.executable, "-m", "ys3am_edge", "eval", "harvest", "--seed", "11", "--sequences", "1",
                         "--frames", "5", "--speed", "0", "--true-masks", "--json", "--out", str(out)],
                        capture_output=True, text=True, timeout=600)
@@ -106,6 +111,9 @@ def test_the_cli_prints_the_json_keys_and_writes_the_report(tmp_path):
     assert KEYS <= set(res) and res["masks"] == "true" and res["frames"] == 5
     assert out.exists() and (tmp_path / "rep" / "REPORT-errors.png").stat().st_size > 1000
     assert "false_cut_rate" in out.read_text()
+    assert not stale.exists() and keep.exists()
+    assert sorted(p.name for p in out.parent.glob("REPORT-false-*.png")) == [
+        f"REPORT-false-{i + 1}.png" for i in range(len(res["report"]) - 2)]
 
 
 def test_bad_arguments_are_one_line_and_status_2():

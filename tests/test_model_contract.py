@@ -30,7 +30,7 @@ def _copy(model: Path, tmp_path: Path, **card_changes) -> Path:
 
 
 def test_the_shipped_models_fit_their_roles():
-    assert open_session(DET, role="detector").input_shape == (1, 3, 320, 320)
+    assert open_session(DET, role="detector").input_shape == (1, 3, 320, 320)  # warm-up: square
     assert open_session(SEG, role="segmenter").input_shape[1] == 5  # RGB, box prompt, the other boxes
 
 
@@ -121,3 +121,29 @@ def test_the_segmenter_crops_with_the_margin_its_card_was_trained_with(tmp_path)
     assert wide == [84, 4, 116, 196]
     with pytest.raises(UserError, match="crop_margin 'wide' is not a fraction"):
         Segmenter.open(_copy(SEG, tmp_path, crop_margin="wide"))
+
+
+def test_the_shipped_detector_fits_a_4_3_frame_into_256_rows_and_finds_the_same_spears():
+    """A free input height: a 640x480 camera frame runs at 320 x 256 (a fifth fewer pixels), a square
+    photo at 320 x 320. On the same frames every confident spear of one canvas is found in the other
+    (the scores move a little: coordinate attention pools over the grey rows too)."""
+    from ys3am_edge.eval.detect import iou_matrix
+    from ys3am_edge.perception.detector import Detector
+    from ys3am_edge.sim.render import render_frame
+
+    det = Detector.open(DET, conf=0.3)
+    assert det.height is None and det.input_shape_for((480, 640)) == (1, 3, 256, 320)
+    assert det.input_shape_for((640, 640)) == (1, 3, 320, 320)
+    confident = 0
+    for seed in (5, 6, 7):
+        rgb = render_frame(seed, 0).color
+        det.height = None
+        fit = det(rgb)
+        det.height = 320  # the square canvas the model was trained with
+        square = det(rgb)
+        for a, b in ((fit, square), (square, fit)):
+            sure = np.array([d.box_xyxy for d in a if d.score >= 0.5]).reshape(-1, 4)
+            confident += len(sure)
+            if len(sure):
+                assert (iou_matrix(sure, np.array([d.box_xyxy for d in b]).reshape(-1, 4)).max(axis=1) >= 0.7).all()
+    assert confident >= 10

@@ -124,6 +124,27 @@ def test_models_card_makes_an_external_export_loadable(tmp_path, capsys):
     assert main(["models", "card", str(tmp_path / "missing.onnx")]) == 2
 
 
+def test_models_card_keeps_an_existing_card(tmp_path):
+    """A shipped card holds the operating threshold and the metrics: `models card` refuses to
+    overwrite it, `--update` refreshes only the hash, size and date, `--force` replaces it."""
+    from ys3am_edge.cli import main
+
+    model = _constant_model(tmp_path / "det.onnx", _boxes_v8())
+    path = model.with_suffix(".json")
+    shipped = {"file": model.name, "sha256": "0" * 64, "bytes": 1, "operating_threshold": {"conf": 0.57},
+               "metrics": {"real_valid": {"recall": 0.87}}}
+    path.write_text(json.dumps(shipped))
+    assert main(["models", "card", str(model)]) == 2
+    assert json.loads(path.read_text()) == shipped
+    assert main(["models", "card", str(model), "--update"]) == 0
+    card = json.loads(path.read_text())
+    assert card["sha256"] == sha256_of(model) and card["bytes"] == model.stat().st_size
+    assert card["operating_threshold"] == {"conf": 0.57} and card["metrics"] == shipped["metrics"]
+    assert len(Detector.open(model)(np.zeros((64, 64, 3), np.uint8))) == 2
+    assert main(["models", "card", str(model), "--force"]) == 0
+    assert "operating_threshold" not in json.loads(path.read_text())
+
+
 def test_context_channel_marks_the_other_boxes_only():
     """A five-channel segmenter sees its own box in channel 3 and the frame's other boxes in channel 4
     (the neighbours its mask must not bleed into); a box far away leaves channel 4 empty."""

@@ -45,23 +45,27 @@ def test_a_track_of_lower_bounds_only_confirms_and_a_later_measure_is_free():
 
 
 def test_a_neighbour_of_a_cut_spear_is_a_new_track_and_the_cut_spear_stays_sent():
-    """A sent track takes only what stands within sent_radius_m: the same spear seen again (within
-    the p99 of a spear's own observations, ~1 cm) stays already_sent; a neighbour from the same
-    crown 2.4 cm away, which the 3 cm radius of unsent tracks would have given to it, starts a track."""
-    t = FieldTracker(radius_m=0.03, k=1, sent_radius_m=0.015)
+    """A sent track takes what stands within sent_radius_m whatever its length (the same spear seen
+    again lies within ~1 cm, p99), and up to radius_m only what agrees with its length: a neighbour
+    from the same crown 2.4 cm away and 6 cm shorter, which the 3 cm radius would have given to the
+    sent track, starts its own; the same spear seen 2.4 cm off with its own length stays sent."""
+    t = FieldTracker(radius_m=0.03, k=1, sent_radius_m=0.015, length_tol_m=0.04)
     track, state = t.update([obs(0.20)])[1]
     assert state == "confirmed"
     t.mark_sent(track.track_id)
-    assert t.update([obs(0.20, base=(0.009, 0.0, 0.0))])[1] == (track, "already_sent")
-    other, state = t.update([obs(0.19, base=(0.024, 0.0, 0.0))])[1]
+    assert t.update([obs(0.12, base=(0.009, 0.0, 0.0))])[1] == (track, "already_sent")  # near: any length
+    assert t.update([obs(0.21, base=(0.024, 0.0, 0.0))])[1] == (track, "already_sent")  # its own length
+    assert t.update([obs(0.23, base=(0.024, 0.0, 0.0), lower=True)])[1] == (track, "already_sent")  # <= 4 cm over
+    other, state = t.update([obs(0.14, base=(0.024, 0.0, 0.0))])[1]
     assert other is not track and state == "confirmed"
-    # without a separate radius the neighbour is swallowed by the sent track
+    assert t.update([obs(0.21, base=(0.0, 0.035, 0.0))])[1][0] is not track  # beyond radius_m: never
+    # one radius for all tracks (sent_radius_m = radius_m): the neighbour is swallowed by the sent track
     t2 = FieldTracker(radius_m=0.03, k=1)
     t2.mark_sent(t2.update([obs(0.20)])[1][0].track_id)
-    assert t2.update([obs(0.19, base=(0.024, 0.0, 0.0))])[1][1] == "already_sent"
+    assert t2.update([obs(0.14, base=(0.024, 0.0, 0.0))])[1][1] == "already_sent"
 
 
-def test_the_sent_radius_follows_track_radius_unless_set_and_a_bad_one_is_refused(tmp_path):
+def test_the_sent_radius_is_15_mm_by_default_and_a_bad_one_is_refused(tmp_path):
     import pytest
 
     from firmware_bridge.client import Workspace
@@ -77,8 +81,8 @@ def test_the_sent_radius_follows_track_radius_unless_set_and_a_bad_one_is_refuse
         return TargetSelector(rules, HandEye.from_config(HandEyeConfig()), Workspace()).tracker
 
     t = tracker("[harvest]\ntrack_radius_m = 0.05\n")
-    assert t.radius_m == t.sent_radius_m == 0.05
-    t = tracker("[harvest]\ntrack_radius_m = 0.05\ntrack_sent_radius_m = 0.015\n")
     assert (t.radius_m, t.sent_radius_m) == (0.05, 0.015)
+    t = tracker("[harvest]\ntrack_radius_m = 0.05\ntrack_sent_radius_m = 0.05\n")
+    assert t.radius_m == t.sent_radius_m == 0.05
     with pytest.raises(UserError, match="track_sent_radius_m"):
         tracker("[harvest]\ntrack_sent_radius_m = 0.0\n")

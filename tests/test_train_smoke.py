@@ -55,6 +55,18 @@ def test_train_export_quantize_run_eval(tmp_path, capsys):
     assert (wide.height, wide.size) == (96, 128)
     assert json.loads((tmp_path / "models" / "wide-int8.json").read_text())["input_hw"] == [96, 128]
     assert isinstance(wide(np.zeros((480, 640, 3), np.uint8)), list)
+    # a free height: each frame letterboxed into the least multiple of 32 that holds it
+    assert main(["export", "detector", "--checkpoint", str(out / "best.pt"), "--out", str(tmp_path / "models" / "fit"),
+                 "--calib", str(sim / "yolo"), "--calib-images", "4", "--height", "fit", "--size", "128"]) == 0
+    from ys3am_edge.perception.session import open_session
+
+    open_session(tmp_path / "models" / "fit-int8.onnx", role="detector")  # the card's ["fit", W] fits the graph
+    fit = Detector.open(tmp_path / "models" / "fit-int8.onnx")
+    assert fit.height is None and json.loads((tmp_path / "models" / "fit-int8.json").read_text())["input_hw"] == [
+        "fit", 128]
+    assert fit.input_shape_for((480, 640)) == (1, 3, 96, 128) and fit.input_shape_for((500, 500)) == (1, 3, 128, 128)
+    assert isinstance(fit(np.zeros((480, 640, 3), np.uint8)), list) and isinstance(fit(np.zeros((64, 64, 3),
+                                                                                              np.uint8)), list)
     assert main(["export", "detector", "--checkpoint", str(out / "best.pt"), "--out", str(tmp_path / "models" / "bad"),
                  "--calib", str(sim / "yolo"), "--height", "100"]) == 2
     seg_run = tmp_path / "segrun"

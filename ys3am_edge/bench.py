@@ -123,7 +123,7 @@ def bench_detect(model, runs: int = 50, threads: int = 2) -> dict:
         det(rgb)
         t.append((time.perf_counter() - t0) * 1e3)
     return {"median_ms": float(np.median(t)), "p95_ms": float(np.percentile(t, 95)),
-            "input": list(det.session.input_shape)}
+            "input": list(det.input_shape_for(rgb.shape[:2]))}
 
 
 def bench_segment(model, boxes: int = 10, runs: int = 50, threads: int = 2) -> dict:

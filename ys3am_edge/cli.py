@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -39,6 +40,11 @@ def _number_in(kind: type, lo: float, hi: float):
 
 def _int_in(lo: int, hi: int):
     return _number_in(int, lo, hi)
+
+
+def _height_arg(text: str):
+    """`export detector --height`: a number of pixels or "fit"."""
+    return "fit" if text == "fit" else _int_in(64, 1280)(text)
 
 
 def _float_in(lo: float, hi: float):
@@ -101,6 +107,10 @@ def build_parser() -> argparse.ArgumentParser:
                             "so the runtime accepts it")
     mcard.add_argument("model", type=Path)
     mcard.add_argument("--note", default="external export", help="what it is and where it came from")
+    mcard_mode = mcard.add_mutually_exclusive_group()
+    mcard_mode.add_argument("--update", action="store_true", help="the model has a card: refresh its sha256, bytes "
+                            "and date (the model file was replaced), keep everything else")
+    mcard_mode.add_argument("--force", action="store_true", help="replace an existing card with a new bare one")
     mthr = msub.add_parser("threshold", help="choose the detector's operating threshold on labelled images and "
                            "(with --write) put it into the model card, where the runtime takes its default "
                            "models.confidence and harvest.min_confidence from")
@@ -289,8 +299,10 @@ def build_parser() -> argparse.ArgumentParser:
     xd.add_argument("--data-note", default=None, help="training data, for the model card")
     xd.add_argument("--size", type=_int_in(64, 1280), help="export at this input size instead of the training "
                     "size (the network is fully convolutional; multiple of 32); the width with --height")
-    xd.add_argument("--height", type=_int_in(64, 1280), help="input height, if not square (multiple of 32): "
-                    "320 x 256 holds a 4:3 frame at the scale of 320 x 320 with a fifth fewer pixels")
+    xd.add_argument("--height", type=_height_arg, help="input height, if not square (multiple of 32), or "
+                    "'fit': a free axis, each frame letterboxed into the least multiple of 32 that holds it "
+                    "(320 x 256 holds a 4:3 frame at the scale of 320 x 320 with a fifth fewer pixels; a square "
+                    "photo still gets 320 x 320)")
     xs = xsub.add_parser("segmenter")
     xs.add_argument("--checkpoint", type=Path, required=True)
     xs.add_argument("--out", type=Path, required=True, help="file stem, e.g. models/ys3am-seg5-lite0-64")
@@ -690,11 +702,30 @@ def _cmd_models(args) -> int:
     except Exception as err:  # noqa: BLE001 - ORT's own exception types
         raise UserError(f"{m}: onnxruntime cannot load it ({str(err).splitlines()[0]})") from None
     inp = sess.get_inputs()[0]
-    card = {"file": m.name, "sha256": sha256_of(m), "bytes": m.stat().st_size, "date": dt.date.today().isoformat(),
-            "model": args.note, "input": {"name": inp.name, "shape": [str(d) for d in inp.shape]},
-            "outputs": [{"name": o.name, "shape": [str(d) for d in o.shape]} for o in sess.get_outputs()]}
-    card_path(m).write_text(json.dumps(card, indent=2) + "\n")
-    print(f"wrote {card_path(m)} (input {card['input']['shape']}, outputs {[o['shape'] for o in card['outputs']]})")
+    path = card_path(m)
+    stamp = {"sha256": sha256_of(m), "bytes": m.stat().st_size, "date": dt.date.today().isoformat()}
+    old = None
+    if path.exists() and not args.force:
+        try:
+            old = json.loads(path.read_text())
+        except (OSError, ValueError) as err:
+            raise UserError(f"{path}: exists but cannot be read ({err}); --force replaces it") from None
+        if not args.update:  # a shipped card holds metrics, provenance and the operating threshold
+            raise UserError(f"{path} exists ({len(old)} fields: {', '.join(sorted(old))[:120]}); --update refreshes "
+                            "its sha256, bytes and date and keeps the rest, --force replaces it")
+    if old is not None:
+        card = {**old, "file": m.name, **stamp}
+    else:
+        card = {"file": m.name, **stamp, "model": args.note,
+                "input": {"name": inp.name, "shape": [str(d) for d in inp.shape]},
+                "outputs": [{"name": o.name, "shape": [str(d) for d in o.shape]} for o in sess.get_outputs()]}
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(card, indent=2) + "\n")
+    os.replace(tmp, path)
+    if old is not None:
+        print(f"updated {path}: sha256 {stamp['sha256'][:12]}, {stamp['bytes']} bytes, the rest kept")
+        return 0
+    print(f"wrote {path} (input {card['input']['shape']}, outputs {[o['shape'] for o in card['outputs']]})")
     return 0
 
 

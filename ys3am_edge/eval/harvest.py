@@ -497,6 +497,8 @@ def write_report(out: Path, res: dict, detail: dict, command: str) -> list[Path]
     hist = Path(f"{stem}-errors.png")
     histogram_png(hist, detail["errors_mm"], res["cut_error_mm"]["p50"], res["cut_error_mm"]["p95"])
     files = [out, hist]
+    for old in out.parent.glob(f"{stem.name}-false-*.png"):  # a previous run's: not this report's pictures
+        old.unlink()
     for i, item in enumerate(detail["false_frames"]):
         p = Path(f"{stem}-false-{i + 1}.png")
         false_target_png(p, {**item, "min_length_m": res["min_length_m"]})

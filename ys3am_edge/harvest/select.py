@@ -52,7 +52,7 @@ class SelectionRules:
     track_length_tolerance_m: float = 0.04
     track_forget_frames: int = 45
     order: str = "leaving_first"
-    track_sent_radius_m: float | None = None  # None: track_radius_m
+    track_sent_radius_m: float = 0.015
 
     @property
     def min_confidence(self) -> float:

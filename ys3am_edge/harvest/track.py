@@ -9,12 +9,15 @@ track is confirmed after `k` frames whose lengths agree (within `length_tol_m` o
 median); a sent track is kept for the whole run (bounded at `max_sent` tracks, far more than one
 run passes), so the same spear is never sent again, however long the run and whatever the time.
 
-Why a sent track may have its own radius (`sent_radius_m`, default the same): a spear that was cut
-is gone, so what shows up near its track later can be a neighbour from the same crown. Measured on
-the tuning sequences (`eval harvest --seed 77`): a spear's own observations lie within 9-12 mm (p99)
-of its track, the ones a 30 mm radius gave to sent tracks 18-29 mm away. A 15 mm radius for sent
-tracks won those neighbours back with truth masks, but with detected masks it also let poorly placed
-objects be targeted again (docs/harvest.md), so the default keeps one radius.
+Why a sent track has its own, smaller radius (`sent_radius_m`) and a length check beyond it: a spear
+that was cut is gone, so what shows up near its track later can be a neighbour from the same crown.
+Measured on the tuning sequences (`eval harvest --seed 77`, tracker instrumented): a spear's own
+observations lie within 9-12 mm (p99) of its track and their lengths within 33 mm (p99) of the track's
+median; the ones a 30 mm radius gave to sent tracks lay 13-27 mm away with lengths 58-100 mm off. So
+an observation within `sent_radius_m` of a sent track is that spear whatever its length, and one
+farther out (up to `radius_m`) only when its length agrees (`length_tol_m`); a neighbour is then a
+new track. A radius alone (15 mm, no length check) also let a poorly placed target's object, seen
+again farther out with the same length, be sent twice (docs/harvest.md).
 """
 
 from __future__ import annotations
@@ -111,7 +114,9 @@ class FieldTracker:
         for i, o in enumerate(observations):
             for j, t in enumerate(tracks):
                 d = float(np.linalg.norm(o.base - t.base))
-                if d <= (self.sent_radius_m if t.sent else self.radius_m) and float(o.axis @ t.axis) >= self.cos_axis:
+                if d <= self.radius_m and float(o.axis @ t.axis) >= self.cos_axis and (
+                        not t.sent or d <= self.sent_radius_m
+                        or t.length_ok(o.length, self.length_tol_m, o.length_lower_bound)):
                     pairs.append((d, i, j))
         pairs.sort()
         used_o, used_t, out = set(), set(), {}

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ys3am_edge.perception.postprocess import decode, letterbox
+from ys3am_edge.perception.postprocess import decode, fit_height, letterbox
 from ys3am_edge.perception.session import Session, open_session
 from ys3am_edge.types import Detection
 
@@ -19,7 +19,10 @@ class Detector:
     def __init__(self, session: Session, conf: float = 0.25, iou: float = 0.5):
         self.session = session
         self.size = int(session.input_shape[-1])  # input width
-        self.height = int(session.input_shape[-2])  # input height: the width for square models
+        # Input height: the width for square models; None where the graph's height is a free axis, and
+        # each frame is letterboxed into the least multiple of 32 that holds it (`fit_height`).
+        free = not isinstance(session.sess.get_inputs()[0].shape[-2], int)
+        self.height = None if free else int(session.input_shape[-2])
         self.conf = conf
         self.iou = iou
 
@@ -28,8 +31,12 @@ class Detector:
              conf: float = 0.25, iou: float = 0.5) -> Detector:
         return cls(open_session(model, provider, threads, require_card), conf, iou)
 
+    def input_shape_for(self, hw: tuple[int, int]) -> tuple[int, int, int, int]:
+        """The network input a frame of `hw` is letterboxed into."""
+        return 1, 3, self.height or fit_height(hw, self.size), self.size
+
     def __call__(self, rgb: np.ndarray) -> list[Detection]:
-        x, lb = letterbox(rgb, self.size, self.height)
+        x, lb = letterbox(rgb, self.size, self.height or fit_height(rgb.shape[:2], self.size))
         out = self.session.run(x)[0]
         boxes, scores, classes = decode(out, self.conf, self.iou)
         boxes = lb.to_image(boxes)

@@ -32,6 +32,13 @@ class Letterbox:
         return b
 
 
+def fit_height(hw: tuple[int, int], size: int, multiple: int = 32) -> int:
+    """The least multiple of `multiple` that holds an image of `hw` scaled to `size` wide, at most
+    `size` (an image taller than wide gets the square canvas): 256 for 640 x 480 at 320."""
+    h, w = hw
+    return min(size, max(multiple, -(-round(h * size / w) // multiple) * multiple))
+
+
 def letterbox(rgb: np.ndarray, size: int, height: int | None = None) -> tuple[np.ndarray, Letterbox]:
     """Resize keeping the aspect ratio into a `height` x `size` canvas (default square; grey 114
     padding, centred); returns NCHW float32 in [0, 1] and the mapping back. A 4:3 camera frame in a

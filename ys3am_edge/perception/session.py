@@ -116,7 +116,11 @@ def open_session(model: Path, provider: str = "cpu", threads: int = 2, require_c
     except Exception as err:  # ORT raises its own exception types for unreadable models
         raise UserError(f"model {model}: onnxruntime cannot load it ({str(err).splitlines()[0]})") from None
     inp = sess.get_inputs()[0]
-    shape = tuple(d if isinstance(d, int) else 1 for d in inp.shape)
+    # A free batch axis runs with 1; a free spatial axis (a detector whose height fits each frame) with
+    # the other spatial size, so the warm-up is a square input.
+    spatial = [d for d in inp.shape[2:] if isinstance(d, int)]
+    shape = tuple(d if isinstance(d, int) else (spatial[0] if k >= 2 and spatial else 1)
+                  for k, d in enumerate(inp.shape))
     s = Session(Path(model), card, sess, inp.name, shape)
     if role is not None:
         check_contract(s, role)
@@ -151,10 +155,12 @@ def check_contract(s: Session, role: str) -> None:
         why = f"input {in_shape} is not [N, {' or '.join(map(str, channels))}, H, W]"
     elif len(out_shape) != out_rank or (out_dim1 is not None and out_shape[1] != out_dim1):
         why = f"output {out_shape} is not " + ("[1, 4+C, N] or [1, N, 5+C]" if role == "detector" else "[B, 1, H, W]")
-    elif isinstance(card.get("input_hw"), list) and list(in_shape[2:]) != card["input_hw"]:
+    elif isinstance(card.get("input_hw"), list) and [
+            "fit" if not isinstance(d, int) else d for d in in_shape[2:]] != card["input_hw"]:
         why = f"input {in_shape} does not match the card's input_hw {card['input_hw']}"
-    elif ("input_hw" not in card and isinstance(card.get("input_size"), int)
-          and any(isinstance(d, int) and d != card["input_size"] for d in in_shape[2:])):
+    elif (isinstance(card.get("input_size"), int)  # the width, where the card has an input_hw
+          and any(isinstance(d, int) and d != card["input_size"]
+                  for d in (in_shape[3:] if "input_hw" in card else in_shape[2:]))):
         why = f"input {in_shape} does not match the card's input_size {card['input_size']}"
     if why is not None:
         raise UserError(f"model {s.path}: not usable as the {role}: {why}")

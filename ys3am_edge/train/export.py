@@ -45,8 +45,11 @@ SEGMENTER_ENCODER_PROVENANCE = {
                        "train segmenter --arch lite0",
 }
 
+FIT = "fit"  # the detector's input height follows each frame's aspect (a free ONNX axis)
+
 CONTRACT = {"input": "RGB, letterboxed to input_hw (height x width; input_size x input_size where the card "
-                     "has no input_hw), aspect kept, centred, grey 114 padding, "
+                     "has no input_hw; a height of \"fit\": input_size wide and the least multiple of 32 that "
+                     "holds the image's aspect high, at most input_size), aspect kept, centred, grey 114 padding, "
                      "NCHW float32 in [0, 1]",
             "output": "[1, 4 + C, N]: cx, cy, w, h in letterboxed input pixels, then per-class sigmoid "
                       "scores (the YOLOv8 layout); decode with a confidence threshold and per-class NMS"}
@@ -69,9 +72,14 @@ def write_card(model_path: Path, **fields) -> dict:
 
 
 def export_onnx(model: torch.nn.Module, size: int, out: Path, int8_friendly: bool = True,
-                height: int | None = None) -> Path:
+                height: int | str | None = None) -> Path:
     """ONNX of the re-parameterized model; with `int8_friendly` HardSwish is written as
-    x * clip(x + 3, 0, 6) / 6 (same function) so its int8 copy has no float island."""
+    x * clip(x + 3, 0, 6) / 6 (same function) so its int8 copy has no float island. `height`
+    "fit": the input height is a free axis (the runtime letterboxes each frame into the least
+    multiple of 32 that holds it: 256 for a 4:3 camera at 320 wide, 320 for a square photo)."""
+    fit = height == FIT
+    if fit:
+        height = None
     import copy
 
     model = copy.deepcopy(model).eval().reparameterize()
@@ -83,7 +91,8 @@ def export_onnx(model: torch.nn.Module, size: int, out: Path, int8_friendly: boo
     x = torch.zeros(1, 3, height or size, size)
     out.parent.mkdir(parents=True, exist_ok=True)
     torch.onnx.export(head, (x,), str(out), input_names=["images"], output_names=["output0"], opset_version=17,
-                      dynamo=False)
+                      dynamo=False,
+                      dynamic_axes={"images": {2: "height"}, "output0": {2: "anchors"}} if fit else None)
     return out
 
 
@@ -124,8 +133,11 @@ def _quantize_static(fp32: Path, out: Path, reader: _Reader, exclude_tail: bool,
     return out
 
 
-def quantize_int8(fp32: Path, out: Path, calib_images: list[Path], size: int, height: int | None = None) -> Path:
-    """The detector, calibrated on letterboxed training images; its decoding tail stays float."""
+def quantize_int8(fp32: Path, out: Path, calib_images: list[Path], size: int, height: int | str | None = None
+                  ) -> Path:
+    """The detector, calibrated on letterboxed training images (square where the height fits each
+    frame: the scales are per tensor, not per shape); its decoding tail stays float."""
+    height = None if height == FIT else height
     calib_images = [Path(p).resolve() for p in calib_images]  # calibration runs in a scratch directory
 
     def inputs():
@@ -196,16 +208,17 @@ def _training_report(checkpoint: Path) -> dict:
 
 
 def export_detector_models(checkpoint: Path, out: str, calib: str, calib_images: int, size: int | None = None,
-                           data_note: str | None = None, height: int | None = None) -> tuple[Path, Path]:
+                           data_note: str | None = None, height: int | str | None = None) -> tuple[Path, Path]:
     """`OUT-fp32.onnx` and `OUT-int8.onnx` of a detector checkpoint, each with its model card.
-    `size` is the input width (default: the training size), `height` its height (default: square);
-    the network is fully convolutional, so a 4:3 camera needs no square canvas."""
+    `size` is the input width (default: the training size), `height` its height (default: square;
+    "fit": each frame's own, see `export_onnx`); the network is fully convolutional, so a 4:3
+    camera needs no square canvas."""
     from ys3am_edge.data import read_any
     from ys3am_edge.errors import UserError
 
     model, cfg = load_checkpoint(checkpoint)
     size = size or cfg["size"]
-    if size % 32 or (height is not None and height % 32):
+    if size % 32 or (isinstance(height, int) and height % 32):
         raise UserError(f"export: --size {size} and --height {height} must be multiples of 32")
     fp32, int8 = Path(f"{out}-fp32.onnx"), Path(f"{out}-int8.onnx")
     # fp32 keeps HardSwish as one op (ORT fuses it into the convolution); the int8 copy is quantized
