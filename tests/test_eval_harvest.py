@@ -120,3 +120,28 @@ def test_bad_arguments_are_one_line_and_status_2():
     r = subprocess.run([sys.executable, "-m", "ys3am_edge", "eval", "harvest", "--grade", "premium"],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "--grade" in r.stderr
+
+
+def test_a_false_target_picture_shows_the_target_its_detection_and_the_true_cut_points(tmp_path):
+    """The overlay a person reads instead of the numbers: the red cross where the target was, the red
+    box of the detection it came from with its score, the true cut points in green / yellow."""
+    import cv2
+
+    from ys3am_edge.eval.harvest import false_target_png
+    from ys3am_edge.types import Intrinsics
+
+    intr = Intrinsics(640, 480, 600.0, 600.0, 320.0, 240.0)
+    item = {"color": np.zeros((480, 640, 3), np.uint8), "intrinsics": intr, "rot": np.eye(3),
+            "truth_cut_points": [(3, np.array([0.05, 0.0, 0.5]), 0.20), (4, np.array([-0.05, 0.0, 0.5]), 0.08)],
+            "position_m": [0.0, 0.0, 0.5], "box": (300.0, 100.0, 340.0, 260.0), "score": 0.68, "length_m": 0.21,
+            "kind": "not_a_spear", "duplicate": False, "error_m": None, "spear_id": None, "sequence": 0,
+            "frame": 7, "min_length_m": 0.14}
+    path = tmp_path / "f.png"
+    false_target_png(path, item)
+    img = cv2.imread(str(path))  # BGR
+    red = (img[:, :, 2] > 200) & (img[:, :, 1] < 60)
+    assert red[240, 312:329].any() and red[100, 300:341].sum() > 30  # the cross and the box's top edge
+    assert (img[:, :, 1] > 150)[235:246, 375:386].any()  # spear 3's ripe cut point, green, at u = 380
+    item["box"] = None  # the detection is not in the frame any more: the picture still draws the rest
+    false_target_png(path, item)
+    assert not (cv2.imread(str(path))[:, :, 2] > 200)[100, 300:341].any()

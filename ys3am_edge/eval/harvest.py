@@ -376,7 +376,11 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
                     if v.spear_id is not None:
                         targeted.add(v.spear_id)
                     if (v.kind != "true" or dup) and len(false_frames) < keep_false:
-                        false_frames.append({**row, "duplicate": dup, "color": f.color.copy(),
+                        this_frame = res.choice is not None and any(t is target for t in res.choice.targets)
+                        inst = next((i for i in res.instances if this_frame
+                                     and i.label == target.extras.get("stem_id")), None)
+                        box = None if inst is None or inst.detection is None else inst.detection.box_xyxy
+                        false_frames.append({**row, "duplicate": dup, "color": f.color.copy(), "box": box,
                                              "intrinsics": f.intrinsics, "rot": rot,
                                              "truth_cut_points": [(s.spear_id, s.cut_point, s.length_m)
                                                                   for s in spears]})
@@ -459,8 +463,9 @@ def histogram_png(path: Path, errors_mm: list[float], p50, p95, bin_mm: float = 
 
 
 def false_target_png(path: Path, item: dict) -> None:
-    """The frame a false target came from: the target (red cross, its verdict), the true cut points
-    (green: ripe, yellow: too short), drawn with OpenCV."""
+    """The frame a false target came from: the target (red cross, its verdict; its detection's box
+    with score and modelled length where the frame still has it), the true cut points (green: ripe,
+    yellow: too short), drawn with OpenCV."""
     import cv2
 
     img = cv2.cvtColor(item["color"], cv2.COLOR_RGB2BGR)
@@ -479,6 +484,11 @@ def false_target_png(path: Path, item: dict) -> None:
             cv2.circle(img, uv, 5, col, 2)
             cv2.putText(img, f"{sid}: {length * 100:.0f} cm", (uv[0] + 7, uv[1] + 4), cv2.FONT_HERSHEY_SIMPLEX,
                         0.4, col, 1, cv2.LINE_AA)
+    if item.get("box") is not None:  # the detection the target came from, with its score and length
+        x0, y0, x1, y1 = (int(round(v)) for v in item["box"])
+        cv2.rectangle(img, (x0, y0), (x1, y1), (0, 0, 255), 1)
+        cv2.putText(img, f"score {item['score']:.2f}, {item['length_m'] * 100:.0f} cm", (x0, max(y0 - 4, 30)),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 255), 1, cv2.LINE_AA)
     uv = px(item["position_m"])
     if uv is not None:
         cv2.drawMarker(img, uv, (0, 0, 255), cv2.MARKER_CROSS, 16, 2)
@@ -534,7 +544,8 @@ def write_report(out: Path, res: dict, detail: dict, command: str) -> list[Path]
     lines += ["", "## False targets", ""]
     if detail["false_frames"]:
         lines += [f"![false target {i + 1}]({p.name})" for i, p in enumerate(files[2:])]
-        lines += ["", "Red cross: the target; circles: true cut points (green ripe, yellow too short)."]
+        lines += ["", "Red cross: the target; red box: its detection, with score and modelled length; "
+                  "circles: true cut points (green ripe, yellow too short)."]
     else:
         lines.append("None.")
     out.write_text("\n".join(lines) + "\n")
