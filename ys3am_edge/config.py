@@ -139,7 +139,8 @@ class HarvestConfig:
     min_confidence: float | None = _f(
         None, "skip spears the detector is less sure of", range=(0.0, 1.0),
         unset=f"the detector model card's operating_threshold.conf, else {MIN_CONFIDENCE_FALLBACK}")
-    confirm_frames: int = _f(3, "a tracked spear becomes a target only after this many consistent frames",
+    confirm_frames: int = _f(2, "a tracked spear becomes a target only after this many consistent frames "
+                             "(2 measured better than 3 on the tuning sequences: docs/harvest.md)",
                              range=(1, 100))
     track_radius_m: float = _f(0.03, "a stem whose base (field frame) is within this of a track's is that "
                                "spear", range=(0.001, 0.5))

@@ -46,7 +46,7 @@ class SelectionRules:
     grade: Grade = Grade("processing", 0.14, 0.21, 0.008)
     max_cut_uncertainty_m: float = 0.02
     gates: GateParams = GateParams()
-    confirm_frames: int = 3
+    confirm_frames: int = 2
     track_radius_m: float = 0.03
     track_axis_deg: float = 25.0
     track_length_tolerance_m: float = 0.04
