@@ -15,9 +15,10 @@ onnx = pytest.importorskip("onnx", reason="the onnx package (dev extra) builds t
 from onnx import TensorProto, helper, numpy_helper  # noqa: E402
 
 
-def _constant_model(path, out: np.ndarray, size: int = 64):
-    """A real ONNX graph: input [1,3,size,size] -> a fixed output (plus 0 x mean(input))."""
-    x = helper.make_tensor_value_info("images", TensorProto.FLOAT, [1, 3, size, size])
+def _constant_model(path, out: np.ndarray, size: int = 64, shape: list | None = None):
+    """A real ONNX graph: input [1,3,size,size] (or `shape`, symbolic axes allowed) -> a fixed output
+    (plus 0 x mean(input))."""
+    x = helper.make_tensor_value_info("images", TensorProto.FLOAT, shape or [1, 3, size, size])
     y = helper.make_tensor_value_info("output0", TensorProto.FLOAT, list(out.shape))
     const = numpy_helper.from_array(out.astype(np.float32), "const")
     zero = numpy_helper.from_array(np.zeros((), np.float32), "zero")
@@ -65,6 +66,16 @@ def test_detector_runs_an_onnx_model_and_maps_boxes_back(tmp_path):
     assert len(out) == 2
     x0, y0, x1, y1 = out[0].box_xyxy
     assert np.allclose([x0, y0, x1, y1], [24, 0, 36, 48], atol=1e-6)  # clipped to the image
+
+
+def test_an_export_with_free_height_and_width_runs_at_its_card_size(tmp_path):
+    """An external export whose spatial axes are both free: warmed up and run at the card's
+    input_size wide, each frame's height fitted (a 48 x 96 image: 32 rows at 64 wide)."""
+    model = _constant_model(tmp_path / "free.onnx", _boxes_v8(), shape=["batch", 3, "height", "width"])
+    det = Detector.open(model, conf=0.25)
+    assert det.session.input_shape == (1, 3, 64, 64) and det.height is None
+    assert det.input_shape_for((48, 96)) == (1, 3, 32, 64)
+    assert len(det(np.zeros((48, 96, 3), np.uint8))) == 2
 
 
 def test_letterbox_round_trip():

@@ -117,10 +117,12 @@ def open_session(model: Path, provider: str = "cpu", threads: int = 2, require_c
         raise UserError(f"model {model}: onnxruntime cannot load it ({str(err).splitlines()[0]})") from None
     inp = sess.get_inputs()[0]
     # A free batch axis runs with 1; a free spatial axis (a detector whose height fits each frame) with
-    # the other spatial size, so the warm-up is a square input.
+    # the other spatial size, so the warm-up is a square input; both free (an external export): the
+    # card's input_size, else 640.
     spatial = [d for d in inp.shape[2:] if isinstance(d, int)]
-    shape = tuple(d if isinstance(d, int) else (spatial[0] if k >= 2 and spatial else 1)
-                  for k, d in enumerate(inp.shape))
+    fallback = card.get("input_size") if card and isinstance(card.get("input_size"), int) else 640
+    side = spatial[0] if spatial else fallback
+    shape = tuple(d if isinstance(d, int) else (side if k >= 2 else 1) for k, d in enumerate(inp.shape))
     s = Session(Path(model), card, sess, inp.name, shape)
     if role is not None:
         check_contract(s, role)
