@@ -45,24 +45,38 @@ def test_a_track_of_lower_bounds_only_confirms_and_a_later_measure_is_free():
 
 
 def test_a_neighbour_of_a_cut_spear_is_a_new_track_and_the_cut_spear_stays_sent():
-    """A sent track takes what stands within sent_radius_m whatever its length (the same spear seen
-    again lies within ~1 cm, p99), and up to radius_m only what agrees with its length: a neighbour
-    from the same crown 2.4 cm away and 6 cm shorter, which the 3 cm radius would have given to the
-    sent track, starts its own; the same spear seen 2.4 cm off with its own length stays sent."""
+    """A sent track takes what stands within sent_radius_m unless its length is off by more than
+    twice the tolerance (a spear's own observations lie within ~1 cm and ~3 cm of length, p99), and
+    up to radius_m only what agrees with its length: a neighbour from the same crown, 2.4 cm away and
+    6 cm shorter, or 0.9 cm away and 9 cm shorter, starts its own track; the same spear seen 2.4 cm off
+    with its own length stays sent."""
     t = FieldTracker(radius_m=0.03, k=1, sent_radius_m=0.015, length_tol_m=0.04)
     track, state = t.update([obs(0.20)])[1]
     assert state == "confirmed"
     t.mark_sent(track.track_id)
-    assert t.update([obs(0.12, base=(0.009, 0.0, 0.0))])[1] == (track, "already_sent")  # near: any length
+    assert t.update([obs(0.14, base=(0.009, 0.0, 0.0))])[1] == (track, "already_sent")  # near: 6 cm is fine
     assert t.update([obs(0.21, base=(0.024, 0.0, 0.0))])[1] == (track, "already_sent")  # its own length
     assert t.update([obs(0.23, base=(0.024, 0.0, 0.0), lower=True)])[1] == (track, "already_sent")  # <= 4 cm over
     other, state = t.update([obs(0.14, base=(0.024, 0.0, 0.0))])[1]
     assert other is not track and state == "confirmed"
+    near, _ = t.update([obs(0.11, base=(0.0, 0.009, 0.0))])[1]
+    assert near is not track  # close, but 9 cm shorter: another spear
     assert t.update([obs(0.21, base=(0.0, 0.035, 0.0))])[1][0] is not track  # beyond radius_m: never
     # one radius for all tracks (sent_radius_m = radius_m): the neighbour is swallowed by the sent track
     t2 = FieldTracker(radius_m=0.03, k=1)
     t2.mark_sent(t2.update([obs(0.20)])[1][0].track_id)
     assert t2.update([obs(0.14, base=(0.024, 0.0, 0.0))])[1][1] == "already_sent"
+
+
+def test_a_sent_track_of_lower_bounds_keeps_what_is_at_least_that_long():
+    """A spear whose tip was never in view is known only to be at least as long as its longest
+    lower bound: a measured stem shorter than that by more than the tolerance is another spear."""
+    t = FieldTracker(radius_m=0.03, k=1, sent_radius_m=0.015, length_tol_m=0.04)
+    track = t.update([obs(0.25, lower=True)])[1][0]
+    t.mark_sent(track.track_id)
+    assert track.lengths == [] and track.at_least == 0.25
+    assert t.update([obs(0.30, base=(0.005, 0.0, 0.0))])[1][0] is track  # longer: can be the same spear
+    assert t.update([obs(0.12, base=(0.005, 0.0, 0.0))])[1][0] is not track  # 13 cm shorter: is not
 
 
 def test_the_sent_radius_is_15_mm_by_default_and_a_bad_one_is_refused(tmp_path):

@@ -13,11 +13,13 @@ Why a sent track has its own, smaller radius (`sent_radius_m`) and a length chec
 that was cut is gone, so what shows up near its track later can be a neighbour from the same crown.
 Measured on the tuning sequences (`eval harvest --seed 77`, tracker instrumented): a spear's own
 observations lie within 9-12 mm (p99) of its track and their lengths within 33 mm (p99) of the track's
-median; the ones a 30 mm radius gave to sent tracks lay 13-27 mm away with lengths 58-100 mm off. So
-an observation within `sent_radius_m` of a sent track is that spear whatever its length, and one
-farther out (up to `radius_m`) only when its length agrees (`length_tol_m`); a neighbour is then a
-new track. A radius alone (15 mm, no length check) also let a poorly placed target's object, seen
-again farther out with the same length, be sent twice (docs/harvest.md).
+median; the ones a 30 mm radius gave to sent tracks lay 13-27 mm away with lengths 58-100 mm off
+(seed 78: also 9-15 mm away with lengths 95-132 mm off). So an observation within `sent_radius_m` of
+a sent track is that spear unless its length is off by more than twice `length_tol_m`, and one
+farther out (up to `radius_m`) only when its length agrees within `length_tol_m`; a neighbour is then
+a new track. A track known only by lower bounds (tip never in view) is at least its longest one
+long. A radius alone (15 mm, no length check) also let a poorly placed target's object, seen again
+farther out with the same length, be sent twice (docs/harvest.md).
 """
 
 from __future__ import annotations
@@ -62,12 +64,14 @@ class Track:
     hits: int = 0  # consistent observations
     last_frame: int = 0
     sent: bool = False
+    at_least: float = 0.0  # the longest lower bound seen (tip out of view): the spear is at least this long
 
     def length_ok(self, length: float, tol: float, lower_bound: bool = False) -> bool:
         """A measured length agrees with the track's median; a lower bound (tip out of view) agrees
-        unless it exceeds the median by more than `tol`."""
+        unless it exceeds the median by more than `tol`. A track of lower bounds only: a measured
+        length agrees unless it is shorter than the longest of them by more than `tol`."""
         if not self.lengths:
-            return True
+            return lower_bound or length >= self.at_least - tol
         d = length - float(np.median(self.lengths))
         return d <= tol if lower_bound else abs(d) <= tol
 
@@ -78,6 +82,8 @@ class Track:
         self.axis = a / (np.linalg.norm(a) + 1e-15)
         if not lower_bound:  # only measured lengths set what later frames must agree with
             self.lengths = (self.lengths + [length])[-15:]
+        else:
+            self.at_least = max(self.at_least, float(length))
         self.hits += 1
         self.last_frame = frame
 
@@ -115,8 +121,8 @@ class FieldTracker:
             for j, t in enumerate(tracks):
                 d = float(np.linalg.norm(o.base - t.base))
                 if d <= self.radius_m and float(o.axis @ t.axis) >= self.cos_axis and (
-                        not t.sent or d <= self.sent_radius_m
-                        or t.length_ok(o.length, self.length_tol_m, o.length_lower_bound)):
+                        not t.sent or t.length_ok(o.length, self.length_tol_m * (2 if d <= self.sent_radius_m else 1),
+                                                  o.length_lower_bound)):
                     pairs.append((d, i, j))
         pairs.sort()
         used_o, used_t, out = set(), set(), {}
