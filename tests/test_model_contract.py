@@ -147,3 +147,13 @@ def test_the_shipped_detector_fits_a_4_3_frame_into_256_rows_and_finds_the_same_
             if len(sure):
                 assert (iou_matrix(sure, np.array([d.box_xyxy for d in b]).reshape(-1, 4)).max(axis=1) >= 0.7).all()
     assert confident >= 10
+
+
+def test_the_detector_benchmarks_run_the_shipped_free_height_model_at_its_frame_canvas():
+    """`bench detect` (and its `--ops` profile) feed the shipped detector what the runtime feeds it:
+    a 640x480 frame in a 320 x 256 canvas (the profile once read the free height as a number)."""
+    from ys3am_edge.bench import bench_detect, op_time_shares
+
+    assert bench_detect(DET, runs=2)["input"] == [1, 3, 256, 320]
+    shares = op_time_shares(DET, runs=2)
+    assert shares and abs(sum(shares.values()) - 100.0) < 1.0

@@ -157,7 +157,7 @@ def op_time_shares(model, runs: int = 20, threads: int = 2) -> dict:
 
     import onnxruntime as ort
 
-    from ys3am_edge.perception.postprocess import letterbox
+    from ys3am_edge.perception.postprocess import fit_height, letterbox
     from ys3am_edge.sim.render import render_frame
 
     opts = ort.SessionOptions()
@@ -166,7 +166,9 @@ def op_time_shares(model, runs: int = 20, threads: int = 2) -> dict:
     opts.profile_file_prefix = os.path.join(tempfile.mkdtemp(), "ys3am")
     sess = ort.InferenceSession(str(model), opts, providers=["CPUExecutionProvider"])
     height, size = sess.get_inputs()[0].shape[-2:]
-    x, _ = letterbox(render_frame(5, 0).color, int(size), int(height))
+    rgb = render_frame(5, 0).color
+    # a free height (`export detector --height fit`): the canvas the runtime gives this frame
+    x, _ = letterbox(rgb, int(size), height if isinstance(height, int) else fit_height(rgb.shape[:2], int(size)))
     for _ in range(runs):
         sess.run(None, {sess.get_inputs()[0].name: x})
     trace = _json.loads(open(sess.end_profiling()).read())
