@@ -376,9 +376,10 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
                     if v.spear_id is not None:
                         targeted.add(v.spear_id)
                     if (v.kind != "true" or dup) and len(false_frames) < keep_false:
+                        # its detection, where the target was chosen in this frame (labels are per frame)
                         this_frame = res.choice is not None and any(t is target for t in res.choice.targets)
-                        inst = next((i for i in res.instances if this_frame
-                                     and i.label == target.extras.get("stem_id")), None)
+                        inst = next((i for i in res.instances if i.label == target.extras.get("stem_id")),
+                                    None) if this_frame else None
                         box = None if inst is None or inst.detection is None else inst.detection.box_xyxy
                         false_frames.append({**row, "duplicate": dup, "color": f.color.copy(), "box": box,
                                              "intrinsics": f.intrinsics, "rot": rot,
