@@ -154,6 +154,10 @@ def test_models_card_keeps_an_existing_card(tmp_path):
     assert len(Detector.open(model)(np.zeros((64, 64, 3), np.uint8))) == 2
     assert main(["models", "card", str(model), "--force"]) == 0
     assert "operating_threshold" not in json.loads(path.read_text())
+    path.write_text("{not json")  # a damaged card: said so, left as it is, even with --update
+    assert main(["models", "card", str(model), "--update"]) == 2
+    assert path.read_text() == "{not json"
+    assert main(["models", "card", str(model), "--force"]) == 0 and json.loads(path.read_text())["sha256"]
 
 
 def test_context_channel_marks_the_other_boxes_only():

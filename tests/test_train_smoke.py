@@ -69,6 +69,10 @@ def test_train_export_quantize_run_eval(tmp_path, capsys):
                                                                                               np.uint8)), list)
     assert main(["export", "detector", "--checkpoint", str(out / "best.pt"), "--out", str(tmp_path / "models" / "bad"),
                  "--calib", str(sim / "yolo"), "--height", "100"]) == 2
+    with pytest.raises(SystemExit) as bad:  # neither a number nor "fit": argparse's own error, status 2
+        main(["export", "detector", "--checkpoint", str(out / "best.pt"), "--out", str(tmp_path / "models" / "bad"),
+              "--calib", str(sim / "yolo"), "--height", "tall"])
+    assert bad.value.code == 2 and "'fit'" in capsys.readouterr().err
     seg_run = tmp_path / "segrun"
     assert main(["train", "segmenter", "--data", str(sim / "yolo"), "--epochs", "1", "--out", str(seg_run),
                  "--batch", "8", "--max-steps", "2"]) == 0

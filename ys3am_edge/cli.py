@@ -44,7 +44,12 @@ def _int_in(lo: int, hi: int):
 
 def _height_arg(text: str):
     """`export detector --height`: a number of pixels or "fit"."""
-    return "fit" if text == "fit" else _int_in(64, 1280)(text)
+    if text == "fit":
+        return text
+    try:
+        return _int_in(64, 1280)(text)
+    except argparse.ArgumentTypeError as err:
+        raise argparse.ArgumentTypeError(f"{err} (or 'fit': the height follows each frame)") from None
 
 
 def _float_in(lo: float, hi: float):
