@@ -166,7 +166,9 @@ def test_estop_mid_transfer_abandons_the_target(bus, tmp_path):
         o = client.send_target(Target())
         assert o.reason == "estop" and not o.acked
         assert sent_parts == [0, 1]  # the commit never went out
-        assert sim.counters["accepted"] == 0 and e.latched and e.path.exists()
+        assert sim.counters["accepted"] == 0 and e.latched
+        # latched in memory at once; the latch file is written (fsync'ed) by the thread that saw the e-stop
+        assert wait_for(e.path.exists)
     finally:
         client.close()
 
