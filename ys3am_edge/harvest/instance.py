@@ -55,12 +55,16 @@ def two_ridge_share(us: np.ndarray, vs: np.ndarray, bin_px: float = 3.0, min_gap
     two ridges over much of their length; one spear (even bent or partly occluded) rarely does."""
     if len(us) < 20:
         return 0.0
-    p = np.stack([us, vs], axis=1).astype(np.float64)
-    q = p - p.mean(axis=0)
-    _, vecs = np.linalg.eigh(q.T @ q)
-    s, t = q @ vecs[:, 1], q @ vecs[:, 0]
-    b = np.floor((s - s.min()) / bin_px).astype(np.int64)
-    ti = np.round(t - t.min()).astype(np.int64)
+    # principal axis from the 2x2 moments, in closed form (one-dimensional sums: an (N, 2) array's
+    # axis-0 mean and numpy's eigh cost ~5x more on a 3000-pixel mask)
+    du = us - us.mean()
+    dv = vs - vs.mean()
+    th = 0.5 * np.arctan2(2.0 * float(du @ dv), float(du @ du) - float(dv @ dv))
+    c, sn = np.cos(th), np.sin(th)
+    s = du * c + dv * sn  # along the axis
+    t = dv * c - du * sn  # across it
+    b = ((s - s.min()) * (1.0 / bin_px)).astype(np.int64)  # >= 0: truncation is floor
+    ti = np.rint(t - t.min()).astype(np.int64)
     nb, nt = int(b.max()) + 1, int(ti.max()) + 1
     occ = np.zeros((nb, nt + 2), bool)
     occ[b, ti + 1] = True
