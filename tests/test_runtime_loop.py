@@ -300,3 +300,21 @@ def test_the_pipelined_loop_makes_the_same_stems_and_targets_and_ends_with_the_r
 
     plain, piped = run(False), run(True)
     assert len(plain) == len(sim_frames) and piped == plain
+
+
+def test_the_service_loop_takes_its_start_up_objects_out_of_the_collector(perception, bus):
+    """`build.harvest_loop` freezes what was built before it (modules, sessions, the bus): a full
+    collection mid-frame then scans only what the loop allocated since."""
+    import gc
+
+    from ys3am_edge.runtime import build
+
+    gc.unfreeze()
+    assert gc.get_freeze_count() == 0
+    loop = build.harvest_loop(CFG, None, perception, bus[1])
+    try:
+        assert gc.get_freeze_count() > 1000
+        assert len(gc.get_objects()) < gc.get_freeze_count()
+    finally:
+        loop.close()
+        gc.unfreeze()

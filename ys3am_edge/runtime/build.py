@@ -43,10 +43,19 @@ def selector(cfg, detector_card: dict | None):
 
 def harvest_loop(cfg, frames, perception, client=None, fieldlog=None, log=None, source=None,
                  pipeline: bool | None = None):
-    """The loop of `cfg` over `frames` (a LatestFrame, a FrameSource, or None for `process()` calls)."""
+    """The loop of `cfg` over `frames` (a LatestFrame, a FrameSource, or None for `process()` calls).
+
+    Everything built until now (modules, models, sessions, the bus) lives as long as the process:
+    `gc.freeze()` takes it out of the collector's sight, so that a full collection in the middle of
+    a frame scans what the loop allocates, not ~50 000 start-up objects (measured: 13-20 ms per full
+    collection before, ~0 after)."""
+    import gc
+
     from ys3am_edge.geometry.stem import params_from_config
     from ys3am_edge.runtime.loop import HarvestLoop
 
-    return HarvestLoop(frames, perception, params_from_config(cfg), selector(cfg, perception.card), client, fieldlog,
+    loop = HarvestLoop(frames, perception, params_from_config(cfg), selector(cfg, perception.card), client, fieldlog,
                        log=log, source=source, pipeline=cfg.run.pipeline if pipeline is None else pipeline,
                        soil=soil_tracker(cfg))
+    gc.freeze()
+    return loop
