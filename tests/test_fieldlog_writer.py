@@ -113,6 +113,30 @@ def test_one_mcap_with_a_schema_on_every_channel_and_each_topic_once_per_frame(t
     assert log.problems() == {} and log.dropped == 0
 
 
+def test_a_frame_held_for_its_outcome_is_given_back_in_capture_order(tmp_path):
+    """Frame 0's target is still on its way when frames 1 and 2 (no pending target) are logged: the
+    writer holds frame 0's records until the outcome comes, so the file has them last; the reader
+    gives the frames back in capture order (a replay tracks spears across them)."""
+    from types import SimpleNamespace
+
+    log = FieldLog(tmp_path)
+    frames = [synthetic(s, np.random.default_rng(200 + s)) for s in range(3)]
+    frame, result, dets, inst, labels, choice = frames[0]
+    target = result.outcomes[0][0]
+    held = SimpleNamespace(**{**vars(result), "outcomes": [(target, None)]})  # handed over, no outcome yet
+    log.frame(frame, held, dets, inst, labels, choice, None, None, 0)
+    for frame, result, dets, inst, labels, choice in frames[1:]:
+        log.frame(frame, result, dets, inst, labels, choice, None, None, 0)
+    time.sleep(0.3)
+    log.record("target", target_id=target.target_id, frame=0, status="acked")
+    log.close(timeout=10)
+    in_file = [m.json()["sequence"] for m in LogReader(log.dir).messages(["/frame"])]
+    assert in_file == [1, 2, 0]  # the case this test is about
+    got = list(logged_frames(log.dir))
+    assert [g.sequence for g in got] == [0, 1, 2]
+    assert [t["status"] for t in got[0].targets] == ["acked"] and all(g.color is not None for g in got)
+
+
 def test_logged_frames_give_back_what_the_loop_saw(tmp_path):
     log = FieldLog(tmp_path)
     sent = [synthetic(s, np.random.default_rng(100 + s)) for s in range(3)]

@@ -13,6 +13,7 @@ stems and the targets sent from it.
 
 from __future__ import annotations
 
+import heapq
 import io
 import json
 import os
@@ -269,14 +270,22 @@ class LoggedFrame:
                      None if g is None else tuple(g), None if o is None else tuple(o))
 
 
+REORDER_FRAMES = 128  # a frame's records wait up to OUTCOME_WAIT_S (2 s, 60 frames at 30 fps) for its targets
+
+
 def logged_frames(path, sequences: range | None = None, images: bool = True) -> Iterator[LoggedFrame]:
-    """The processed frames of a log in order (only those in `sequences`, if given). Images are
-    decoded only for the frames yielded; `images=False` skips them altogether."""
+    """The processed frames of a log in sequence order (only those in `sequences`, if given). Images
+    are decoded only for the frames yielded; `images=False` skips them altogether.
+
+    The writer holds a frame with targets until their outcomes are known (up to 2 s), so the file
+    has it after later frames without targets; up to `REORDER_FRAMES` frames (their encoded images
+    only) are held here to give them back in the order they were captured."""
     reader = LogReader(path)
     topics = ["/frame", "/target"] + (list(IMAGE_TOPICS) if images else [])
     pending: dict[int, dict] = defaultdict(dict)
     targets: dict[int, list] = defaultdict(list)
-    for m in reader.messages(topics):
+    held: list = []  # heap of (sequence, arrival, record, encoded images, targets)
+    for n, m in enumerate(reader.messages(topics)):
         if m.topic in IMAGE_TOPICS:
             pending[m.sequence][m.topic] = m
             continue
@@ -295,25 +304,33 @@ def logged_frames(path, sequences: range | None = None, images: bool = True) -> 
             del pending[old]  # images whose /frame record was lost
         if sequences is not None and seq not in sequences:
             continue
-        intr = None
-        if rec.get("intrinsics"):
-            try:
-                intr = Intrinsics.from_dict(rec["intrinsics"], source=f"frame {seq} intrinsics")
-            except UserError:
-                intr = None
-        lf = LoggedFrame(seq, float(rec.get("capture_t", 0.0)), intr, rec, sent)
+        heapq.heappush(held, (seq, n, rec, imgs, sent))
+        if len(held) > REORDER_FRAMES:
+            yield _logged_frame(reader, *heapq.heappop(held))
+    while held:
+        yield _logged_frame(reader, *heapq.heappop(held))
+
+
+def _logged_frame(reader: LogReader, seq: int, _n: int, rec: dict, imgs: dict, sent: list) -> LoggedFrame:
+    intr = None
+    if rec.get("intrinsics"):
         try:
-            if "/camera/color" in imgs:
-                msg = proto.decode("foxglove.CompressedImage", imgs["/camera/color"].data)
-                lf.color_encoded, lf.color_format = bytes(msg.data), msg.format
-                lf.color = imgs["/camera/color"].image()
-            if "/camera/depth" in imgs:
-                lf.depth = imgs["/camera/depth"].image()
-            if "/camera/labels" in imgs:
-                lf.labels = imgs["/camera/labels"].image()
-        except Exception as err:  # noqa: BLE001 - a damaged image is that frame's problem, said plainly
-            raise LogError(f"{reader.path}: frame {seq}: image cannot be decoded ({err})") from None
-        yield lf
+            intr = Intrinsics.from_dict(rec["intrinsics"], source=f"frame {seq} intrinsics")
+        except UserError:
+            intr = None
+    lf = LoggedFrame(seq, float(rec.get("capture_t", 0.0)), intr, rec, sent)
+    try:
+        if "/camera/color" in imgs:
+            msg = proto.decode("foxglove.CompressedImage", imgs["/camera/color"].data)
+            lf.color_encoded, lf.color_format = bytes(msg.data), msg.format
+            lf.color = imgs["/camera/color"].image()
+        if "/camera/depth" in imgs:
+            lf.depth = imgs["/camera/depth"].image()
+        if "/camera/labels" in imgs:
+            lf.labels = imgs["/camera/labels"].image()
+    except Exception as err:  # noqa: BLE001 - a damaged image is that frame's problem, said plainly
+        raise LogError(f"{reader.path}: frame {seq}: image cannot be decoded ({err})") from None
+    return lf
 
 
 def summary_line(reports: list[FileReport]) -> str:
