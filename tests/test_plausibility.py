@@ -41,7 +41,7 @@ GATE_CASES = {
 # reasons decided after the gates (selection and tracking), tested below
 LATER = {Reason.SOIL_NOT_LEVEL, Reason.TOO_SHORT_TO_HARVEST, Reason.THIN_BASE, Reason.UNCERTAIN_CUT_POINT,
          Reason.OUT_OF_REACH, Reason.NOT_CONFIRMED, Reason.INCONSISTENT_LENGTH, Reason.ALREADY_SENT,
-         Reason.IN_FLIGHT, Reason.TIP_NOT_SEEN}
+         Reason.IN_FLIGHT}
 
 
 def test_a_plausible_spear_passes_every_gate():
@@ -145,32 +145,6 @@ def test_a_spear_is_a_target_after_k_consistent_frames_and_inconsistent_lengths_
         c = sel.choose([instance(1, spear(length=length))], time.monotonic(), 1, PLANE, GRAVITY)
         seen.append(c.reasons.get(1, "target") if not c.targets else "target")
     assert seen == [Reason.NOT_CONFIRMED, Reason.NOT_CONFIRMED, Reason.INCONSISTENT_LENGTH, "target"]
-
-
-def test_with_require_tip_seen_a_spear_whose_tip_never_was_in_view_is_held_back():
-    """A fern's mother stalk: its top never fits in the image, every frame gives a lower bound only.
-    With `require_tip_seen` it is never a target; a spear is one from the frame that shows its tip.
-    Without the rule the tipless stem is a target after k frames."""
-    from dataclasses import replace
-
-    tipless = replace(spear(length=0.25), tip_seen=False)
-    for rule, expect in ((True, [Reason.NOT_CONFIRMED] + [Reason.TIP_NOT_SEEN] * 4),
-                         (False, [Reason.NOT_CONFIRMED, "target"])):
-        sel = selector(confirm_frames=2, require_tip_seen=rule)
-        seen = []
-        for _ in range(len(expect)):
-            c = sel.choose([instance(1, tipless)], time.monotonic(), 1, PLANE, GRAVITY)
-            seen.append("target" if c.targets else c.reasons[1])
-            for t in c.targets:
-                sel.accepted(t)
-        assert seen == expect
-    sel = selector(confirm_frames=2, require_tip_seen=True)
-    frames = [tipless, tipless, spear(length=0.26)]  # the third frame shows the tip
-    seen = []
-    for s in frames:
-        c = sel.choose([instance(1, s)], time.monotonic(), 1, PLANE, GRAVITY)
-        seen.append("target" if c.targets else c.reasons[1])
-    assert seen == [Reason.NOT_CONFIRMED, Reason.TIP_NOT_SEEN, "target"]
 
 
 def test_odometry_places_spears_in_the_field_frame():

@@ -148,9 +148,6 @@ class HarvestConfig:
         0.015, "...within this of a sent track's, unless its length is off by more than twice "
         "track_length_tolerance_m; farther (up to track_radius_m) only when its length agrees within it: a "
         "neighbour of a cut spear is not taken for it (docs/harvest.md)", range=(0.001, 0.5))
-    require_tip_seen: bool = _f(
-        False, "a spear becomes a target only after some frame showed its tip (its length measured, not a "
-        "lower bound from a tip out of the image): the top of a fern's mother stalk never fits in the view")
     track_axis_deg: float = _f(25.0, "...and whose axis is within this angle of the track's", range=(0.0, 180.0))
     track_length_tolerance_m: float = _f(0.04, "lengths of one spear across frames agree within this, else "
                                          "inconsistent_length", range=(0.0, 1.0))

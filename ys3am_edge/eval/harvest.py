@@ -217,7 +217,7 @@ def why_missed(seen: dict, targeted: set, true_hit: set, harvestable: set) -> di
     gates; the most frequent reason), `not_confirmed` (passed them, but the tracker never confirmed
     it or the selector held it back: the most frequent later reason), `off_target` (a target went
     to it, not within the true tolerance). `seen`: spear id -> {reason or "target": frames}."""
-    passed_gates = {"not_confirmed", "already_sent", "in_flight", "inconsistent_length", "tip_not_seen", "target"}
+    passed_gates = {"not_confirmed", "already_sent", "in_flight", "inconsistent_length", "target"}
     out: dict[str, int] = {}
     for sid in sorted(harvestable - true_hit):
         reasons = seen.get(sid, {})

@@ -53,7 +53,6 @@ class Reason(str, Enum):
     OUT_OF_REACH = "out_of_reach"
     NOT_CONFIRMED = "not_confirmed"  # tracked, not yet seen consistently in k frames
     INCONSISTENT_LENGTH = "inconsistent_length"
-    TIP_NOT_SEEN = "tip_not_seen"  # harvest.require_tip_seen: no frame of its track showed its tip
     ALREADY_SENT = "already_sent"
     IN_FLIGHT = "in_flight"  # handed to the sender, its outcome not yet back
 

@@ -53,7 +53,6 @@ class SelectionRules:
     track_forget_frames: int = 45
     order: str = "leaving_first"
     track_sent_radius_m: float = 0.015
-    require_tip_seen: bool = False
 
     @property
     def min_confidence(self) -> float:
@@ -69,7 +68,7 @@ class SelectionRules:
         conf, _ = resolve(h.min_confidence, detector_card, MIN_CONFIDENCE_FALLBACK)
         return cls(Grade.from_config(h), h.max_cut_uncertainty_m, GateParams.from_config(h.gates, conf),
                    h.confirm_frames, h.track_radius_m, h.track_axis_deg, h.track_length_tolerance_m,
-                   h.track_forget_frames, h.order, h.track_sent_radius_m, h.require_tip_seen)
+                   h.track_forget_frames, h.order, h.track_sent_radius_m)
 
 
 def single_frame_reason(inst: Instance, soil_plane, gravity, rules: SelectionRules,
@@ -162,9 +161,6 @@ class TargetSelector:
                 continue
             if state == "not_confirmed":
                 skip(inst, Reason.NOT_CONFIRMED)
-                continue
-            if r.require_tip_seen and not track.lengths:  # only lower bounds so far: tip never in view
-                skip(inst, Reason.TIP_NOT_SEEN)
                 continue
             s = inst.stem
             over = bool(s.length_m > r.grade.max_length_m)
