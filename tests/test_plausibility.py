@@ -15,7 +15,7 @@ from tests.spears import GRAVITY, PLANE, instance, spear
 from ys3am_edge.config import HandEyeConfig
 from ys3am_edge.harvest.gates import GateParams, Reason, check, geometry_reason
 from ys3am_edge.harvest.handeye import HandEye
-from ys3am_edge.harvest.instance import Instance, attach_stems, instances_from_labels, two_ridge_share
+from ys3am_edge.harvest.instance import Instance, attach_stems, instances_from_labels, label_pixels, two_ridge_share
 from ys3am_edge.harvest.select import Grade, SelectionRules, TargetSelector
 from ys3am_edge.types import Detection, StemModel
 
@@ -102,6 +102,25 @@ def test_two_parallel_spears_in_one_mask_show_two_ridges_one_spear_does_not():
     vs = np.repeat(rows, 20)
     keep = np.unique(np.stack([us, vs], 1), axis=0)
     assert two_ridge_share(keep[:, 0], keep[:, 1]) > 0.5
+
+
+def test_label_pixels_in_windows_are_the_pixels_of_the_whole_image():
+    """The loop searches each label only in its crop window; it must find every pixel of it, in raster
+    order, and nothing of a neighbour whose window overlaps."""
+    rng = np.random.default_rng(5)
+    labels = np.zeros((120, 160), np.uint16)
+    windows = {}
+    for k in range(1, 6):
+        x0, y0 = int(rng.integers(0, 120)), int(rng.integers(0, 80))
+        x1, y1 = x0 + int(rng.integers(5, 40)), y0 + int(rng.integers(5, 40))
+        blob = rng.random((y1 - y0, x1 - x0)) < 0.6
+        labels[y0:y1, x0:x1][blob[: labels[y0:y1, x0:x1].shape[0], : labels[y0:y1, x0:x1].shape[1]]] = k
+        windows[k] = (x0, y0, min(x1, 160), min(y1, 120))
+    full = label_pixels(labels)
+    windowed = label_pixels(labels, windows)
+    assert full.keys() == windowed.keys() and len(full) >= 4
+    for k in full:
+        assert np.array_equal(full[k][0], windowed[k][0]) and np.array_equal(full[k][1], windowed[k][1])
 
 
 def test_instances_carry_their_detection_and_mask_and_join_their_stems():
