@@ -302,19 +302,31 @@ def test_the_pipelined_loop_makes_the_same_stems_and_targets_and_ends_with_the_r
     assert len(plain) == len(sim_frames) and piped == plain
 
 
-def test_the_service_loop_takes_its_start_up_objects_out_of_the_collector(perception, bus):
-    """`build.harvest_loop` freezes what was built before it (modules, sessions, the bus): a full
-    collection mid-frame then scans only what the loop allocated since."""
+def test_the_service_takes_its_start_up_objects_out_of_the_collector(perception, bus):
+    """`build.freeze_start_up` (the service, before its loop) freezes what was built (modules,
+    sessions, the bus): a full collection mid-frame then scans only what the loop allocated since.
+    The loop built after it stays collectable, and what was garbage already is not frozen."""
     import gc
+    import weakref
 
     from ys3am_edge.runtime import build
 
     gc.unfreeze()
     assert gc.get_freeze_count() == 0
-    loop = build.harvest_loop(CFG, None, perception, bus[1])
+    earlier = build.harvest_loop(CFG, None, perception, bus[1])
+    earlier.close()
+    gone = weakref.ref(earlier)
+    del earlier  # garbage (in cycles) when the service freezes
     try:
+        build.freeze_start_up()
+        assert gone() is None
         assert gc.get_freeze_count() > 1000
         assert len(gc.get_objects()) < gc.get_freeze_count()
-    finally:
+        loop = build.harvest_loop(CFG, None, perception, bus[1])
+        first = weakref.ref(loop)
         loop.close()
+        del loop
+        gc.collect()
+        assert first() is None  # the loop itself was not frozen
+    finally:
         gc.unfreeze()

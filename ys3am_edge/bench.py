@@ -245,6 +245,7 @@ def bench_loop(frames: int = 60, max_spears: int = 10, seed: int = 3000, live_se
     pool = render_pool(cfg, frames)
     perception = Perception.from_config(cfg.models)
     sim, client = build.simulated_controller(cfg)
+    build.freeze_start_up()  # as the service does before its loop
 
     def over_pool(pipeline: bool, geometry=None) -> tuple[dict, list]:
         loop = build.harvest_loop(cfg, PoolSource(pool, frames), perception, client, pipeline=pipeline)

@@ -41,21 +41,25 @@ def selector(cfg, detector_card: dict | None):
                           workspace(cfg.bridge))
 
 
-def harvest_loop(cfg, frames, perception, client=None, fieldlog=None, log=None, source=None,
-                 pipeline: bool | None = None):
-    """The loop of `cfg` over `frames` (a LatestFrame, a FrameSource, or None for `process()` calls).
-
-    Everything built until now (modules, models, sessions, the bus) lives as long as the process:
-    `gc.freeze()` takes it out of the collector's sight, so that a full collection in the middle of
-    a frame scans what the loop allocates, not ~50 000 start-up objects (measured: 13-20 ms per full
-    collection before, ~0 after)."""
+def freeze_start_up() -> None:
+    """Take everything built so far (modules, models, sessions, the bus) out of the collector's
+    sight: it lives as long as the process, and a full collection in the middle of a frame would
+    otherwise scan ~50 000 start-up objects (measured: 13-20 ms per full collection, ~0 after).
+    Collected first, so that nothing that is garbage already is frozen for good. For a process with
+    one long-lived set of these (the service, its benchmark), not for one that builds many (a replay
+    of many logs: each replay's models would stay frozen after it ends)."""
     import gc
 
+    gc.collect()
+    gc.freeze()
+
+
+def harvest_loop(cfg, frames, perception, client=None, fieldlog=None, log=None, source=None,
+                 pipeline: bool | None = None):
+    """The loop of `cfg` over `frames` (a LatestFrame, a FrameSource, or None for `process()` calls)."""
     from ys3am_edge.geometry.stem import params_from_config
     from ys3am_edge.runtime.loop import HarvestLoop
 
-    loop = HarvestLoop(frames, perception, params_from_config(cfg), selector(cfg, perception.card), client, fieldlog,
+    return HarvestLoop(frames, perception, params_from_config(cfg), selector(cfg, perception.card), client, fieldlog,
                        log=log, source=source, pipeline=cfg.run.pipeline if pipeline is None else pipeline,
                        soil=soil_tracker(cfg))
-    gc.freeze()
-    return loop

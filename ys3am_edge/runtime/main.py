@@ -148,6 +148,7 @@ def run(cfg: Config, duration_s: float | None = None, summary_json: Path | None 
             if stop.event.is_set() or client.wait_link_up(0.1):
                 break
         frames = LatestFrame(source) if source.realtime else source
+        build.freeze_start_up()
         loop = build.harvest_loop(cfg, frames, perception, client, flog, log=_log,
                                   source=(decision.source, decision.source_kind))
         if cfg.run.metrics_port:
