@@ -258,6 +258,16 @@ def build_parser() -> argparse.ArgumentParser:
     td.add_argument("--mosaic", type=_float_in(0.0, 1.0), default=0.3, help="probability of a 2x2 mosaic")
     td.add_argument("--ignore", type=Path, help="a teacher's labels (JSON from `train ignore-regions`): no "
                     "loss in its ignore regions, its pseudo labels trained as spears")
+    td.add_argument("--negatives", type=Path, help="explicit negatives (JSON from `train negatives`): the "
+                    "simulator's mother stalks, their background loss weighted by --negative-weight")
+    td.add_argument("--negative-weight", type=_float_in(1.0, 100.0), default=4.0,
+                    help="background loss on a negative's cells, times (default 4; needs --negatives)")
+
+    tn = tsub.add_parser("negatives", help="the simulator's mother stalks of --data as boxes for `train "
+                         "detector --negatives` (no torch needed)")
+    tn.add_argument("--data", required=True, help="DIR[,DIR...]: the training data, as given to `train detector`")
+    tn.add_argument("--out", type=Path, required=True, help="JSON file to write")
+    tn.add_argument("--strip", type=_int_in(4, 256), default=16, help="rows per box along a stalk (pixels)")
 
     ti = tsub.add_parser("ignore-regions", help="a teacher's confident detections no label explains -> ignore "
                          "regions for `train detector --ignore` (no torch needed)")
@@ -500,6 +510,11 @@ def _cmd_train(args) -> int:
         print(json.dumps(ignore_regions(args.data, args.teacher, args.out, args.conf, args.iou,
                                         pseudo_conf=args.pseudo_conf)))
         return 0
+    if args.train_command == "negatives":
+        from ys3am_edge.train.negatives import collect_negatives
+
+        print(json.dumps(collect_negatives(args.data, args.out, args.strip)))
+        return 0
     try:
         from ys3am_edge.train.detector import TrainConfig, train_detector
         from ys3am_edge.train.segmenter import SegConfig, train_segmenter
@@ -514,7 +529,8 @@ def _cmd_train(args) -> int:
         return 0
     cfg = TrainConfig(size=args.size, epochs=args.epochs, batch=args.batch, seed=args.seed, max_steps=args.max_steps,
                       lr=args.lr, init=str(args.init) if args.init else "", act=args.act, arch=args.arch,
-                      freeze_blocks=args.freeze_blocks, mosaic=args.mosaic, ignore=str(args.ignore or ""))
+                      freeze_blocks=args.freeze_blocks, mosaic=args.mosaic, ignore=str(args.ignore or ""),
+                      negatives=str(args.negatives or ""), negative_weight=args.negative_weight)
     if args.size % 32:
         raise UserError(f"train: --size {args.size} must be a multiple of 32")
     report = train_detector(args.data, args.out, cfg, resume=not args.no_resume)

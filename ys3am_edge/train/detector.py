@@ -25,6 +25,7 @@ from ys3am_edge.perception.postprocess import decode, letterbox
 from ys3am_edge.progress import Progress
 from ys3am_edge.train.checkpoint import resume_state, save_atomic
 from ys3am_edge.train.model import ExportHead, YS3AMLite, build_detector
+from ys3am_edge.train.negatives import read_negatives
 from ys3am_edge.train.prefetch import prefetch
 
 
@@ -48,6 +49,8 @@ class TrainConfig:
     mosaic: float = 0.3  # probability of a 2x2 mosaic (four images at half scale: far, small spears)
     scale: tuple = (0.6, 1.4)  # random zoom range (with random shift)
     ignore: str = ""  # JSON from `train ignore-regions`: "regions" get no loss, "pseudo" boxes are positives
+    negatives: str = ""  # JSON from `train negatives`: the simulator's mother stalks, background weighted more
+    negative_weight: float = 4.0  # the background loss on a negative's cells, times (with --negatives)
 
 
 def _hsv_flip(rgb: np.ndarray, boxes: np.ndarray, rng: random.Random) -> tuple[np.ndarray, np.ndarray]:
@@ -69,7 +72,7 @@ def _read(sample: Sample):
 
 def _one(sample: Sample, size: int, rng: random.Random, augment: bool, ignore: TeacherLabels):
     """One letterboxed uint8 image (size x size x 3), its boxes (labels, then the teacher's pseudo
-    labels) and ignore boxes in its pixels."""
+    labels), ignore boxes and negative boxes in its pixels."""
     rgb = _read(sample)
     if rgb is None:
         return None
@@ -78,74 +81,88 @@ def _one(sample: Sample, size: int, rng: random.Random, augment: bool, ignore: T
     boxes = np.array([i.box for i in sample.instances] + ignore.pseudo.get(key, []), np.float32).reshape(-1, 4)
     boxes = boxes * [w, h, w, h]
     ign = np.array(ignore.regions.get(key, []), np.float32).reshape(-1, 4) * [w, h, w, h]
-    n = len(boxes)
-    allb = np.concatenate([boxes, ign])
+    neg = np.array(ignore.negatives.get(key, []), np.float32).reshape(-1, 4) * [w, h, w, h]
+    n, m = len(boxes), len(boxes) + len(ign)
+    allb = np.concatenate([boxes, ign, neg])
     if augment:
         rgb, allb = _hsv_flip(rgb, allb, rng)
     x, lb = letterbox(rgb, size)
     img = (x[0].transpose(1, 2, 0) * 255).round().astype(np.uint8)
     allb = allb * lb.scale + [lb.pad_x, lb.pad_y, lb.pad_x, lb.pad_y]
-    return img, allb[:n], allb[n:]
+    return img, allb[:n], allb[n:m], allb[m:]
 
 
 def _load(samples: list[Sample], j: int, cfg: TrainConfig, rng: random.Random, augment: bool,
           ignore: TeacherLabels):
     """The training view of sample j: zoomed, sometimes a mosaic of it and three random others.
-    Returns (CHW float32 in [0, 1], boxes (K,4), ignore boxes (M,4)) in input pixels, or None."""
+    Returns (CHW float32 in [0, 1], boxes (K,4), ignore boxes (M,4), negative boxes (L,4)) in input
+    pixels, or None."""
     size = cfg.size
     if augment and cfg.mosaic > 0 and rng.random() < cfg.mosaic and size % 2 == 0:
         half = size // 2
         canvas = np.full((size, size, 3), 114, np.uint8)
-        boxes, ign = [], []
+        boxes, ign, neg = [], [], []
         picks = [j] + [rng.randrange(len(samples)) for _ in range(3)]
         for k, (oy, ox) in zip(picks, ((0, 0), (0, half), (half, 0), (half, half))):
             got = _one(samples[k], half, rng, True, ignore)
             if got is None:
                 continue
-            img, b, g = got
-            img, (b, g), cut = _zoom(img, np.concatenate([b, g]), len(b), rng, 0.8, 1.2)
+            img, (b, g, ng), cut = _zoom(got[0], got[1:], rng, 0.8, 1.2)
             canvas[oy:oy + half, ox:ox + half] = img
             off = np.array([ox, oy, ox, oy], np.float32)
             boxes.append(b + off)
             ign += [g + off, cut + off]
-        b = np.concatenate(boxes) if boxes else np.zeros((0, 4), np.float32)
-        g = np.concatenate(ign) if ign else np.zeros((0, 4), np.float32)
-        return canvas.transpose(2, 0, 1).astype(np.float32) / 255.0, b, g
+            neg.append(ng + off)
+        return (canvas.transpose(2, 0, 1).astype(np.float32) / 255.0, _cat(boxes), _cat(ign), _cat(neg))
     got = _one(samples[j], size, rng, augment, ignore)
     if got is None:
         return None
-    img, b, g = got
+    img, b, g, ng = got
     if augment:
-        img, (b, g), cut = _zoom(img, np.concatenate([b, g]), len(b), rng, *cfg.scale)
+        img, (b, g, ng), cut = _zoom(img, (b, g, ng), rng, *cfg.scale)
         g = np.concatenate([g, cut])
-    return img.transpose(2, 0, 1).astype(np.float32) / 255.0, b, g
+    return img.transpose(2, 0, 1).astype(np.float32) / 255.0, b, g, ng
 
 
-def _zoom(img, allb, n, rng, lo, hi):
-    """Random scale about a random point, grey 114 outside. `allb` holds the labelled boxes (the
-    first n) and then the ignore boxes; returns the image, (labelled, ignore) boxes clipped to it,
-    and the labelled boxes mostly cut off, which become ignore boxes: a spear with only a sliver
-    in view is neither a positive nor a negative."""
+def _cat(parts: list[np.ndarray]) -> np.ndarray:
+    return np.concatenate(parts) if parts else np.zeros((0, 4), np.float32)
+
+
+def _zoom(img, groups, rng, lo, hi):
+    """Random scale about a random point, grey 114 outside. `groups` holds the labelled boxes and
+    then region boxes (ignore, negatives); returns the image, each group clipped to it (a region
+    kept while 5 % of it is in view, a label while 60 %), and the labelled boxes mostly cut off,
+    which become ignore boxes: a spear with only a sliver in view is neither a positive nor a
+    negative."""
     size = img.shape[0]
     s = rng.uniform(lo, hi)
     tx = rng.uniform(min(0.0, size * (1 - s)), max(0.0, size * (1 - s)))
     ty = rng.uniform(min(0.0, size * (1 - s)), max(0.0, size * (1 - s)))
     m = np.array([[s, 0, tx], [0, s, ty]], np.float32)
     out = cv2.warpAffine(img, m, (size, size), flags=cv2.INTER_LINEAR, borderValue=(114, 114, 114))
-    b = allb * s + [tx, ty, tx, ty]
-    c = np.clip(b, 0, size)
-    area = np.maximum(b[:, 2] - b[:, 0], 1e-6) * np.maximum(b[:, 3] - b[:, 1], 1e-6)
-    kept = (c[:, 2] - c[:, 0]) * (c[:, 3] - c[:, 1]) / area
-    ok = (kept > 0.6) & (c[:, 2] - c[:, 0] >= 2) & (c[:, 3] - c[:, 1] >= 2)
-    lab = np.arange(len(b)) < n
-    return out, (c[ok & lab], c[(kept > 0.05) & ~lab]), c[lab & ~ok & (kept > 0.05)]
+    kept_groups, cut = [], np.zeros((0, 4), np.float32)
+    for i, g in enumerate(groups):
+        b = g.reshape(-1, 4) * s + [tx, ty, tx, ty]
+        c = np.clip(b, 0, size).astype(np.float32)
+        area = np.maximum(b[:, 2] - b[:, 0], 1e-6) * np.maximum(b[:, 3] - b[:, 1], 1e-6)
+        kept = (c[:, 2] - c[:, 0]) * (c[:, 3] - c[:, 1]) / area
+        if i == 0:
+            ok = (kept > 0.6) & (c[:, 2] - c[:, 0] >= 2) & (c[:, 3] - c[:, 1] >= 2)
+            kept_groups.append(c[ok])
+            cut = c[~ok & (kept > 0.05)]
+        else:
+            kept_groups.append(c[kept > 0.05])
+    return out, tuple(kept_groups), cut
 
 
 def build_targets(boxes: list[np.ndarray], size: int, stride: int = YS3AMLite.STRIDE,
-                  ignore: list[np.ndarray] | None = None):
+                  ignore: list[np.ndarray] | None = None, negatives: list[np.ndarray] | None = None,
+                  negative_weight: float = 1.0):
     """Per image: cls target (H*W,) in {0,1}, the GT box (H*W,4) of each positive cell, and the
     classification weight (H*W,): 0 on non-positive cells whose centre lies in an ignore box (an
-    unlabelled spear a teacher found, a spear cut off by the crop), else 1. A cell is positive when
+    unlabelled spear a teacher found, a spear cut off by the crop), `negative_weight` on those in a
+    negative box (a mother stalk the simulator knows; it overrides an ignore box: the truth knows
+    better than a teacher), else 1. A cell is positive when
     its centre lies inside a box and near its centre (1.5 strides, or 40 % of the box's extent if
     larger); overlapping boxes go to the smaller one."""
     g = size // stride
@@ -157,9 +174,10 @@ def build_targets(boxes: list[np.ndarray], size: int, stride: int = YS3AMLite.ST
     weight = np.ones((len(boxes), g * g), np.float32)
     for i, ig in enumerate(ignore or []):
         if len(ig):
-            inside = ((gx[:, None] >= ig[:, 0]) & (gx[:, None] <= ig[:, 2]) &
-                      (gy[:, None] >= ig[:, 1]) & (gy[:, None] <= ig[:, 3])).any(axis=1)
-            weight[i, inside] = 0.0
+            weight[i, _cells_in(gx, gy, ig)] = 0.0
+    for i, ng in enumerate(negatives or []):
+        if len(ng):
+            weight[i, _cells_in(gx, gy, ng)] = negative_weight
     for i, b in enumerate(boxes):
         if len(b) == 0:
             continue
@@ -179,6 +197,11 @@ def build_targets(boxes: list[np.ndarray], size: int, stride: int = YS3AMLite.ST
         box_t[i, pos] = b[best[pos]]
     weight[cls_t > 0] = 1.0
     return torch.from_numpy(cls_t), torch.from_numpy(box_t), torch.from_numpy(weight)
+
+
+def _cells_in(gx: np.ndarray, gy: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return ((gx[:, None] >= b[:, 0]) & (gx[:, None] <= b[:, 2]) &
+            (gy[:, None] >= b[:, 1]) & (gy[:, None] <= b[:, 3])).any(axis=1)
 
 
 def _giou(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
@@ -224,24 +247,27 @@ def _batches(samples, cfg: TrainConfig, rng: random.Random, augment: bool, ignor
     if augment:
         rng.shuffle(order)
     for i in range(0, len(order), cfg.batch):
-        xs, bs, gs = [], [], []
+        xs, bs, gs, ns = [], [], [], []
         for j in order[i:i + cfg.batch]:
             got = _load(samples, j, cfg, rng, augment, ignore or TeacherLabels())
             if got is not None:
                 xs.append(got[0])
                 bs.append(got[1])
                 gs.append(got[2])
+                ns.append(got[3])
         if xs:
-            yield torch.from_numpy(np.stack(xs)), bs, gs
+            yield torch.from_numpy(np.stack(xs)), bs, gs, ns
 
 
 @dataclass
 class TeacherLabels:
-    """What a teacher adds to incomplete labels, per image path (normalised xyxy boxes): `regions`
-    get no loss at all, `pseudo` boxes are trained as spears (the teacher was sure of them)."""
+    """What is added to a data set's labels, per image path (normalised xyxy boxes): a teacher's
+    `regions` get no loss at all, its `pseudo` boxes are trained as spears (the teacher was sure of
+    them); `negatives` (the simulator's mother stalks) weight the background loss."""
 
     regions: dict = field(default_factory=dict)
     pseudo: dict = field(default_factory=dict)
+    negatives: dict = field(default_factory=dict)
 
 
 def read_ignore(path: str) -> TeacherLabels:
@@ -277,6 +303,10 @@ def train_detector(data: str, out: Path, cfg: TrainConfig, resume: bool = True) 
         raise UserError(f"--data {data}: no images")
     train, val = split_by_blocks(ds.samples, cfg.val_fraction, seed=cfg.seed)
     ignore = read_ignore(cfg.ignore)
+    ignore.negatives = read_negatives(cfg.negatives)
+    if cfg.negatives and not any(str(s.image) in ignore.negatives for s in ds.samples):
+        raise UserError(f"--negatives {cfg.negatives}: names no image of --data {data} (write it with "
+                        "`ys3am-edge train negatives` from the same --data)")
     model = build_detector(cfg.arch, cfg.width, act=cfg.act, pretrained=not cfg.init, depth=cfg.depth)
     if cfg.init:
         try:
@@ -306,8 +336,9 @@ def train_detector(data: str, out: Path, cfg: TrainConfig, resume: bool = True) 
         for m in frozen:
             m.eval()  # frozen layers keep their ImageNet batch statistics
         t0, losses = time.time(), []
-        for x, boxes, ign in prefetch(_batches(train, cfg, rng, augment=True, ignore=ignore)):
-            cls_t, box_t, weight = build_targets(boxes, cfg.size, ignore=ign)
+        for x, boxes, ign, neg in prefetch(_batches(train, cfg, rng, augment=True, ignore=ignore)):
+            cls_t, box_t, weight = build_targets(boxes, cfg.size, ignore=ign, negatives=neg,
+                                                 negative_weight=cfg.negative_weight)
             logits, ltrb = model(x.contiguous(memory_format=torch.channels_last))
             loss, lc, lb = detector_loss(logits, ltrb, cls_t, box_t, weight)
             opt.zero_grad()
@@ -350,7 +381,7 @@ def validate(model: YS3AMLite, samples: list[Sample], cfg: TrainConfig, conf: fl
 
     model.eval()
     tp = fp = fn = 0
-    for x, boxes, _ in _batches(samples, cfg, random.Random(0), augment=False, ignore=ignore):
+    for x, boxes, _, _ in _batches(samples, cfg, random.Random(0), augment=False, ignore=ignore):
         for (pb, _, _), gt in zip(predict(model, x, conf), boxes):
             a, b, c = match_counts(pb, gt, 0.5)
             tp, fp, fn = tp + a, fp + b, fn + c

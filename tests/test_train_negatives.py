@@ -1,0 +1,135 @@
+"""Explicit negatives: the simulator's mother stalks become strip boxes, travel through the
+trainer's loader with the labels, and weight the background loss on their cells only."""
+
+import json
+import random
+
+import numpy as np
+import pytest
+
+from ys3am_edge.cli import main
+from ys3am_edge.errors import UserError
+from ys3am_edge.train.negatives import collect_negatives, negative_strips, read_negatives
+
+
+def test_strips_follow_a_leaning_stalk_and_keep_stalks_apart():
+    neg = np.zeros((64, 64), np.uint16)
+    for y in range(0, 48):  # stalk 1 leans: x from 10 to 33 over 48 rows, 2 px wide
+        x = 10 + y // 2
+        neg[y, x:x + 2] = 1
+    neg[40:64, 50:53] = 2  # stalk 2: upright, rows 40-63
+    neg[0, 60] = 2  # a stray pixel of stalk 2 far above it: too few for a strip, dropped
+    b = negative_strips(neg, strip=16, min_pixels=8)
+    one, two = b[:3], b[3:]
+    assert len(one) == 3 and len(two) == 2  # stalk 2's rows 40-63 span strips 2 and 3
+    assert one[0].tolist() == [10, 0, 19, 16] and one[2].tolist() == [26, 32, 35, 48]
+    # each strip box is narrow (the stalk's own width plus its lean), not the stalk's whole box
+    assert (one[:, 2] - one[:, 0]).max() <= 10
+    assert two[0].tolist() == [50, 40, 53, 48] and two[1].tolist() == [50, 48, 53, 64]
+    assert negative_strips(np.zeros((8, 8), np.uint16)).shape == (0, 4)
+
+
+def test_collects_the_rendered_stalks_keyed_like_the_loader(tmp_path):
+    sim = tmp_path / "sim"
+    assert main(["sim", "render", "--count", "3", "--seed", "5", "--out", str(sim), "--workers", "1"]) == 0
+    truths = [json.loads(p.read_text()) for p in sorted((sim / "frames").glob("*.json"))]
+    summary = collect_negatives(str(sim / "yolo"), tmp_path / "n.json")
+    assert summary["images"] == 3 and summary["simulated_frames"] == 3
+    negs = read_negatives(str(tmp_path / "n.json"))
+    from ys3am_edge.data import read_any
+
+    keys = {str(s.image) for s in read_any(str(sim / "yolo")).samples}
+    assert set(negs) <= keys
+    with_stalks = sum(bool(t["negatives"]) and any(n["visible_pixels"] >= 8 for n in t["negatives"]) for t in truths)
+    assert len(negs) == with_stalks > 0  # the field simulator puts stalks in most frames
+    for boxes in negs.values():
+        b = np.array(boxes)
+        assert ((b >= 0) & (b <= 1)).all() and (b[:, 2] > b[:, 0]).all() and (b[:, 3] > b[:, 1]).all()
+    # every strip lies inside some stalk's visible box in the truth
+    t = truths[int(next(iter(negs)).rsplit("/", 1)[1][:6])]
+    w, h = map(int, t["resolution"].split("x"))
+    vis = np.array([n["visible_box"] for n in t["negatives"] if n["visible_pixels"]])
+    for x0, y0, x1, y1 in np.array(next(iter(negs.values()))) * [w, h, w, h]:
+        assert ((vis[:, 0] <= x0 + 1) & (vis[:, 1] <= y0 + 1) & (vis[:, 2] >= x1 - 2) & (vis[:, 3] >= y1 - 2)).any()
+
+
+def test_a_negatives_file_that_is_not_one_is_a_clear_error(tmp_path):
+    (tmp_path / "x.json").write_text('{"regions": {}}')
+    with pytest.raises(UserError, match="train negatives"):
+        read_negatives(str(tmp_path / "x.json"))
+    (tmp_path / "y.json").write_text("not json")
+    with pytest.raises(UserError, match="not a readable JSON"):
+        read_negatives(str(tmp_path / "y.json"))
+    assert read_negatives("") == {}
+
+
+def test_negatives_weight_background_cells_only():
+    pytest.importorskip("torch", reason="torch (the `train` extra) is not installed")
+    from ys3am_edge.train.detector import build_targets
+
+    gt = [np.array([[8, 8, 24, 60]], np.float32)]
+    ign = [np.array([[40, 8, 56, 30]], np.float32)]
+    neg = [np.array([[40, 20, 56, 60], [8, 8, 24, 60]], np.float32)]  # the second covers the spear itself
+    cls_t, _, w = build_targets(gt, 64, ignore=ign, negatives=neg, negative_weight=4.0)
+    cls_t, w = cls_t.reshape(8, 8).numpy(), w.reshape(8, 8).numpy()
+    assert w[5, 6] == 4 and cls_t[5, 6] == 0  # on the stalk: background, weighted
+    assert w[3, 6] == 4  # where a teacher's ignore box overlaps the stalk, the truth wins
+    assert w[1, 6] == 0  # ignore box beyond the stalk: still no loss
+    assert (w[cls_t > 0] == 1).all() and cls_t.sum() > 0  # a spear in a negative box stays a positive
+    assert w[5, 4] == 1  # between: ordinary background
+    _, _, plain = build_targets(gt, 64, ignore=ign)
+    assert (plain.numpy() <= 1).all()
+
+
+def test_loader_carries_negatives_through_flip_zoom_and_mosaic(tmp_path):
+    pytest.importorskip("torch", reason="torch (the `train` extra) is not installed")
+    import cv2
+
+    from ys3am_edge.data import read_any
+    from ys3am_edge.train.detector import TeacherLabels, TrainConfig, _load
+
+    (tmp_path / "d" / "images").mkdir(parents=True)
+    img = np.full((100, 200, 3), 40, np.uint8)
+    img[10:90, 100:104] = (0, 250, 0)  # the "stalk": the only green (HSV jitter keeps it greener than red)
+    cv2.imwrite(str(tmp_path / "d" / "images" / "a.png"), img)
+    samples = read_any(str(tmp_path / "d")).samples
+    key = str(samples[0].image)
+    labels = TeacherLabels(negatives={key: [[0.5, 0.1, 0.52, 0.9]]})
+    cfg = TrainConfig(size=64, mosaic=0.0)
+    x, b, g, n = _load(samples, 0, cfg, random.Random(0), False, labels)
+    assert len(b) == 0 and len(g) == 0 and len(n) == 1
+    # letterboxed: 200 px -> 64, the stalk at x 100-104 -> ~32-33, rows 10-90 -> 16+3.2 .. 16+28.8
+    assert n[0] == pytest.approx([32, 19.2, 33.28, 44.8], abs=0.1)
+    green = x[1] - x[0]
+    col = green[:, int(n[0][0]):int(np.ceil(n[0][2]))]  # the box holds the stalk
+    assert col[int(n[0][1]) + 1:int(n[0][3]) - 1].max(axis=1).min() > 0.9  # in every row
+    for seed in range(20):  # augmented (flip, zoom) and mosaic views keep the box on the stalk
+        cfg = TrainConfig(size=64, mosaic=0.5)
+        x, b, g, n = _load(samples, 0, cfg, random.Random(seed), True, labels)
+        for x0, y0, x1, y1 in n:
+            xi0, xi1 = int(np.floor(x0)), int(np.ceil(x1))
+            yi0, yi1 = int(np.ceil(y0)), int(np.floor(y1))
+            if xi1 - xi0 >= 1 and yi1 - yi0 >= 3:
+                assert (x[1] - x[0])[yi0 + 1:yi1 - 1, xi0:xi1].max() > 0.05  # grey is 0
+
+
+def test_train_negatives_cli_and_training_with_them(tmp_path, capsys):
+    pytest.importorskip("torch", reason="torch (the `train` extra) is not installed")
+    sim = tmp_path / "sim"
+    assert main(["sim", "render", "--count", "4", "--seed", "5", "--out", str(sim), "--workers", "1"]) == 0
+    assert main(["train", "negatives", "--data", str(sim / "yolo"), "--out", str(tmp_path / "n.json")]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["boxes"] > 0
+    out = tmp_path / "run"
+    assert main(["train", "detector", "--data", str(sim / "yolo"), "--epochs", "1", "--out", str(out), "--size", "64",
+                 "--batch", "2", "--max-steps", "2", "--negatives", str(tmp_path / "n.json")]) == 0
+    assert (out / "last.pt").exists()
+    other = tmp_path / "other"
+    (other / "images").mkdir(parents=True)
+    import shutil
+
+    shutil.copy(sim / "yolo" / "images" / "000000.png", other / "images" / "x.png")
+    capsys.readouterr()
+    assert main(["train", "detector", "--data", str(other), "--epochs", "1", "--out", str(tmp_path / "r2"),
+                 "--size", "64", "--max-steps", "1", "--negatives", str(tmp_path / "n.json")]) == 2
+    assert "names no image" in capsys.readouterr().err
