@@ -207,3 +207,28 @@ def test_a_spear_whose_tip_runs_out_of_the_image_is_modelled_from_its_visible_pa
     assert np.median(errors) < 0.008
     off = model_frame(f.labels, depth, f.intrinsics, GeometryParams(tip_out_of_view=False)).stems
     assert {s.stem_id for s in off if s.status == "touches_border"} >= {s.stem_id for s in clipped}
+
+
+def test_a_mask_that_stops_just_short_of_a_side_edge_counts_as_on_it():
+    """The segmenter resolves a box's crop at 64 px, so a stalk running out of the image at the side
+    can end a few pixels short of the edge: within the margin (2.5 % of the mask's longer side) it is
+    on the border; the same mask further in, or with no margin, is not."""
+    from ys3am_edge.geometry.stem import border_margin_px
+
+    assert border_margin_px(0.025, 280, 90) == 7 and border_margin_px(0.025, 10, 40) == 2
+    assert border_margin_px(0.0, 280, 90) == 0
+    depth = np.full((480, 640), 0.5, np.float32)
+    plane = np.array([0.0, -0.5, -0.866, 0.5])
+    side = np.zeros((480, 640), bool)
+    side[100:300, 628:636] = True  # 200 rows tall (margin 5 px), its last column 4 px from the right edge
+    assert model_stem(1, side, depth, INTR, plane).status == "touches_border"
+    assert model_stem(1, side, depth, INTR, plane, GeometryParams(border_margin=0.0)).status != "touches_border"
+    inner = np.roll(side, -3, axis=1)  # 7 px from it
+    assert model_stem(1, inner, depth, INTR, plane).status != "touches_border"
+    near_top = np.zeros((480, 640), bool)
+    near_top[3:200, 300:310] = True  # the tip 3 px below the top edge: treated as the tip out of view
+    at_top = np.roll(near_top, -3, axis=0)
+    assert model_stem(2, near_top, depth, INTR, plane).status == model_stem(2, at_top, depth, INTR, plane).status
+    assert model_stem(2, near_top, depth, INTR, plane).status != "touches_border"
+    near_top[470:475, 300:310] = True  # ... unless its other end is near the bottom edge too
+    assert model_stem(2, near_top, depth, INTR, plane).status == "touches_border"

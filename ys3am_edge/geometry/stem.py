@@ -65,7 +65,21 @@ class GeometryParams:
     # rejected: its cut point is not seen, or it is no upright stem (a blade lying into the view).
     # False: any mask on the border is rejected (the paper's rule).
     tip_out_of_view: bool = True
+    # A mask within this fraction of its longer side (at least BORDER_MIN_PX; 0: none) of an edge
+    # counts as on it: the segmenter resolves a box's crop at 64 px, so a mask's edge is uncertain by
+    # ~1.5 crop pixels, and a stalk that runs out of the image can end a few pixels short of the edge.
+    border_margin: float = 0.025
     completion: CompletionParams = field(default_factory=CompletionParams)
+
+
+BORDER_MIN_PX = 2
+
+
+def border_margin_px(fraction: float, width: int, height: int) -> int:
+    """How near an image edge (pixels) a mask `width` x `height` counts as on it."""
+    if fraction <= 0:
+        return 0
+    return max(BORDER_MIN_PX, int(math.ceil(fraction * max(width, height) - 1e-9)))
 
 
 def params_from_config(cfg) -> GeometryParams:
@@ -74,6 +88,7 @@ def params_from_config(cfg) -> GeometryParams:
     return GeometryParams(cut_height_m=cfg.harvest.cut_height_m, epsilon_m=g.epsilon_m,
                           min_sections=min(g.min_sections, g.max_sections), max_sections=g.max_sections,
                           min_depth_pixels=g.min_depth_pixels, tip_out_of_view=g.tip_out_of_view,
+                          border_margin=g.border_margin,
                           completion=CompletionParams(max_distance_m=g.max_distance_m,
                                                       max_iterations=g.completion_iterations))
 
@@ -578,11 +593,13 @@ def model_stems_pixels(spears: list, depth_m: np.ndarray, intr: Intrinsics, plan
         else:
             umin, umax, vmin, vmax = int(us.min()), int(us.max()), int(vs.min()), int(vs.max())
         border = None
-        if umin == 0 or vmin == 0 or umax == W - 1 or vmax == H - 1:
-            if not params.tip_out_of_view or vmin != 0:  # a tip leaves an upright camera's view at the top
+        m = border_margin_px(params.border_margin, umax - umin, vmax - vmin)
+        lo_u, lo_v, hi_u, hi_v = m, m, W - 1 - m, H - 1 - m
+        if umin <= lo_u or vmin <= lo_v or umax >= hi_u or vmax >= hi_v:
+            if not params.tip_out_of_view or vmin > lo_v:  # a tip leaves an upright camera's view at the top
                 out[slot] = rejected(stem_id, "touches_border")
                 continue
-            border = (us == 0) | (vs == 0) | (us == W - 1) | (vs == H - 1)  # which end: decided at the top
+            border = (us <= lo_u) | (vs <= lo_v) | (us >= hi_u) | (vs >= hi_v)  # which end: decided at the top
         if not plane_ok:
             out[slot] = rejected(stem_id, "no_soil_plane")
             continue
