@@ -11,7 +11,15 @@ import numpy as np
 import pytest
 
 from ys3am_edge.config import Config
-from ys3am_edge.eval.harvest import TruthSpear, run, score_target, spear_of_instances, summarise, why_missed
+from ys3am_edge.eval.harvest import (
+    TruthSpear,
+    on_mother_stalk,
+    run,
+    score_target,
+    spear_of_instances,
+    summarise,
+    why_missed,
+)
 from ys3am_edge.harvest.instance import Instance
 from ys3am_edge.types import Detection
 
@@ -46,6 +54,22 @@ def test_a_target_on_a_too_short_spear_is_immature_and_off_the_cut_point_is_wron
     assert v.kind == "wrong_spear" and v.spear_id == 1
     # the same place counts as true when the grade's minimum makes no spear too short and it is within 10 mm
     assert score_target([0.40, 0.0, -0.575], SPEARS, 0.05).kind == "true"
+
+
+def test_a_false_target_on_a_mother_stalk_is_counted_apart_from_its_kind():
+    stalk = np.array([[0.30, 0.05, -0.6], [0.32, 0.05, 0.9]])  # 50 mm beside spears 1 and 3, 1.5 m tall
+    p = [0.30, 0.052, -0.57]
+    assert score_target(p, SPEARS, 0.14).kind == "not_a_spear"
+    assert on_mother_stalk(p, [stalk], SPEARS)
+    assert not on_mother_stalk([0.30, 0.05, -0.55], [], SPEARS)  # no stalk in the frame
+    # between a spear and a stalk, nearer the spear: the spear's
+    assert not on_mother_stalk([0.30, 0.02, -0.57], [stalk], SPEARS)
+    assert not on_mother_stalk([0.30, 0.10, -0.57], [stalk], SPEARS, tol_m=0.03)  # 48 mm from it
+    rows = [{"sequence": 0, "spear_id": None, "kind": "not_a_spear", "error_m": None, "on_mother_stalk": True},
+            {"sequence": 0, "spear_id": 2, "kind": "immature", "error_m": 0.01, "on_mother_stalk": True},
+            {"sequence": 0, "spear_id": None, "kind": "not_a_spear", "error_m": None, "on_mother_stalk": False},
+            {"sequence": 0, "spear_id": 1, "kind": "true", "error_m": 0.002}]
+    assert summarise(rows, [{1}], 1, 10)["false_on_mother_stalks"] == 2
 
 
 def test_the_summary_counts_duplicates_and_false_cuts():

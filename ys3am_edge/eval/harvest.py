@@ -73,6 +73,17 @@ def distance_to_polyline(p, poly) -> float:
     return float(np.min(np.linalg.norm(a + t[:, None] * ab - p, axis=1)))
 
 
+def on_mother_stalk(p, stalks: list[np.ndarray], spears: list[TruthSpear],
+                    tol_m: float = SPEAR_TOLERANCE_M) -> bool:
+    """A target within `tol_m` of a mother stalk's line (base to top, robot frame) and nearer to it
+    than to any spear's axis: the false alarm a grower fears most (a cut stalk costs next year's
+    yield), counted apart from the kind, which only speaks of spears."""
+    p = np.asarray(p, float)
+    d = min((distance_to_polyline(p, s) for s in stalks), default=math.inf)
+    ds = min((distance_to_polyline(p, s.axis) for s in spears), default=math.inf)
+    return d <= tol_m and d < ds
+
+
 def score_target(p, spears: list[TruthSpear], min_length_m: float, true_tol_m: float = TRUE_TOLERANCE_M,
                  spear_tol_m: float = SPEAR_TOLERANCE_M) -> Verdict:
     """`true`: within `true_tol_m` of the true cut point of a spear at least `min_length_m` long
@@ -103,7 +114,7 @@ def summarise(targets: list[dict], harvestable: list[set], sequences: int, frame
     duplicate."""
     counts = {k: 0 for k in KINDS}
     seen: set = set()
-    duplicates = false_cuts = 0
+    duplicates = false_cuts = on_stalks = 0
     true_spears: set = set()
     errors, errors_true = [], []
     for t in targets:
@@ -114,6 +125,7 @@ def summarise(targets: list[dict], harvestable: list[set], sequences: int, frame
             seen.add(key)
         duplicates += dup
         false_cuts += dup or t["kind"] != "true"
+        on_stalks += t["kind"] != "true" and bool(t.get("on_mother_stalk"))
         if t["kind"] == "true" and not dup:
             true_spears.add(key)
         if t["error_m"] is not None:
@@ -130,6 +142,7 @@ def summarise(targets: list[dict], harvestable: list[set], sequences: int, frame
     return {"sequences": sequences, "frames": frames, "harvestable": n_harv, "targets": n,
             "true_targets": counts["true"], "wrong_spear": counts["wrong_spear"], "immature": counts["immature"],
             "not_a_spear": counts["not_a_spear"], "duplicates": duplicates,
+            "false_on_mother_stalks": on_stalks,
             "false_cut_rate": round(false_cuts / n, 4) if n else 0.0,
             "harvest_recall": round(hit / n_harv, 4) if n_harv else None,
             "cut_error_mm": {"p50": pct(errors, 50), "p95": pct(errors, 95)},
@@ -176,6 +189,12 @@ def eval_workspace(ws_cfg, seq):
     shift = look - 0.5 * (ws_cfg.x_min_m + ws_cfg.x_max_m)
     return Workspace(ws_cfg.x_min_m + shift, ws_cfg.x_max_m + shift, ws_cfg.y_min_m, ws_cfg.y_max_m,
                      ws_cfg.z_min_m, ws_cfg.z_max_m)
+
+
+def _truth_stalks(truth: dict, rot: np.ndarray) -> list[np.ndarray]:
+    """Each mother stalk of the frame's truth as a (2, 3) line, base to top, robot frame."""
+    return [np.stack([rot @ np.asarray(n["base_m"]), rot @ np.asarray(n["top_m"])])
+            for n in truth.get("negatives", [])]
 
 
 def _truth_spears(truth: dict, rot: np.ndarray) -> list[TruthSpear]:
@@ -362,11 +381,13 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
                         verified += not p.seen_again
                         not_verified += p.seen_again
                 spears = _truth_spears(truth, rot)
+                stalks = _truth_stalks(truth, rot)
                 for target, outcome in ((a.target, a.outcome) for a in arrived):
                     if outcome.attempts == 0:
                         continue
                     v = score_target(target.position_m, spears, grade.min_length_m)
                     row = {"sequence": q, "frame": k, "kind": v.kind, "spear_id": v.spear_id, "error_m": v.error_m,
+                           "on_mother_stalk": v.kind != "true" and on_mother_stalk(target.position_m, stalks, spears),
                            "status": outcome.status, "position_m": [round(x, 4) for x in target.position_m],
                            "track_id": target.extras.get("track_id"), "tip_seen": target.extras.get("tip_seen"),
                            "score": round(float(target.confidence), 3), "length_m": round(float(target.length_m), 4),
@@ -525,6 +546,7 @@ def write_report(out: Path, res: dict, detail: dict, command: str) -> list[Path]
              "| figure | value |", "|---|---|"]
     for k in ("harvestable", "targets", "true_targets", "wrong_spear", "immature", "not_a_spear", "duplicates"):
         lines.append(f"| {k} | {res[k]} |")
+    lines.append(f"| false targets on a mother stalk (of any kind above) | {res.get('false_on_mother_stalks', 0)} |")
     lines += [f"| false_cut_rate | {fmt(res['false_cut_rate'])} |",
               f"| harvest_recall | {fmt(res['harvest_recall'])} |",
               f"| cut error p50 / p95 (mm), targets on a spear | {res['cut_error_mm']['p50']} / "
