@@ -133,3 +133,15 @@ def test_train_negatives_cli_and_training_with_them(tmp_path, capsys):
     assert main(["train", "detector", "--data", str(other), "--epochs", "1", "--out", str(tmp_path / "r2"),
                  "--size", "64", "--max-steps", "1", "--negatives", str(tmp_path / "n.json")]) == 2
     assert "names no image" in capsys.readouterr().err
+
+
+def test_a_paste_folder_whose_manifest_is_damaged_is_a_clear_error(tmp_path):
+    (tmp_path / "p" / "images").mkdir(parents=True)
+    import cv2
+
+    cv2.imwrite(str(tmp_path / "p" / "images" / "000000.png"), np.zeros((8, 8, 3), np.uint8))
+    (tmp_path / "p" / "manifest.json").write_text("{ half a manifest")
+    with pytest.raises(UserError, match="manifest.json: not a readable JSON"):
+        collect_negatives(str(tmp_path / "p"), tmp_path / "n.json")
+    (tmp_path / "p" / "manifest.json").write_text('{"generator": "something else"}')  # not a paste output
+    assert collect_negatives(str(tmp_path / "p"), tmp_path / "n.json")["with_negatives"] == 0

@@ -179,7 +179,7 @@ class GeometryConfig:
     border_margin: float = _f(0.025, "a mask within this fraction of its longer side (at least 2 px) of an image "
                               "edge counts as on the border: the segmenter draws each mask on its box's crop resampled "
                               "to 64 px, so the mask's edge is uncertain by about 1.5 crop pixels; masks of mother "
-                              "stalks that run out of the image stopped 3-6 px short of the edge and were sent as "
+                              "stalks that run out of the image stopped 3-7 px short of the edge and were sent as "
                               "spears (0: only pixels on the edge count)", range=(0.0, 0.2))
 
 

@@ -1,7 +1,7 @@
 """Explicit negatives for detector training: the simulator's mother stalks as boxes.
 
 A mother stalk (last year's fern-like plant) is the detector's main false alarm in the field and the
-cause of every false cut target measured in `eval harvest`. Left unlabelled it is ordinary
+cause of half or more of the false cut targets measured in `eval harvest`. Left unlabelled it is ordinary
 background, and focal loss spends little on it once most background is easy. The simulator knows
 each stalk's pixels (`frames/NNNNNN.negatives.png`), so training can weight the background loss on
 them (`train detector --negatives FILE --negative-weight W`).
@@ -24,6 +24,7 @@ import numpy as np
 from ys3am_edge.data import read_any
 from ys3am_edge.errors import UserError
 from ys3am_edge.progress import Progress
+from ys3am_edge.sim.paste import GENERATOR as PASTE_GENERATOR
 
 STRIP_PX = 16  # two detector cells (stride 8): fine enough to follow a leaning stalk
 MIN_PIXELS = 8  # a strip with fewer stalk pixels is noise at the edge of a frond
@@ -49,25 +50,33 @@ def negative_strips(negatives: np.ndarray, strip: int = STRIP_PX, min_pixels: in
     return np.stack([x0, y0, x1 + 1, y1 + 1], axis=1)[ok].astype(np.float32)
 
 
-def _negatives_file(image: Path, manifests: dict) -> Path | None:
+def _negatives_file(image: Path, paste_frames: dict) -> Path | None:
     """The negatives PNG of a dataset image: a `sim render` output's yolo/images/NNNNNN.png maps to
-    frames/NNNNNN.negatives.png; a `sim paste` output's image to its simulated frame's negatives."""
+    frames/NNNNNN.negatives.png; a `sim paste` output's image to its simulated frame's negatives.
+    `paste_frames` caches, per dataset folder, image name -> that PNG ({} for other folders)."""
     frames = image.parent.parent.parent / "frames"
     if image.parent.name == "images" and image.parent.parent.name == "yolo" and frames.is_dir():
         return frames / f"{image.stem}.negatives.png"
     root = image.parent.parent
-    if root not in manifests:
-        path = root / "manifest.json"
-        manifests[root] = json.loads(path.read_text()) if path.is_file() else {}
-    m = manifests[root]
-    if m.get("generator") != "ys3am-edge sim paste":
-        return None
-    if "_by_image" not in m:
-        m["_by_image"] = {r["image"]: r["sim_frame"] for r in m.get("images", [])}
-    frame = m["_by_image"].get(f"images/{image.name}")
-    if frame is None:
-        return None
-    return Path(m["sim"]) / frame.replace(".color.png", ".negatives.png")
+    if root not in paste_frames:
+        paste_frames[root] = _paste_negatives(root / "manifest.json")
+    return paste_frames[root].get(image.name)
+
+
+def _paste_negatives(manifest: Path) -> dict[str, Path]:
+    """Image name -> its simulated frame's negatives PNG, from a `sim paste` manifest; {} when the
+    folder has no such manifest (a real data set)."""
+    if not manifest.is_file():
+        return {}
+    try:
+        m = json.loads(manifest.read_text())
+    except (OSError, ValueError) as err:
+        raise UserError(f"{manifest}: not a readable JSON file ({err})") from None
+    if not isinstance(m, dict) or m.get("generator") != PASTE_GENERATOR:
+        return {}
+    sim = Path(m["sim"])
+    return {Path(r["image"]).name: sim / r["sim_frame"].replace(".color.png", ".negatives.png")
+            for r in m.get("images", [])}
 
 
 def collect_negatives(data: str, out: Path, strip: int = STRIP_PX) -> dict:
@@ -76,12 +85,12 @@ def collect_negatives(data: str, out: Path, strip: int = STRIP_PX) -> dict:
     Images of real data sets have none and are skipped."""
     ds = read_any(data)
     boxes: dict[str, list] = {}
-    manifests: dict = {}
+    paste_frames: dict = {}
     n_boxes = n_frames = 0
     prog = Progress(len(ds.samples), "negatives", "images")
     for s in ds.samples:
         prog.update()
-        f = _negatives_file(Path(s.image), manifests)
+        f = _negatives_file(Path(s.image), paste_frames)
         if f is None or not f.is_file():
             continue
         neg = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
