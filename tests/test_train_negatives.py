@@ -96,7 +96,7 @@ def test_loader_carries_negatives_through_flip_zoom_and_mosaic(tmp_path):
     key = str(samples[0].image)
     labels = TeacherLabels(negatives={key: [[0.5, 0.1, 0.52, 0.9]]})
     cfg = TrainConfig(size=64, mosaic=0.0)
-    x, b, g, n = _load(samples, 0, cfg, random.Random(0), False, labels)
+    x, b, g, n, _ = _load(samples, 0, cfg, random.Random(0), False, labels)
     assert len(b) == 0 and len(g) == 0 and len(n) == 1
     # letterboxed: 200 px -> 64, the stalk at x 100-104 -> ~32-33, rows 10-90 -> 16+3.2 .. 16+28.8
     assert n[0] == pytest.approx([32, 19.2, 33.28, 44.8], abs=0.1)
@@ -105,7 +105,7 @@ def test_loader_carries_negatives_through_flip_zoom_and_mosaic(tmp_path):
     assert col[int(n[0][1]) + 1:int(n[0][3]) - 1].max(axis=1).min() > 0.9  # in every row
     for seed in range(20):  # augmented (flip, zoom) and mosaic views keep the box on the stalk
         cfg = TrainConfig(size=64, mosaic=0.5)
-        x, b, g, n = _load(samples, 0, cfg, random.Random(seed), True, labels)
+        x, b, g, n, _ = _load(samples, 0, cfg, random.Random(seed), True, labels)
         for x0, y0, x1, y1 in n:
             xi0, xi1 = int(np.floor(x0)), int(np.ceil(x1))
             yi0, yi1 = int(np.ceil(y0)), int(np.floor(y1))
@@ -145,3 +145,104 @@ def test_a_paste_folder_whose_manifest_is_damaged_is_a_clear_error(tmp_path):
         collect_negatives(str(tmp_path / "p"), tmp_path / "n.json")
     (tmp_path / "p" / "manifest.json").write_text('{"generator": "something else"}')  # not a paste output
     assert collect_negatives(str(tmp_path / "p"), tmp_path / "n.json")["with_negatives"] == 0
+
+
+def test_stalk_class_targets_are_the_negatives_and_unknown_on_real_photos():
+    pytest.importorskip("torch", reason="torch (the `train` extra) is not installed")
+    from ys3am_edge.train.detector import build_targets
+
+    gt = [np.array([[8, 8, 24, 60]], np.float32), np.array([[8, 8, 24, 60]], np.float32)]
+    neg = [np.array([[40, 20, 56, 60]], np.float32), np.zeros((0, 4), np.float32)]
+    unknown = [np.zeros((0, 4), np.float32), np.array([[0, 0, 64, 64]], np.float32)]  # image 2: a real photo
+    cls_t, box_t, w = build_targets(gt, 64, negatives=neg, negative_weight=1.0, stalk_class=True,
+                                    stalk_unknown=unknown)
+    assert cls_t.shape == (2, 2, 64) and w.shape == (2, 2, 64)
+    c, ww = cls_t.numpy().reshape(2, 2, 8, 8), w.numpy().reshape(2, 2, 8, 8)
+    assert c[0, 1, 5, 6] == 1 and c[0, 0, 5, 6] == 0  # on the stalk: a stalk, not a spear
+    assert c[0, 0, 4, 2] == 1 and c[0, 1, 4, 2] == 0  # on the spear: a spear, not a stalk
+    assert box_t.numpy().reshape(2, 8, 8, 4)[0, 5, 6].tolist() == [40, 20, 56, 60]  # the stalk's box
+    assert ww[0, 0, 5, 6] == 1  # weight 1: the spear channel sees the stalk as plain background
+    assert (ww[1, 1] == 0).all() and (ww[1, 0] == 1).all()  # nobody marked the real photo's stalks
+    assert (ww[0, 1] == 1).all()
+    one, _, _ = build_targets(gt, 64, negatives=neg)  # without the class: one channel, as before
+    assert one.shape == (2, 1, 64) and (one.numpy()[:, 0] == c[:, 0].reshape(2, 64)).all()
+
+
+def test_stalk_positives_do_not_dilute_the_spear_loss():
+    torch = pytest.importorskip("torch", reason="torch (the `train` extra) is not installed")
+    from ys3am_edge.train.detector import build_targets, detector_loss
+
+    gt = [np.array([[8, 8, 24, 60]], np.float32)]
+    many = [np.array([[x, y, x + 4, y + 8] for x in range(32, 64, 8) for y in range(0, 64, 8)], np.float32)]
+    cls2, box2, w2 = build_targets(gt, 64, negatives=many, negative_weight=1.0, stalk_class=True)
+    cls1, box1, w1 = build_targets(gt, 64, negatives=many, negative_weight=1.0)
+    assert cls2[:, 1].sum() >= 3 * cls2[:, 0].sum()  # far more stalk cells than spear cells
+    g = torch.Generator().manual_seed(0)
+    logits = torch.randn(1, 2, 8, 8, generator=g)
+    ltrb = torch.rand(1, 4, 8, 8, generator=g) * 20 + 1
+    w2[:, 1] = 0  # the stalk channel silenced: the spear's share must be what a 1-class head gets
+    _, lc2, _ = detector_loss(logits, ltrb, cls2, box2, w2)
+    _, lc1, _ = detector_loss(logits[:, :1], ltrb, cls1, box1, w1)
+    assert lc2 == pytest.approx(lc1, rel=1e-6)
+
+
+def test_a_spear_checkpoint_grows_a_stalk_class_keeping_its_spear_row():
+    torch = pytest.importorskip("torch", reason="torch (the `train` extra) is not installed")
+    from ys3am_edge.train.model import build_detector, load_head_weights
+
+    one = build_detector("lite", 0.25)
+    two = build_detector("lite", 0.25, num_classes=2)
+    fresh_row = two.cls.weight[1].detach().clone()
+    load_head_weights(two, one.state_dict())
+    assert torch.equal(two.cls.weight[0], one.cls.weight[0]) and torch.equal(two.cls.bias[:1], one.cls.bias)
+    assert torch.equal(two.cls.weight[1], fresh_row)
+    assert torch.equal(two.box.weight, one.box.weight)
+
+
+def test_loader_marks_stalks_unknown_only_on_images_without_negatives(tmp_path):
+    pytest.importorskip("torch", reason="torch (the `train` extra) is not installed")
+    import cv2
+
+    from ys3am_edge.data import read_any
+    from ys3am_edge.train.detector import TeacherLabels, TrainConfig, _load
+
+    (tmp_path / "d" / "images").mkdir(parents=True)
+    for name in ("a.png", "b.png"):
+        cv2.imwrite(str(tmp_path / "d" / "images" / name), np.full((100, 200, 3), 40, np.uint8))
+    samples = read_any(str(tmp_path / "d")).samples
+    labels = TeacherLabels(negatives={str(samples[0].image): [[0.5, 0.1, 0.52, 0.9]]})
+    cfg = TrainConfig(size=64, mosaic=0.0)
+    assert len(_load(samples, 0, cfg, random.Random(0), False, labels)[4]) == 0
+    u = _load(samples, 1, cfg, random.Random(0), False, labels)[4]
+    assert u.tolist() == [[0, 16, 64, 48]]  # the whole picture, letterboxed (200 x 100 -> 64 x 32)
+
+
+def test_stalk_class_trains_exports_and_the_runtime_returns_spears_only(tmp_path, capsys):
+    pytest.importorskip("torch", reason="torch (the `train` extra) is not installed")
+    import cv2
+
+    from ys3am_edge.perception.detector import Detector
+
+    sim = tmp_path / "sim"
+    assert main(["sim", "render", "--count", "3", "--seed", "6", "--out", str(sim), "--workers", "1"]) == 0
+    assert main(["train", "negatives", "--data", str(sim / "yolo"), "--out", str(tmp_path / "n.json")]) == 0
+    out = tmp_path / "run"
+    capsys.readouterr()
+    assert main(["train", "detector", "--data", str(sim / "yolo"), "--epochs", "1", "--out", str(out), "--size", "64",
+                 "--max-steps", "1", "--stalk-class"]) == 2
+    assert "--stalk-class needs --negatives" in capsys.readouterr().err
+    assert main(["train", "detector", "--data", str(sim / "yolo"), "--epochs", "1", "--out", str(out), "--size", "64",
+                 "--arch", "lite", "--batch", "2", "--max-steps", "1", "--negatives", str(tmp_path / "n.json"),
+                 "--stalk-class"]) == 0
+    stem = tmp_path / "m" / "two"
+    assert main(["export", "detector", "--checkpoint", str(out / "best.pt"), "--out", str(stem),
+                 "--calib", str(sim / "yolo"), "--calib-images", "2"]) == 0
+    card = json.loads((tmp_path / "m" / "two-int8.json").read_text())
+    assert card["classes"] == ["asparagus_spear", "mother_stalk"]
+    det = Detector.open(tmp_path / "m" / "two-fp32.onnx", conf=1e-4)
+    rgb = cv2.cvtColor(cv2.imread(str(sim / "yolo" / "images" / "000000.png")), cv2.COLOR_BGR2RGB)
+    every = det.detect_all(rgb)
+    assert {d.class_id for d in every} == {0, 1}  # an untrained head scores both above 1e-4
+    spears = det(rgb)
+    assert spears and all(d.class_id == 0 for d in spears)
+    assert len(spears) == sum(d.class_id == 0 for d in every)

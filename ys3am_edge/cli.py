@@ -262,6 +262,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "simulator's mother stalks, their background loss weighted by --negative-weight")
     td.add_argument("--negative-weight", type=_float_in(1.0, 100.0), default=4.0,
                     help="background loss on a negative's cells, times (default 4; needs --negatives)")
+    td.add_argument("--stalk-class", action="store_true",
+                    help="a second head class, mother_stalk, learnt from --negatives (the head says what it "
+                    "sees; the runtime drops those boxes and cuts spears only)")
 
     tn = tsub.add_parser("negatives", help="the simulator's mother stalks of --data as boxes for `train "
                          "detector --negatives` (no torch needed)")
@@ -530,7 +533,8 @@ def _cmd_train(args) -> int:
     cfg = TrainConfig(size=args.size, epochs=args.epochs, batch=args.batch, seed=args.seed, max_steps=args.max_steps,
                       lr=args.lr, init=str(args.init) if args.init else "", act=args.act, arch=args.arch,
                       freeze_blocks=args.freeze_blocks, mosaic=args.mosaic, ignore=str(args.ignore or ""),
-                      negatives=str(args.negatives or ""), negative_weight=args.negative_weight)
+                      negatives=str(args.negatives or ""), negative_weight=args.negative_weight,
+                      stalk_class=args.stalk_class)
     if args.size % 32:
         raise UserError(f"train: --size {args.size} must be a multiple of 32")
     report = train_detector(args.data, args.out, cfg, resume=not args.no_resume)

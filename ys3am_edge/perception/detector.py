@@ -1,7 +1,9 @@
 """Spear detector on ONNX Runtime: letterbox, run, decode, NMS, back to image pixels.
 
 Our own exported models and external YOLO exports (v5/v7 and v8/11 layouts) run through the same
-class; the layout is recognised from the output shape.
+class; the layout is recognised from the output shape. A model whose card names its classes may
+have classes besides `asparagus_spear` (ours: `mother_stalk`, the field's main false alarm): the
+detector returns spears only, and `detect_all` every class. Without a card every class is a spear.
 """
 
 from __future__ import annotations
@@ -14,6 +16,8 @@ from ys3am_edge.perception.postprocess import decode, fit_height, letterbox
 from ys3am_edge.perception.session import Session, open_session
 from ys3am_edge.types import Detection
 
+SPEAR_CLASS = "asparagus_spear"
+
 
 class Detector:
     def __init__(self, session: Session, conf: float = 0.25, iou: float = 0.5):
@@ -25,6 +29,9 @@ class Detector:
         self.height = None if free else int(session.input_shape[-2])
         self.conf = conf
         self.iou = iou
+        classes = (session.card or {}).get("classes") or []
+        self.spear_classes = ({i for i, c in enumerate(classes) if c == SPEAR_CLASS}
+                              if SPEAR_CLASS in classes else None)  # None: every class is a spear
 
     @classmethod
     def open(cls, model: Path, provider: str = "cpu", threads: int = 2, require_card: bool = True,
@@ -36,6 +43,12 @@ class Detector:
         return 1, 3, self.height or fit_height(hw, self.size), self.size
 
     def __call__(self, rgb: np.ndarray) -> list[Detection]:
+        """The spears in an RGB frame, in image pixels."""
+        dets = self.detect_all(rgb)
+        return dets if self.spear_classes is None else [d for d in dets if d.class_id in self.spear_classes]
+
+    def detect_all(self, rgb: np.ndarray) -> list[Detection]:
+        """Every class the model knows (spears and, for a two-class model, mother stalks)."""
         x, lb = letterbox(rgb, self.size, self.height or fit_height(rgb.shape[:2], self.size))
         out = self.session.run(x)[0]
         boxes, scores, classes = decode(out, self.conf, self.iou)

@@ -24,7 +24,7 @@ from ys3am_edge.errors import UserError
 from ys3am_edge.perception.postprocess import decode, letterbox
 from ys3am_edge.progress import Progress
 from ys3am_edge.train.checkpoint import resume_state, save_atomic
-from ys3am_edge.train.model import ExportHead, YS3AMLite, build_detector
+from ys3am_edge.train.model import ExportHead, YS3AMLite, build_detector, load_head_weights
 from ys3am_edge.train.negatives import read_negatives
 from ys3am_edge.train.prefetch import prefetch
 
@@ -51,6 +51,7 @@ class TrainConfig:
     ignore: str = ""  # JSON from `train ignore-regions`: "regions" get no loss, "pseudo" boxes are positives
     negatives: str = ""  # JSON from `train negatives`: the simulator's mother stalks, background weighted more
     negative_weight: float = 4.0  # the background loss on a negative's cells, times (with --negatives)
+    stalk_class: bool = False  # a second head class, mother_stalk, trained on the negatives (with --negatives)
 
 
 def _hsv_flip(rgb: np.ndarray, boxes: np.ndarray, rng: random.Random) -> tuple[np.ndarray, np.ndarray]:
@@ -72,7 +73,8 @@ def _read(sample: Sample):
 
 def _one(sample: Sample, size: int, rng: random.Random, augment: bool, ignore: TeacherLabels):
     """One letterboxed uint8 image (size x size x 3), its boxes (labels, then the teacher's pseudo
-    labels), ignore boxes and negative boxes in its pixels."""
+    labels), ignore boxes, negative boxes and, for an image with no negatives (a real photo: nobody
+    marked its stalks), the whole image as a box where a stalk is unknown, in its pixels."""
     rgb = _read(sample)
     if rgb is None:
         return None
@@ -82,46 +84,48 @@ def _one(sample: Sample, size: int, rng: random.Random, augment: bool, ignore: T
     boxes = boxes * [w, h, w, h]
     ign = np.array(ignore.regions.get(key, []), np.float32).reshape(-1, 4) * [w, h, w, h]
     neg = np.array(ignore.negatives.get(key, []), np.float32).reshape(-1, 4) * [w, h, w, h]
-    n, m = len(boxes), len(boxes) + len(ign)
-    allb = np.concatenate([boxes, ign, neg])
+    unknown = np.zeros((0, 4), np.float32) if key in ignore.negatives else np.array([[0, 0, w, h]], np.float32)
+    ends = np.cumsum([len(boxes), len(ign), len(neg)])
+    allb = np.concatenate([boxes, ign, neg, unknown])
     if augment:
         rgb, allb = _hsv_flip(rgb, allb, rng)
     x, lb = letterbox(rgb, size)
     img = (x[0].transpose(1, 2, 0) * 255).round().astype(np.uint8)
     allb = allb * lb.scale + [lb.pad_x, lb.pad_y, lb.pad_x, lb.pad_y]
-    return img, allb[:n], allb[n:m], allb[m:]
+    return (img, *np.split(allb, ends))
 
 
 def _load(samples: list[Sample], j: int, cfg: TrainConfig, rng: random.Random, augment: bool,
           ignore: TeacherLabels):
     """The training view of sample j: zoomed, sometimes a mosaic of it and three random others.
-    Returns (CHW float32 in [0, 1], boxes (K,4), ignore boxes (M,4), negative boxes (L,4)) in input
-    pixels, or None."""
+    Returns (CHW float32 in [0, 1], boxes (K,4), ignore boxes (M,4), negative boxes (L,4), boxes
+    where a stalk is unknown (U,4)) in input pixels, or None."""
     size = cfg.size
     if augment and cfg.mosaic > 0 and rng.random() < cfg.mosaic and size % 2 == 0:
         half = size // 2
         canvas = np.full((size, size, 3), 114, np.uint8)
-        boxes, ign, neg = [], [], []
+        boxes, ign, neg, unk = [], [], [], []
         picks = [j] + [rng.randrange(len(samples)) for _ in range(3)]
         for k, (oy, ox) in zip(picks, ((0, 0), (0, half), (half, 0), (half, half))):
             got = _one(samples[k], half, rng, True, ignore)
             if got is None:
                 continue
-            img, (b, g, ng), cut = _zoom(got[0], got[1:], rng, 0.8, 1.2)
+            img, (b, g, ng, u), cut = _zoom(got[0], got[1:], rng, 0.8, 1.2)
             canvas[oy:oy + half, ox:ox + half] = img
             off = np.array([ox, oy, ox, oy], np.float32)
             boxes.append(b + off)
             ign += [g + off, cut + off]
             neg.append(ng + off)
-        return (canvas.transpose(2, 0, 1).astype(np.float32) / 255.0, _cat(boxes), _cat(ign), _cat(neg))
+            unk.append(u + off)
+        return (canvas.transpose(2, 0, 1).astype(np.float32) / 255.0, _cat(boxes), _cat(ign), _cat(neg), _cat(unk))
     got = _one(samples[j], size, rng, augment, ignore)
     if got is None:
         return None
-    img, b, g, ng = got
+    img, b, g, ng, u = got
     if augment:
-        img, (b, g, ng), cut = _zoom(img, (b, g, ng), rng, *cfg.scale)
+        img, (b, g, ng, u), cut = _zoom(img, (b, g, ng, u), rng, *cfg.scale)
         g = np.concatenate([g, cut])
-    return img.transpose(2, 0, 1).astype(np.float32) / 255.0, b, g, ng
+    return img.transpose(2, 0, 1).astype(np.float32) / 255.0, b, g, ng, u
 
 
 def _cat(parts: list[np.ndarray]) -> np.ndarray:
@@ -157,46 +161,63 @@ def _zoom(img, groups, rng, lo, hi):
 
 def build_targets(boxes: list[np.ndarray], size: int, stride: int = YS3AMLite.STRIDE,
                   ignore: list[np.ndarray] | None = None, negatives: list[np.ndarray] | None = None,
-                  negative_weight: float = 1.0):
-    """Per image: cls target (H*W,) in {0,1}, the GT box (H*W,4) of each positive cell, and the
-    classification weight (H*W,): 0 on non-positive cells whose centre lies in an ignore box (an
-    unlabelled spear a teacher found, a spear cut off by the crop), `negative_weight` on those in a
-    negative box (a mother stalk the simulator knows; it overrides an ignore box: the truth knows
-    better than a teacher), else 1. A cell is positive when
+                  negative_weight: float = 1.0, stalk_class: bool = False,
+                  stalk_unknown: list[np.ndarray] | None = None):
+    """Per image: cls target (C, H*W) in {0,1}, the GT box (H*W,4) of each positive cell, and the
+    classification weight (C, H*W). C is 1 (spear), or 2 with `stalk_class` (spear, mother stalk).
+
+    Spear channel: weight 0 on non-positive cells whose centre lies in an ignore box (an unlabelled
+    spear a teacher found, a spear cut off by the crop), `negative_weight` on those in a negative box
+    (a mother stalk the simulator knows; it overrides an ignore box: the truth knows better than a
+    teacher), else 1. Stalk channel: the negative boxes are its positives, assigned like spears;
+    weight 0 where a stalk is unknown (`stalk_unknown`: real photos), else 1. A cell is positive when
     its centre lies inside a box and near its centre (1.5 strides, or 40 % of the box's extent if
-    larger); overlapping boxes go to the smaller one."""
+    larger); overlapping boxes go to the smaller one; a cell positive for both regresses the spear."""
     g = size // stride
     c = (np.arange(g) + 0.5) * stride
     gx, gy = np.meshgrid(c, c)
     gx, gy = gx.reshape(-1), gy.reshape(-1)
-    cls_t = np.zeros((len(boxes), g * g), np.float32)
+    nc = 2 if stalk_class else 1
+    cls_t = np.zeros((len(boxes), nc, g * g), np.float32)
     box_t = np.zeros((len(boxes), g * g, 4), np.float32)
-    weight = np.ones((len(boxes), g * g), np.float32)
+    weight = np.ones((len(boxes), nc, g * g), np.float32)
     for i, ig in enumerate(ignore or []):
         if len(ig):
-            weight[i, _cells_in(gx, gy, ig)] = 0.0
+            weight[i, 0, _cells_in(gx, gy, ig)] = 0.0
     for i, ng in enumerate(negatives or []):
         if len(ng):
-            weight[i, _cells_in(gx, gy, ng)] = negative_weight
+            weight[i, 0, _cells_in(gx, gy, ng)] = negative_weight
+    if stalk_class:
+        for i, u in enumerate(stalk_unknown or []):
+            if len(u):
+                weight[i, 1, _cells_in(gx, gy, u)] = 0.0
+        for i, ng in enumerate(negatives or []):
+            _assign(cls_t[i, 1], box_t[i], ng, gx, gy, stride)
     for i, b in enumerate(boxes):
-        if len(b) == 0:
-            continue
-        cx, cy = (b[:, 0] + b[:, 2]) / 2, (b[:, 1] + b[:, 3]) / 2
-        w, h = b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]
-        inside = (gx[:, None] > b[:, 0]) & (gx[:, None] < b[:, 2]) & (gy[:, None] > b[:, 1]) & (gy[:, None] < b[:, 3])
-        near = (np.abs(gx[:, None] - cx) < np.maximum(1.5 * stride, 0.4 * w)) & \
-            (np.abs(gy[:, None] - cy) < np.maximum(1.5 * stride, 0.4 * h))
-        # Very thin boxes may hold no cell centre: take the nearest cell to their centre instead.
-        ok = inside & near
-        for j in np.nonzero(~ok.any(axis=0))[0]:
-            ok[np.argmin((gx - cx[j]) ** 2 + (gy - cy[j]) ** 2), j] = True
-        area = np.where(ok, (w * h)[None, :], np.inf)
-        best = np.argmin(area, axis=1)
-        pos = np.isfinite(area[np.arange(len(gx)), best])
-        cls_t[i, pos] = 1.0
-        box_t[i, pos] = b[best[pos]]
+        _assign(cls_t[i, 0], box_t[i], b, gx, gy, stride)
     weight[cls_t > 0] = 1.0
     return torch.from_numpy(cls_t), torch.from_numpy(box_t), torch.from_numpy(weight)
+
+
+def _assign(cls_t: np.ndarray, box_t: np.ndarray, b: np.ndarray, gx: np.ndarray, gy: np.ndarray,
+            stride: int) -> None:
+    """Mark the positive cells of boxes `b` in `cls_t` (H*W,) and write their boxes into `box_t`."""
+    if len(b) == 0:
+        return
+    cx, cy = (b[:, 0] + b[:, 2]) / 2, (b[:, 1] + b[:, 3]) / 2
+    w, h = b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]
+    inside = (gx[:, None] > b[:, 0]) & (gx[:, None] < b[:, 2]) & (gy[:, None] > b[:, 1]) & (gy[:, None] < b[:, 3])
+    near = (np.abs(gx[:, None] - cx) < np.maximum(1.5 * stride, 0.4 * w)) & \
+        (np.abs(gy[:, None] - cy) < np.maximum(1.5 * stride, 0.4 * h))
+    # Very thin boxes may hold no cell centre: take the nearest cell to their centre instead.
+    ok = inside & near
+    for j in np.nonzero(~ok.any(axis=0))[0]:
+        ok[np.argmin((gx - cx[j]) ** 2 + (gy - cy[j]) ** 2), j] = True
+    area = np.where(ok, (w * h)[None, :], np.inf)
+    best = np.argmin(area, axis=1)
+    pos = np.isfinite(area[np.arange(len(gx)), best])
+    cls_t[pos] = 1.0
+    box_t[pos] = b[best[pos]]
 
 
 def _cells_in(gx: np.ndarray, gy: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -218,25 +239,39 @@ def _giou(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     return iou - (enc - union) / enc
 
 
+STALK_BOX_WEIGHT = 0.25  # a stalk box only has to say where the stalk is; a spear's box is cut from
+
+
 def detector_loss(logits, ltrb, cls_t, box_t, weight=None, stride: int = YS3AMLite.STRIDE):
-    n, _, h, w = logits.shape
-    lg = logits.reshape(n, -1)
+    """Focal classification loss, each class normalised by its own positives (a frame holds tens of
+    stalk strips and a few spears: stalks must not drown the spears), plus GIoU on positive cells'
+    boxes (spear cells, and stalk-only cells at STALK_BOX_WEIGHT)."""
+    n, c, h, w = logits.shape
+    lg = logits.reshape(n, c, -1)
+    if cls_t.dim() == 2:  # (N, H*W): one class
+        cls_t = cls_t[:, None]
+        weight = None if weight is None else weight.reshape(n, 1, -1)
     p = torch.sigmoid(lg)
     ce = F.binary_cross_entropy_with_logits(lg, cls_t, reduction="none")
     pt = p * cls_t + (1 - p) * (1 - cls_t)
     focal = ce * (1 - pt) ** 2 * (0.25 * cls_t + 0.75 * (1 - cls_t))
     if weight is not None:
         focal = focal * weight
-    npos = cls_t.sum().clamp(min=1.0)
-    loss_cls = focal.sum() / npos
-    pos = cls_t > 0
+    npos = cls_t.sum(dim=(0, 2)).clamp(min=1.0)
+    loss_cls = (focal.sum(dim=(0, 2)) / npos).sum()
+    spear = cls_t[:, 0] > 0
+    pos = cls_t.amax(dim=1) > 0
     if pos.any():
-        c = (torch.arange(h, dtype=logits.dtype) + 0.5) * stride
-        gy, gx = torch.meshgrid(c, (torch.arange(w, dtype=logits.dtype) + 0.5) * stride, indexing="ij")
+        cy = (torch.arange(h, dtype=logits.dtype) + 0.5) * stride
+        gy, gx = torch.meshgrid(cy, (torch.arange(w, dtype=logits.dtype) + 0.5) * stride, indexing="ij")
         gx, gy = gx.reshape(-1).expand(n, -1)[pos], gy.reshape(-1).expand(n, -1)[pos]
         d = ltrb.reshape(n, 4, -1).permute(0, 2, 1)[pos]
         pred = torch.stack([gx - d[:, 0], gy - d[:, 1], gx + d[:, 2], gy + d[:, 3]], dim=1)
-        loss_box = (1 - _giou(pred, box_t[pos])).mean()
+        err = 1 - _giou(pred, box_t[pos])
+        is_spear = spear[pos]
+        loss_box = err[is_spear].mean() if is_spear.any() else err.sum() * 0
+        if (~is_spear).any():
+            loss_box = loss_box + STALK_BOX_WEIGHT * err[~is_spear].mean()
     else:
         loss_box = logits.sum() * 0
     return loss_cls + 2.0 * loss_box, float(loss_cls.detach()), float(loss_box.detach())
@@ -247,16 +282,11 @@ def _batches(samples, cfg: TrainConfig, rng: random.Random, augment: bool, ignor
     if augment:
         rng.shuffle(order)
     for i in range(0, len(order), cfg.batch):
-        xs, bs, gs, ns = [], [], [], []
-        for j in order[i:i + cfg.batch]:
-            got = _load(samples, j, cfg, rng, augment, ignore or TeacherLabels())
-            if got is not None:
-                xs.append(got[0])
-                bs.append(got[1])
-                gs.append(got[2])
-                ns.append(got[3])
-        if xs:
-            yield torch.from_numpy(np.stack(xs)), bs, gs, ns
+        got = [g for j in order[i:i + cfg.batch]
+               if (g := _load(samples, j, cfg, rng, augment, ignore or TeacherLabels())) is not None]
+        if got:
+            x, *groups = zip(*got)
+            yield (torch.from_numpy(np.stack(x)), *map(list, groups))
 
 
 @dataclass
@@ -307,10 +337,13 @@ def train_detector(data: str, out: Path, cfg: TrainConfig, resume: bool = True) 
     if cfg.negatives and not any(str(s.image) in ignore.negatives for s in ds.samples):
         raise UserError(f"--negatives {cfg.negatives}: names no image of --data {data} (write it with "
                         "`ys3am-edge train negatives` from the same --data)")
-    model = build_detector(cfg.arch, cfg.width, act=cfg.act, pretrained=not cfg.init, depth=cfg.depth)
+    if cfg.stalk_class and not cfg.negatives:
+        raise UserError("--stalk-class needs --negatives (the simulator's mother stalks are its labels)")
+    model = build_detector(cfg.arch, cfg.width, act=cfg.act, pretrained=not cfg.init, depth=cfg.depth,
+                           num_classes=num_classes(asdict(cfg)))
     if cfg.init:
         try:
-            model.load_state_dict(torch.load(cfg.init, map_location="cpu", weights_only=False)["model"])
+            load_head_weights(model, torch.load(cfg.init, map_location="cpu", weights_only=False)["model"])
         except (OSError, KeyError, RuntimeError) as err:
             raise UserError(f"--init {cfg.init}: not a detector checkpoint of this width ({err})") from None
     frozen = _freeze(model, cfg)
@@ -336,9 +369,10 @@ def train_detector(data: str, out: Path, cfg: TrainConfig, resume: bool = True) 
         for m in frozen:
             m.eval()  # frozen layers keep their ImageNet batch statistics
         t0, losses = time.time(), []
-        for x, boxes, ign, neg in prefetch(_batches(train, cfg, rng, augment=True, ignore=ignore)):
+        for x, boxes, ign, neg, unk in prefetch(_batches(train, cfg, rng, augment=True, ignore=ignore)):
             cls_t, box_t, weight = build_targets(boxes, cfg.size, ignore=ign, negatives=neg,
-                                                 negative_weight=cfg.negative_weight)
+                                                 negative_weight=cfg.negative_weight,
+                                                 stalk_class=cfg.stalk_class, stalk_unknown=unk)
             logits, ltrb = model(x.contiguous(memory_format=torch.channels_last))
             loss, lc, lb = detector_loss(logits, ltrb, cls_t, box_t, weight)
             opt.zero_grad()
@@ -381,15 +415,20 @@ def validate(model: YS3AMLite, samples: list[Sample], cfg: TrainConfig, conf: fl
 
     model.eval()
     tp = fp = fn = 0
-    for x, boxes, _, _ in _batches(samples, cfg, random.Random(0), augment=False, ignore=ignore):
-        for (pb, _, _), gt in zip(predict(model, x, conf), boxes):
-            a, b, c = match_counts(pb, gt, 0.5)
+    for x, boxes, *_ in _batches(samples, cfg, random.Random(0), augment=False, ignore=ignore):
+        for (pb, _, pc), gt in zip(predict(model, x, conf), boxes):
+            a, b, c = match_counts(pb[pc == 0], gt, 0.5)  # spears only
             tp, fp, fn = tp + a, fp + b, fn + c
     p = tp / max(tp + fp, 1)
     r = tp / max(tp + fn, 1)
     f1 = 2 * p * r / max(p + r, 1e-9)
     return {"val_images": len(samples), "precision": p, "recall": r, "f1": f1, "tp": tp, "fp": fp, "fn": fn,
             "conf": conf}
+
+
+def num_classes(cfg: dict) -> int:
+    """Head classes of a training config: spear, and mother stalk with `stalk_class`."""
+    return 2 if cfg.get("stalk_class") else 1
 
 
 def _freeze(model, cfg: TrainConfig) -> list:

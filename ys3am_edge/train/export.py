@@ -22,7 +22,8 @@ import torch
 
 from ys3am_edge.perception.postprocess import letterbox
 from ys3am_edge.perception.session import sha256_of
-from ys3am_edge.train.model import ExportHead, build_detector, int8_friendly_activations
+from ys3am_edge.train.detector import num_classes
+from ys3am_edge.train.model import CLASSES, ExportHead, build_detector, int8_friendly_activations
 
 ATTRIBUTION = ("asparagus-rgb: 'aspargus' dataset v1 (2024-05-27) by Roboflow user 'yeossak' "
                "(universe.roboflow.com/yeossak/aspargus), CC BY 4.0; simulated frames: ys3am-edge sim")
@@ -59,7 +60,7 @@ def load_checkpoint(path: Path) -> tuple[torch.nn.Module, dict]:
     ck = torch.load(path, weights_only=False)
     cfg = ck["config"]
     model = build_detector(cfg.get("arch", "lite"), cfg["width"], act=cfg.get("act", "hardswish"), pretrained=False,
-                          depth=cfg.get("depth", 3))
+                           depth=cfg.get("depth", 3), num_classes=num_classes(cfg))
     model.load_state_dict(ck["model"])
     return model.eval(), cfg
 
@@ -232,7 +233,7 @@ def export_detector_models(checkpoint: Path, out: str, calib: str, calib_images:
     common = {"model": (f"YS3AM-Lite0 detector (EfficientNet-Lite0 backbone, {cfg.get('act', 'hardswish')} neck)"
                         if arch == "lite0" else f"YS3AM-lite detector ({cfg.get('act', 'hardswish')})"),
               "input_size": size, **({"input_hw": [height, size]} if height else {}),
-              "classes": ["asparagus_spear"], "contract": CONTRACT,
+              "classes": list(CLASSES[:num_classes(cfg)]), "contract": CONTRACT,
               "training": {"config": cfg, "data": data_note or "see train.log", "attribution": ATTRIBUTION},
               "metrics": {"validation_at_training": _training_report(checkpoint)}}
     if arch == "lite0":

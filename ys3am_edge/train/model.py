@@ -243,12 +243,15 @@ class YS3AMLite0(nn.Module):
 ARCHS = ("lite0", "lite")  # lite0: pretrained EfficientNet-Lite0 backbone; lite: the from-scratch YS3AM-lite
 
 
+CLASSES = ("asparagus_spear", "mother_stalk")  # class ids of the detector head; a 1-class head has the first
+
+
 def build_detector(arch: str = "lite0", width: float = 1.0, act: str = "hardswish", pretrained: bool = True,
-                   depth: int = 3):
+                   depth: int = 3, num_classes: int = 1):
     if arch == "lite0":
-        return YS3AMLite0(width, act=act, pretrained=pretrained, depth=depth)
+        return YS3AMLite0(width, num_classes, act=act, pretrained=pretrained, depth=depth)
     if arch == "lite":
-        return YS3AMLite(width, act=act)
+        return YS3AMLite(width, num_classes, act=act)
     raise ValueError(f"detector arch {arch!r}: expected one of {', '.join(ARCHS)}")
 
 
@@ -260,6 +263,20 @@ class HardSwishQ(nn.Module):
 
     def forward(self, x):
         return x * torch.clamp(x + 3.0, 0.0, 6.0) * (1.0 / 6.0)
+
+
+def load_head_weights(model: nn.Module, state: dict) -> None:
+    """Load a checkpoint's weights; a head with more classes than the checkpoint's keeps the
+    checkpoint's class rows and its own initialisation for the new ones (a spear-only detector
+    fine-tuned into a spear + mother-stalk one starts from what it knows)."""
+    own = model.state_dict()
+    state = dict(state)
+    for key in ("cls.weight", "cls.bias"):
+        if key in state and key in own and state[key].shape[0] < own[key].shape[0]:
+            grown = own[key].clone()
+            grown[: state[key].shape[0]] = state[key]
+            state[key] = grown
+    model.load_state_dict(state)
 
 
 def int8_friendly_activations(model: nn.Module) -> nn.Module:
