@@ -133,7 +133,8 @@ def test_process_command_prints_the_json_contract(tmp_path, frames):
              "--json", "--overlay", "over.png")
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)
-    assert set(out) == {"stems", "soil_plane", "timing_ms", "instances"}
+    assert set(out) == {"stems", "soil_plane", "timing_ms", "instances", "not_spears"}
+    assert out["not_spears"] == []  # a label image: no detector ran
     # a label image from outside carries no detector score: never a target
     ok_ids = {s["id"] for s in out["stems"] if s["status"] == "ok"}
     assert out["instances"] and all(i["score"] is None and i["verdict"] != "harvestable" for i in out["instances"])

@@ -234,6 +234,11 @@ def test_stalk_class_trains_exports_and_the_runtime_returns_spears_only(tmp_path
     assert main(["train", "detector", "--data", str(sim / "yolo"), "--epochs", "1", "--out", str(out), "--size", "64",
                  "--arch", "lite", "--batch", "2", "--max-steps", "1", "--negatives", str(tmp_path / "n.json"),
                  "--stalk-class"]) == 0
+    import torch
+
+    ck = torch.load(out / "best.pt", weights_only=False)
+    ck["model"]["cls.bias"][:] = -1.0  # one training step scores little: make both classes show
+    torch.save(ck, out / "best.pt")
     stem = tmp_path / "m" / "two"
     assert main(["export", "detector", "--checkpoint", str(out / "best.pt"), "--out", str(stem),
                  "--calib", str(sim / "yolo"), "--calib-images", "2"]) == 0
@@ -242,7 +247,22 @@ def test_stalk_class_trains_exports_and_the_runtime_returns_spears_only(tmp_path
     det = Detector.open(tmp_path / "m" / "two-fp32.onnx", conf=1e-4)
     rgb = cv2.cvtColor(cv2.imread(str(sim / "yolo" / "images" / "000000.png")), cv2.COLOR_BGR2RGB)
     every = det.detect_all(rgb)
-    assert {d.class_id for d in every} == {0, 1}  # an untrained head scores both above 1e-4
+    assert {d.class_id for d in every} == {0, 1}
     spears = det(rgb)
     assert spears and all(d.class_id == 0 for d in spears)
     assert len(spears) == sum(d.class_id == 0 for d in every)
+    # `process` with that detector: stalk boxes come out apart from the spears, in the JSON and the picture
+    toml = tmp_path / "two.toml"
+    toml.write_text(f'[models]\ndetector = "{tmp_path / "m" / "two-int8.onnx"}"\nconfidence = 0.01\n')
+    over = tmp_path / "over.png"
+    capsys.readouterr()
+    f = sim / "frames"
+    assert main(["process", "--color", str(f / "000000.color.png"), "--depth", str(f / "000000.depth.png"),
+                 "--intrinsics", str(sim / "intrinsics.json"), "--config", str(toml), "--json",
+                 "--overlay", str(over)]) == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert res["not_spears"] and all(d["class"] == "mother_stalk" for d in res["not_spears"])
+    assert all(i["class_id"] == 0 for i in res["instances"] if i.get("class_id") is not None)
+    picture = cv2.imread(str(over))
+    magenta = (picture[..., 0] > 240) & (picture[..., 1] < 15) & (picture[..., 2] > 240)
+    assert magenta.sum() > 50

@@ -452,13 +452,14 @@ def _cmd_process(args) -> int:
 
     cfg = load_config(args.config)
     color, depth, intr, labels = load_capture(args.color, args.depth, args.intrinsics, args.labels)
-    card = None
+    card, others, name = None, [], None  # name: a detection -> its class name (with the detector)
     if labels is None:
         from ys3am_edge.runtime.perception import Perception
 
         perception = Perception.from_config(cfg.models)
-        labels, instances = perception.segment_instances(color, perception.detect(color))
-        card = perception.card
+        spears, others = perception.detect_classes(color)
+        labels, instances = perception.segment_instances(color, spears)
+        card, name = perception.card, perception.detector.class_name
     else:
         instances = instances_from_labels(labels)  # no detections: no score, never a target
     geo = process_capture(color, depth, intr, labels, params_from_config(cfg))
@@ -469,9 +470,12 @@ def _cmd_process(args) -> int:
             args.overlay.parent.mkdir(parents=True, exist_ok=True)
         except OSError as err:
             raise UserError(f"--overlay {args.overlay}: cannot create its folder ({err.strerror or err})") from None
-        cv2_write(args.overlay, draw_overlay(color, geo, intr, verdicts), "--overlay")
+        cv2_write(args.overlay, draw_overlay(color, geo, intr, verdicts, [(d, name(d)) for d in others]),
+                  "--overlay")
     if args.json:
-        print(json.dumps({**geo.to_json(), "instances": [v.to_json() for v in verdicts]}))
+        print(json.dumps({**geo.to_json(), "instances": [v.to_json() for v in verdicts],
+                          "not_spears": [{"class": name(d), "score": round(d.score, 4),
+                                          "box": [round(x, 1) for x in d.box_xyxy]} for d in others]}))
     else:
         for v in verdicts:
             if v.instance.detection is not None:
@@ -479,6 +483,8 @@ def _cmd_process(args) -> int:
                 print(f"detection {v.instance.label}: score {d.score:.2f}, box "
                       f"({', '.join(f'{x:.0f}' for x in d.box_xyxy)}), mask {v.instance.mask.pixels} px: "
                       f"{'harvestable' if v.reason is None else v.reason.value}{' (over-ripe)' if v.over_ripe else ''}")
+        for d in others:
+            print(f"not a spear: {name(d)}, score {d.score:.2f}, box ({', '.join(f'{x:.0f}' for x in d.box_xyxy)})")
         plane = "none found" if geo.soil_plane is None else ", ".join(f"{x:.4f}" for x in geo.soil_plane)
         print(f"soil plane: {plane}")
         for st in geo.stems:

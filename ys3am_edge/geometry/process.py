@@ -61,11 +61,15 @@ def process_capture(color: np.ndarray, depth: np.ndarray, intr: Intrinsics, labe
     return model_frame(labels.astype(np.int64), depth_m, intr, params)
 
 
-def draw_overlay(color_rgb: np.ndarray, geo: FrameGeometry, intr: Intrinsics, verdicts: list | None = None
-                 ) -> np.ndarray:
+NOT_SPEAR_BGR = (255, 0, 255)  # magenta: what the detector saw as not a spear (a mother stalk)
+
+
+def draw_overlay(color_rgb: np.ndarray, geo: FrameGeometry, intr: Intrinsics, verdicts: list | None = None,
+                 not_spears: list | None = None) -> np.ndarray:
     """BGR picture: each modelled stem's sections (green), bottom (cyan; hollow when inferred), top
     (yellow), cut point (red cross). With `verdicts` (harvest/inspect.py): each detection's box with
-    its score (orange: harvestable, grey: rejected, with the reason), and a legend."""
+    its score (orange: harvestable, grey: rejected, with the reason), and a legend. `not_spears`:
+    (detection, class name) of the detector's other classes, thin magenta boxes."""
     from ys3am_edge.sim.camera import project
 
     out = cv2.cvtColor(color_rgb, cv2.COLOR_RGB2BGR)
@@ -93,6 +97,10 @@ def draw_overlay(color_rgb: np.ndarray, geo: FrameGeometry, intr: Intrinsics, ve
             q = np.round(project(np.array([st.cut_point_m]), intr)[0]).astype(int)
             cv2.drawMarker(out, tuple(q), (0, 0, 255), cv2.MARKER_TILTED_CROSS, 10, 2)
             cv2.putText(out, str(st.stem_id), tuple(q + [6, 0]), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1)
+    for d, name in not_spears or []:
+        x0, y0, x1, y1 = (int(round(float(x))) for x in d.box_xyxy)
+        cv2.rectangle(out, (x0, y0), (x1, y1), NOT_SPEAR_BGR, 1)
+        _label(out, f"{name} {d.score:.2f}", (x0, max(y0 - 3, 10)), NOT_SPEAR_BGR)
     if verdicts is None:
         return out
     for v in verdicts:
@@ -113,7 +121,7 @@ def draw_overlay(color_rgb: np.ndarray, geo: FrameGeometry, intr: Intrinsics, ve
         _label(out, text, (x0, max(y0 - 3, 10)), col)
     _legend(out, [((0, 165, 255), "box: harvestable (score)"), ((150, 150, 150), "grey: rejected (reason)"),
                   ((0, 255, 0), "sections"), ((0, 0, 255), "cut point"), ((255, 255, 0), "base (hollow: inferred)"),
-                  ((0, 255, 255), "top")])
+                  ((0, 255, 255), "top")] + ([(NOT_SPEAR_BGR, "not a spear")] if not_spears else []))
     return out
 
 

@@ -44,8 +44,14 @@ class Detector:
 
     def __call__(self, rgb: np.ndarray) -> list[Detection]:
         """The spears in an RGB frame, in image pixels."""
-        dets = self.detect_all(rgb)
-        return dets if self.spear_classes is None else [d for d in dets if d.class_id in self.spear_classes]
+        return [d for d in self.detect_all(rgb) if self.is_spear(d)]
+
+    def is_spear(self, d: Detection) -> bool:
+        return self.spear_classes is None or d.class_id in self.spear_classes
+
+    def class_name(self, d: Detection) -> str:
+        classes = (self.session.card or {}).get("classes") or []
+        return classes[d.class_id] if 0 <= d.class_id < len(classes) else f"class {d.class_id}"
 
     def detect_all(self, rgb: np.ndarray) -> list[Detection]:
         """Every class the model knows (spears and, for a two-class model, mother stalks)."""

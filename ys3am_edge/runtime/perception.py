@@ -59,8 +59,15 @@ class Perception:
         return p
 
     def detect(self, rgb: np.ndarray) -> list[Detection]:
-        dets = sorted(self.detector(rgb), key=lambda d: -d.score)
-        return dets[: self.max_spears]
+        """The spears of a frame, most confident first, at most `max_spears`."""
+        return self.detect_classes(rgb)[0]
+
+    def detect_classes(self, rgb: np.ndarray) -> tuple[list[Detection], list[Detection]]:
+        """(spears as `detect` gives them, the other classes' boxes: mother stalks for a detector
+        with that class; never segmented nor cut, drawn so a person sees what the head saw)."""
+        every = sorted(self.detector.detect_all(rgb), key=lambda d: -d.score)
+        spears = [d for d in every if self.detector.is_spear(d)]
+        return spears[: self.max_spears], [d for d in every if not self.detector.is_spear(d)]
 
     def segment(self, rgb: np.ndarray, dets: list[Detection]) -> np.ndarray:
         """uint16 instance labels (k = detection k-1, 1-based); where masks overlap the more confident
