@@ -69,6 +69,15 @@ def test_every_reason_code_has_a_case():
     assert set(Reason) == geometry | set(GATE_CASES) | LATER
 
 
+def test_base_widening_measures_the_lowest_section_against_the_body():
+    from ys3am_edge.harvest.gates import base_widening
+
+    assert base_widening(spear()) == pytest.approx(0.008 / 0.0075)  # the head (top section) left out
+    assert base_widening(spear(radii=(0.008, 0.007))) is None  # too few sections to say
+    assert base_widening(spear(length=0.3, radii=(0.0125, 0.0072, 0.007, 0.0068, 0.006))) == pytest.approx(
+        0.0125 / 0.0071)  # a short spear joined at the base of a tall one
+
+
 def test_a_radius_outside_the_range_either_way():
     for radii in ((0.0035,) * 4, (0.014, 0.0135, 0.0133, 0.0132)):
         assert check(instance(1, spear(radii=radii)), PLANE, GRAVITY, GateParams()) is Reason.RADIUS_OUT_OF_RANGE
@@ -164,6 +173,7 @@ def test_a_spear_is_a_target_after_k_consistent_frames_and_inconsistent_lengths_
         c = sel.choose([instance(1, spear(length=length))], time.monotonic(), 1, PLANE, GRAVITY)
         seen.append(c.reasons.get(1, "target") if not c.targets else "target")
     assert seen == [Reason.NOT_CONFIRMED, Reason.NOT_CONFIRMED, Reason.INCONSISTENT_LENGTH, "target"]
+    assert c.targets[0].extras["base_widening"] == pytest.approx(0.008 / 0.0075)  # the shape travels along
 
 
 def test_odometry_places_spears_in_the_field_frame():

@@ -390,6 +390,7 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
                            "on_mother_stalk": v.kind != "true" and on_mother_stalk(target.position_m, stalks, spears),
                            "status": outcome.status, "position_m": [round(x, 4) for x in target.position_m],
                            "track_id": target.extras.get("track_id"), "tip_seen": target.extras.get("tip_seen"),
+                           "base_widening": target.extras.get("base_widening"),
                            "score": round(float(target.confidence), 3), "length_m": round(float(target.length_m), 4),
                            "verified": None}
                     seq_targets.append(row)

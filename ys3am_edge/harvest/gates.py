@@ -9,7 +9,7 @@ counts them by value), or None. Every threshold is in `GateParams` (`[harvest.ga
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from enum import Enum
 
 import numpy as np
@@ -92,9 +92,9 @@ class GateParams:
 
     @classmethod
     def from_config(cls, g, min_score: float) -> GateParams:
-        return cls(g.min_radius_m, g.max_radius_m, g.max_tip_growth, g.radius_noise_m, g.max_taper, g.max_bend,
-                   g.bend_floor_m, min_score, g.min_mask_pixels, g.min_mask_in_box, g.max_two_ridges,
-                   g.max_base_gap_m, g.max_base_height_m, g.max_tilt_deg, g.max_soil_tilt_deg)
+        """From `[harvest.gates]` (same field names) and the detector score threshold in use."""
+        names = {f.name for f in fields(cls)} - {"min_score"}
+        return cls(min_score=min_score, **{k: getattr(g, k) for k in names})
 
 
 def _angle_deg(a, b) -> float:
@@ -111,6 +111,19 @@ def soil_reason(plane, gravity, p: GateParams) -> Reason | None:
     if _angle_deg(plane[:3], -np.asarray(gravity, float)) > p.max_soil_tilt_deg:
         return Reason.SOIL_NOT_LEVEL
     return None
+
+
+def base_widening(stem) -> float | None:
+    """The lowest section's radius over the median radius of the body (the sections below the head),
+    or None with fewer than three sections: a diagnostic carried with each target (`extras`). A
+    short spear of the same crown touching a tall one at the base, one mask over both, widens the
+    lowest section; a single spear's base is barely wider than its body. As a gate (reject above
+    1.35) it did not help: docs/harvest.md, "A base-widening gate"."""
+    r = np.array([sec.radius_m for sec in stem.sections])
+    if len(r) < 3 or not np.all(np.isfinite(r)):
+        return None
+    med = float(np.median(r[:-1]))
+    return float(r[0]) / med if med > 0 else None
 
 
 def check(inst: Instance, plane, gravity, p: GateParams) -> Reason | None:

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ys3am_edge.harvest.gates import GateParams, Reason, check, soil_reason
+from ys3am_edge.harvest.gates import GateParams, Reason, base_widening, check, soil_reason
 from ys3am_edge.harvest.handeye import HandEye
 from ys3am_edge.harvest.instance import Instance
 from ys3am_edge.harvest.track import FieldTracker, Observation, field_from_robot, levelling
@@ -169,7 +169,8 @@ class TargetSelector:
                                  float(inst.detection.score), capture_time, frame_sequence, s.cut_uncertainty_m,
                                  {"stem_id": inst.label, "track_id": track.track_id, "over_ripe": over,
                                   "box": [round(float(x), 1) for x in inst.detection.box_xyxy],
-                                  "mask_pixels": inst.mask.pixels, "grade": r.grade.name, "tip_seen": s.tip_seen}))
+                                  "mask_pixels": inst.mask.pixels, "grade": r.grade.name, "tip_seen": s.tip_seen,
+                                  "base_widening": base_widening(s)}))
             self._next_id += 1
         if r.order == "nearest":
             out.sort(key=lambda t: float(np.linalg.norm(np.array(t.position_m) - self._centre)))
