@@ -134,7 +134,10 @@ def test_the_cli_prints_the_json_keys_and_writes_the_report(tmp_path):
     res = json.loads(r.stdout)
     assert KEYS <= set(res) and res["masks"] == "true" and res["frames"] == 5
     assert out.exists() and (tmp_path / "rep" / "REPORT-errors.png").stat().st_size > 1000
-    assert "false_cut_rate" in out.read_text()
+    text = out.read_text()
+    assert "false_cut_rate" in text
+    table = text.split("## Every target")[1].split("## False targets")[0]
+    assert res["targets"] > 0 and table.count("\n| ") - 1 == res["targets"]  # one row a target, under the header
     assert not stale.exists() and keep.exists()
     assert sorted(p.name for p in out.parent.glob("REPORT-false-*.png")) == [
         f"REPORT-false-{i + 1}.png" for i in range(len(res["report"]) - 2)]

@@ -391,6 +391,8 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
                            "status": outcome.status, "position_m": [round(x, 4) for x in target.position_m],
                            "track_id": target.extras.get("track_id"), "tip_seen": target.extras.get("tip_seen"),
                            "base_widening": target.extras.get("base_widening"),
+                           "base_seen": target.extras.get("base_seen"), "base_gap_m": target.extras.get("base_gap_m"),
+                           "uncertainty_m": round(float(target.uncertainty_m), 4),
                            "score": round(float(target.confidence), 3), "length_m": round(float(target.length_m), 4),
                            "verified": None}
                     seq_targets.append(row)
@@ -565,6 +567,7 @@ def write_report(out: Path, res: dict, detail: dict, command: str) -> list[Path]
         lines.append(f"| {s['sequence']} | {s['spears']} | {s['harvestable']} | {s['targets']} | {s['true_targets']} | "
                      f"{s['wrong_spear']} | {s['immature']} | {s['not_a_spear']} | {s['duplicates']} | "
                      f"{fmt(s['harvest_recall'])} |")
+    lines += _target_table(detail["targets"])
     lines += ["", "## False targets", ""]
     if detail["false_frames"]:
         lines += [f"![false target {i + 1}]({p.name})" for i, p in enumerate(files[2:])]
@@ -574,6 +577,23 @@ def write_report(out: Path, res: dict, detail: dict, command: str) -> list[Path]
         lines.append("None.")
     out.write_text("\n".join(lines) + "\n")
     return files
+
+
+def _target_table(targets: list[dict]) -> list[str]:
+    """Every target sent, with what made it and how it scored: the table to read a false one from.
+    base gap: how far the modelled base lies below the lowest seen point (0 when the base is seen);
+    widening: the lowest section's radius over the body's (a joined neighbour widens it)."""
+    def num(v, scale=1.0, digits=1):
+        return "–" if v is None else f"{v * scale:.{digits}f}"
+
+    lines = ["", "## Every target", "", "| sequence | frame | kind | error (mm) | score | length (cm) | tip seen | "
+             "base seen | base gap (mm) | widening | on a stalk | verified |", "|---" * 12 + "|"]
+    for t in targets:
+        lines.append(f"| {t['sequence']} | {t['frame']} | {t['kind']} | {num(t['error_m'], 1e3)} | {t['score']} | "
+                     f"{num(t['length_m'], 100)} | {t.get('tip_seen')} | {t.get('base_seen')} | "
+                     f"{num(t.get('base_gap_m'), 1e3)} | {num(t.get('base_widening'), 1.0, 2)} | "
+                     f"{'yes' if t.get('on_mother_stalk') else 'no'} | {t.get('verified')} |")
+    return lines if targets else lines[:3] + ["None."]
 
 
 def text_summary(res: dict) -> str:

@@ -170,6 +170,7 @@ class TargetSelector:
                                  {"stem_id": inst.label, "track_id": track.track_id, "over_ripe": over,
                                   "box": [round(float(x), 1) for x in inst.detection.box_xyxy],
                                   "mask_pixels": inst.mask.pixels, "grade": r.grade.name, "tip_seen": s.tip_seen,
+                                  "base_seen": s.base_seen, "base_gap_m": round(float(s.base_gap_m), 4),
                                   "base_widening": base_widening(s)}))
             self._next_id += 1
         if r.order == "nearest":
