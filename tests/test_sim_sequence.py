@@ -3,6 +3,7 @@ from the truth; and the selector over a sequence sends each spear once."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import time
@@ -78,6 +79,23 @@ def test_speed_outside_0_to_0_5_is_refused(tmp_path):
     r = subprocess.run([sys.executable, "-m", "ys3am_edge", "sim", "render", "--sequence", "--count", "2",
                         "--speed", "0.6", "--out", str(tmp_path / "x")], capture_output=True, text=True)
     assert r.returncode == 2 and "--speed" in r.stderr
+
+
+def test_every_k_writes_every_kth_frame_of_each_sequence_the_same_as_a_full_render(tmp_path):
+    from ys3am_edge.cli import main
+
+    args = ["sim", "render", "--sequence", "--count", "5", "--sequences", "2", "--seed", "9", "--workers", "1"]
+    assert main([*args, "--every", "3", "--out", str(tmp_path / "k")]) == 0
+    names = sorted(p.name for p in (tmp_path / "k" / "yolo" / "images").glob("*.png"))
+    assert names == ["000000.png", "000003.png", "000005.png", "000008.png"]  # frames 0 and 3 of each
+    manifest = json.loads((tmp_path / "k" / "manifest.json").read_text())
+    assert manifest["count"] == 4 and manifest["sequence"]["every"] == 3
+    assert main([*args, "--out", str(tmp_path / "all")]) == 0
+    for name in names:  # the same frame as in the full render, truth and pixels
+        a = json.loads((tmp_path / "k" / "frames" / name.replace(".png", ".json")).read_text())
+        b = json.loads((tmp_path / "all" / "frames" / name.replace(".png", ".json")).read_text())
+        assert a["sequence"] == b["sequence"] and a["spears"] == b["spears"]
+    assert main(["sim", "render", "--count", "2", "--every", "2", "--out", str(tmp_path / "x")]) == 2
 
 
 def test_over_a_driving_sequence_each_spear_is_sent_once_near_its_true_cut_point(seq_frames):

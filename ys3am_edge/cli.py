@@ -154,6 +154,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="with --sequence: driving speed, m/s (default 0.2)")
     render.add_argument("--sequences", type=_int_in(1, 100_000), default=1, metavar="S",
                         help="with --sequence: how many sequences (default 1)")
+    render.add_argument("--every", type=_int_in(1, 10_000), default=1, metavar="K",
+                        help="with --sequence: write only frames 0, K, 2K, ... of each sequence (a training set "
+                             "from the harvester's camera: neighbouring frames at 30 fps are near copies)")
     _add_sim_options(render)
     preview = ssub.add_parser("preview", help="contact sheet of 12 frames (color, depth, truth overlay)")
     preview.add_argument("--out", type=_png_path, required=True, help="PNG file to write")
@@ -424,8 +427,10 @@ def _cmd_sim(args) -> int:
             from ys3am_edge.sim.sequence import SequenceSettings
 
             sequence = SequenceSettings(count=args.count, speed_mps=args.speed)
+        elif args.every != 1:
+            raise UserError("sim render: --every needs --sequence")
         summary = render_dataset(args.out, seed, args.count, settings, policy, workers, args.overwrite,
-                                 sequence=sequence, sequences=args.sequences)
+                                 sequence=sequence, sequences=args.sequences, every=args.every)
         print(json.dumps(summary))
         return 0
     path = render_preview(args.out, seed, settings)

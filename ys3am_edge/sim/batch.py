@@ -49,12 +49,16 @@ def _one(index: int) -> dict:
 
 def render_dataset(out: Path, seed: int, count: int, settings: RenderSettings, policy: LabelPolicy,
                    workers: int = 0, overwrite: bool = False, label: str = "rendering", sequence=None,
-                   sequences: int = 1) -> dict:
+                   sequences: int = 1, every: int = 1) -> dict:
     """Render frames 0..count-1 of `seed` into `out` (with `sequence`, a SequenceSettings: `sequences`
-    sequences of `sequence.count` frames each, frame files numbered on). Returns a summary for the CLI."""
+    sequences of `sequence.count` frames each, frame files numbered on; with `every` K > 1 only frames
+    0, K, 2K, ... of each, their files keeping their numbers). Returns a summary for the CLI."""
     out = Path(out)
+    indices = list(range(count))
     if sequence is not None:
-        count = sequence.count * sequences
+        n = sequence.count
+        indices = [q * n + k for q in range(sequences) for k in range(0, n, every)]
+    count = len(indices)
     prepare_output(out, overwrite)
     workers = workers or os.cpu_count() or 1
     workers = max(1, min(workers, count))
@@ -63,7 +67,7 @@ def render_dataset(out: Path, seed: int, count: int, settings: RenderSettings, p
     records = []
     if workers == 1:
         _init(job)
-        for i in range(count):
+        for i in indices:
             records.append(_one(i))
             progress.update()
     else:
@@ -73,11 +77,11 @@ def render_dataset(out: Path, seed: int, count: int, settings: RenderSettings, p
         methods = mp.get_all_start_methods()
         ctx = mp.get_context("forkserver" if "forkserver" in methods else "spawn")
         with ctx.Pool(workers, initializer=_init, initargs=(job,)) as pool:
-            for rec in pool.imap_unordered(_one, range(count), chunksize=1):
+            for rec in pool.imap_unordered(_one, indices, chunksize=1):
                 records.append(rec)
                 progress.update()
     write_index(out, seed, count, settings, policy, records, d435i_color_intrinsics(settings.resolution).to_dict(),
-                sequence=None if sequence is None else {**asdict(sequence), "sequences": sequences})
+                sequence=None if sequence is None else {**asdict(sequence), "sequences": sequences, "every": every})
     return {"out": str(out), "frames": count, "spears": sum(r["spears"] for r in records),
             "labelled": sum(r["labelled"] for r in records), "seconds": round(progress.elapsed(), 2),
             "workers": workers}
