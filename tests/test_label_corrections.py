@@ -130,6 +130,6 @@ def test_teacher_splits_unexplained_detections_into_pseudo_labels_and_ignore_reg
     import random
 
     for s in read_any(str(tmp_path / "d")).samples:
-        _, boxes, ign, _ = _one(s, 320, random.Random(0), False, labels)
+        _, boxes, ign, *_ = _one(s, 320, random.Random(0), False, labels)
         assert len(boxes) == len(labels.pseudo.get(str(s.image), []))  # no label of its own: only pseudo
         assert len(ign) == len(labels.regions.get(str(s.image), []))
