@@ -86,6 +86,9 @@ def _add_sim_options(p: argparse.ArgumentParser) -> None:
                         "10-40 deg down, sky in view; default 0.4); the rest are steep arm-camera views")
     p.add_argument("--greenhouse", type=_float_in(0.0, 1.0), default=0.65, metavar="P",
                    help="share of frames inside a film greenhouse (default 0.65; else open field)")
+    p.add_argument("--thin-spears", type=_float_in(0.0, 1.0), default=0.0, metavar="P",
+                   help="chance that a spear is thin (base radius 4-6.5 mm, the detector's weakest) on top of "
+                        "the usual 4-10 mm draw; for training sets (default 0: scenes as always)")
     p.add_argument("--config", type=Path, help="TOML config file (defaults fill the rest)")
 
 
@@ -362,7 +365,8 @@ def _sim_settings(args, cfg: Config):
         cut_height_m=cfg.harvest.cut_height_m if args.cut_height is None else args.cut_height,
         augment=tuple(args.augment if args.augment is not None else sim.augment),
         augment_prob=sim.augment_prob if args.augment_prob is None else args.augment_prob, depth=sim.depth,
-        low_view_fraction=getattr(args, "low_views", 0.0), greenhouse_prob=getattr(args, "greenhouse", 0.65))
+        low_view_fraction=getattr(args, "low_views", 0.0), greenhouse_prob=getattr(args, "greenhouse", 0.65),
+        thin_spear_share=getattr(args, "thin_spears", 0.0))
 
 
 def _cmd_config(args) -> int:

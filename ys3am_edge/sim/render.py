@@ -38,6 +38,7 @@ class RenderSettings:
     # sky in view); the rest are the steep arm-camera views. The CLI's default is 0.4.
     low_view_fraction: float = 0.0
     greenhouse_prob: float = 0.65  # share of frames inside a film greenhouse (else open field)
+    thin_spear_share: float = 0.0  # chance a spear's base radius is 4-6.5 mm instead of the usual draw
 
     def weather_of(self, index: int) -> str:
         return WEATHERS[index % len(WEATHERS)] if self.weather == "mixed" else self.weather
@@ -116,7 +117,7 @@ def render_frame(seed: int, index: int, settings: RenderSettings = RenderSetting
     view = "low" if rng_view.random() < settings.low_view_fraction else "steep"
     half_fov_v = float(np.arctan(min(intr.ppy, H - intr.ppy) / intr.fy))
     scene = scn.generate_scene(rng_scene, settings.cut_height_m, view, rng_view, weather,
-                               settings.greenhouse_prob, half_fov_v)
+                               settings.greenhouse_prob, half_fov_v, thin_share=settings.thin_spear_share)
     lap("scene")
     return render_view(scene, scene.pose, view, intr, weather, rng_light, rng_sensor, rng_aug, settings, seed, index,
                        timing)

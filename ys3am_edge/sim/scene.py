@@ -127,15 +127,22 @@ def _spear_color(rng: np.random.Generator) -> np.ndarray:
     return np.array([g * rng.uniform(0.45, 0.7), g, g * rng.uniform(0.18, 0.35)])
 
 
+THIN_RADIUS_M = (0.004, 0.0065)  # base radius of a thin spear, the detector's weakest (docs/perception-field.md §20)
+
+
 def make_spear(rng: np.random.Generator, base_xy: np.ndarray, terrain: Terrain, outward: np.ndarray,
-               cluster: int, cut_height: float) -> tuple[SpearTruth, np.ndarray, np.ndarray]:
-    """A spear from its base on the soil. Returns its truth and its render chain (points, radii)."""
+               cluster: int, cut_height: float, thin_share: float = 0.0) -> tuple[SpearTruth, np.ndarray, np.ndarray]:
+    """A spear from its base on the soil. Returns its truth and its render chain (points, radii).
+    `thin_share`: the chance that its base radius is drawn from THIN_RADIUS_M instead (training sets;
+    at 0 no extra random number is drawn, so every scene stays as it was)."""
     if rng.random() < 0.3:
         length = rng.uniform(0.05, 0.15)  # immature
     else:
         length = rng.uniform(0.15, 0.40)
     r0 = rng.uniform(0.004, 0.010) * (0.85 + 0.3 * min(length / 0.3, 1.0))
     r0 = float(np.clip(r0, 0.004, 0.010))
+    if thin_share > 0 and rng.random() < thin_share:
+        r0 = float(rng.uniform(*THIN_RADIUS_M))
     tilt = np.deg2rad(rng.uniform(0.0, 20.0))
     az_out = np.arctan2(outward[1], outward[0]) if np.linalg.norm(outward) > 1e-6 else rng.uniform(0, 2 * np.pi)
     az = az_out + rng.uniform(-1.0, 1.0)
@@ -224,7 +231,7 @@ class _Builder:
 def generate_scene(rng: np.random.Generator, cut_height: float, view: str = "steep",
                    rng_view: np.random.Generator | None = None, weather: str = "sunny",
                    greenhouse_prob: float = 0.65, half_fov_v_rad: float = 0.37,
-                   camera_path: list[CameraPose] | None = None) -> Scene:
+                   camera_path: list[CameraPose] | None = None, thin_share: float = 0.0) -> Scene:
     """A random bed: spear clusters on a ridge, the camera (`view` "steep": the arm camera over
     the spears; "low": the harvester's camera looking across or along the ridge), the sky and
     greenhouse, and the distractors (weeds, rods, mother stalks, poles, hoses, people).
@@ -252,7 +259,7 @@ def generate_scene(rng: np.random.Generator, cut_height: float, view: str = "ste
     build = _Builder()
     spears: list[SpearTruth] = []
     for p, ci in zip(bases, clusters):
-        truth, pts, seg_r = make_spear(rng, p, terrain, p - centres[ci], ci, cut_height)
+        truth, pts, seg_r = make_spear(rng, p, terrain, p - centres[ci], ci, cut_height, thin_share)
         obj = build.add(SPEAR, _spear_color(rng), pts, seg_r, gloss=rng.uniform(0.2, 0.55), s_start=-0.025,
                         head_start=truth.head_start, length=truth.length,
                         bract_phase=float(rng.uniform(0, 2 * np.pi)), purple=float(rng.uniform(0.0, 1.0)),
