@@ -15,18 +15,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ys3am_edge.eval.detect import iou_matrix
 from ys3am_edge.perception.detector import Detector
 
 RADIUS_BINS_M = ((0, 0.005), (0.005, 0.0065), (0.0065, 0.008), (0.008, 0.01), (0.01, 0.03))
 THIN_M = 0.0065
 PIXEL_BINS = ((300, 1000), (1000, 3000), (3000, 10**9))
-
-
-def iou(a, b) -> float:
-    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
-    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - ix * iy
-    return ix * iy / union if union > 0 else 0.0
 
 
 def main(model: str, conf: float, sim: Path) -> dict:
@@ -35,11 +29,11 @@ def main(model: str, conf: float, sim: Path) -> dict:
     for fj in sorted((sim / "frames").glob("*.json")):
         t = json.loads(fj.read_text())
         rgb = cv2.cvtColor(cv2.imread(str(sim / t["files"]["color"])), cv2.COLOR_BGR2RGB)
-        boxes = [d.box_xyxy for d in det(rgb)]
+        boxes = np.array([d.box_xyxy for d in det(rgb)], float).reshape(-1, 4)
         for s in t["spears"]:
             if s["visible_pixels"] < 300 or s["visible_fraction"] < 0.5:
                 continue
-            hit = any(iou(s["visible_box"], b) >= 0.5 for b in boxes)
+            hit = len(boxes) > 0 and bool(iou_matrix(np.array([s["visible_box"]], float), boxes).max() >= 0.5)
             rows.append((float(np.max(s["radius_m"])), s["visible_pixels"], hit))
     r = np.array(rows, float).reshape(-1, 3)
     out = {"model": model, "conf": conf, "spears": len(r), "by_radius_mm": {}, "thin_by_pixels": {}}

@@ -29,9 +29,9 @@ class Detector:
         self.height = None if free else int(session.input_shape[-2])
         self.conf = conf
         self.iou = iou
-        classes = (session.card or {}).get("classes") or []
-        self.spear_classes = ({i for i, c in enumerate(classes) if c == SPEAR_CLASS}
-                              if SPEAR_CLASS in classes else None)  # None: every class is a spear
+        self.classes = list((session.card or {}).get("classes") or [])  # names by class id, from the card
+        self.spear_classes = ({i for i, c in enumerate(self.classes) if c == SPEAR_CLASS}
+                              if SPEAR_CLASS in self.classes else None)  # None: every class is a spear
 
     @classmethod
     def open(cls, model: Path, provider: str = "cpu", threads: int = 2, require_card: bool = True,
@@ -50,8 +50,7 @@ class Detector:
         return self.spear_classes is None or d.class_id in self.spear_classes
 
     def class_name(self, d: Detection) -> str:
-        classes = (self.session.card or {}).get("classes") or []
-        return classes[d.class_id] if 0 <= d.class_id < len(classes) else f"class {d.class_id}"
+        return self.classes[d.class_id] if 0 <= d.class_id < len(self.classes) else f"class {d.class_id}"
 
     def detect_all(self, rgb: np.ndarray) -> list[Detection]:
         """Every class the model knows (spears and, for a two-class model, mother stalks)."""

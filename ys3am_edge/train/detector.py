@@ -247,10 +247,7 @@ def detector_loss(logits, ltrb, cls_t, box_t, weight=None, stride: int = YS3AMLi
     stalk strips and a few spears: stalks must not drown the spears), plus GIoU on positive cells'
     boxes (spear cells, and stalk-only cells at STALK_BOX_WEIGHT)."""
     n, c, h, w = logits.shape
-    lg = logits.reshape(n, c, -1)
-    if cls_t.dim() == 2:  # (N, H*W): one class
-        cls_t = cls_t[:, None]
-        weight = None if weight is None else weight.reshape(n, 1, -1)
+    lg = logits.reshape(n, c, -1)  # cls_t and weight: (N, C, H*W), as build_targets gives them
     p = torch.sigmoid(lg)
     ce = F.binary_cross_entropy_with_logits(lg, cls_t, reduction="none")
     pt = p * cls_t + (1 - p) * (1 - cls_t)
