@@ -4,6 +4,7 @@ scenes of every seed stay exactly as they were."""
 import json
 
 import numpy as np
+import pytest
 
 from ys3am_edge.cli import main
 from ys3am_edge.sim.scene import THIN_RADIUS_M, generate_scene
@@ -25,9 +26,13 @@ def test_a_thin_share_of_one_makes_every_spear_thin_and_zero_changes_nothing():
                                                   for x, y in zip(a.spears, b.spears))
 
 
-def test_the_cli_option_reaches_the_rendered_truth(tmp_path):
+def test_the_cli_option_reaches_the_rendered_truth(tmp_path, capsys):
     assert main(["sim", "render", "--count", "2", "--seed", "4", "--thin-spears", "1", "--workers", "1",
                  "--out", str(tmp_path / "t")]) == 0
     for f in (tmp_path / "t" / "frames").glob("*.json"):
         spears = json.loads(f.read_text())["spears"]
         assert spears and all(np.max(s["radius_m"]) <= THIN_RADIUS_M[1] + 1e-4 for s in spears)
+    with pytest.raises(SystemExit) as bad:
+        main(["sim", "render", "--count", "1", "--thin-spears", "1.5", "--out", str(tmp_path / "bad")])
+    assert bad.value.code == 2 and "--thin-spears: 1.5 is out of range" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()  # refused before anything is written
