@@ -13,6 +13,7 @@ import pytest
 from ys3am_edge.config import Config
 from ys3am_edge.eval.harvest import (
     TruthSpear,
+    lost_spears,
     on_mother_stalk,
     run,
     score_target,
@@ -92,6 +93,8 @@ def test_each_missed_spear_is_put_on_the_stage_that_lost_it():
     got = why_missed(seen, targeted={1, 5}, true_hit={1}, harvestable={1, 2, 3, 4, 5})
     assert got == {"not_confirmed": 1, "not_detected": 1, "off_target": 1, "rejected:radius_out_of_range": 1}
     assert why_missed(seen, {1}, {1}, {1}) == {}
+    assert lost_spears(seen, {1, 5}, {1}, {1, 2, 3, 4, 5}) == {
+        2: "rejected:radius_out_of_range", 3: "not_confirmed", 4: "not_detected", 5: "off_target"}
 
 
 def test_instances_are_put_on_the_truth_spear_their_box_overlaps_most():
@@ -118,6 +121,36 @@ def test_with_true_masks_a_standing_sequence_gives_targets_within_10_mm_and_no_d
     assert len({t["spear_id"] for t in detail["targets"]}) == res["targets"]
     assert res["verified"] >= 1 and res["not_verified"] == 0  # cut spears are gone in the next frames
     assert sum(res["missed"].values()) == res["harvestable"] - res["true_targets"]  # every miss has a stage
+    assert len(detail["lost"]) == sum(res["missed"].values())
+    assert all(t["true_length_m"] is not None for t in detail["targets"])  # a true target is on a spear
+
+
+def test_with_true_boxes_the_segmenter_makes_the_masks_from_the_truths_boxes():
+    """`true_boxes`: the detector is replaced by the truth's boxes (score 1), the shipped segmenter
+    draws the masks: every instance has a box of a true spear and a mask that is not the true one."""
+    from ys3am_edge.eval import harvest as H
+
+    seen = []
+    real = H.TruthBoxPerception.segment_instances
+
+    def spy(self, rgb, dets):
+        labels, inst = real(self, rgb, dets)
+        seen.append((self.labels.copy(), labels, dets, inst))
+        return labels, inst
+
+    H.TruthBoxPerception.segment_instances = spy
+    try:
+        res, _ = run(Config(), seed=11, sequences=1, frames=2, speed_mps=0.0, true_boxes=True)
+    finally:
+        H.TruthBoxPerception.segment_instances = real
+    assert res["masks"] == "true-box" and len(seen) == 2
+    truth, labels, dets, inst = seen[0]
+    assert dets and all(d.score == 1.0 for d in dets)
+    assert len({d.box_xyxy for d in dets}) == len(np.unique(truth[truth > 0]))  # one box a true spear
+    assert labels.dtype == np.uint16 and not np.array_equal(labels > 0, truth > 0)  # the segmenter's masks
+    assert inst and all(i.detection in dets for i in inst)
+    with pytest.raises(ValueError, match="choose one"):
+        run(Config(), seed=11, sequences=1, frames=1, true_masks=True, true_boxes=True)
 
 
 def test_the_cli_prints_the_json_keys_and_writes_the_report(tmp_path):
@@ -138,6 +171,7 @@ def test_the_cli_prints_the_json_keys_and_writes_the_report(tmp_path):
     assert "false_cut_rate" in text
     table = text.split("## Every target")[1].split("## False targets")[0]
     assert res["targets"] > 0 and table.count("\n| ") - 1 == res["targets"]  # one row a target, under the header
+    assert "| true length (cm) | uncertainty (mm) |" in table
     assert not stale.exists() and keep.exists()
     assert sorted(p.name for p in out.parent.glob("REPORT-false-*.png")) == [
         f"REPORT-false-{i + 1}.png" for i in range(len(res["report"]) - 2)]
@@ -147,6 +181,9 @@ def test_bad_arguments_are_one_line_and_status_2():
     r = subprocess.run([sys.executable, "-m", "ys3am_edge", "eval", "harvest", "--grade", "premium"],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "--grade" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "ys3am_edge", "eval", "harvest", "--true-masks", "--true-boxes"],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "choose one" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
 def test_a_false_target_picture_shows_the_target_its_detection_and_the_true_cut_points(tmp_path):

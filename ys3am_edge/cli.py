@@ -236,6 +236,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="harvest grade (default: the config's)")
     eh.add_argument("--true-masks", action="store_true", help="the truth's masks instead of the detector and "
                     "segmenter (separates perception from the rest of the loop)")
+    eh.add_argument("--true-boxes", action="store_true", help="the truth's boxes instead of the detector, masks "
+                    "from the segmenter (separates the two models)")
     eh.add_argument("--out", type=Path, metavar="REPORT.md", help="also write the report, a cut-error histogram "
                     "and overlay frames of false targets (PNGs beside it)")
     eh.add_argument("--json", action="store_true", help="print one JSON object")
@@ -665,13 +667,16 @@ def _cmd_eval(args) -> int:
         cfg = load_config(args.config)
         if args.grade is not None:
             cfg = replace(cfg, harvest=replace(cfg.harvest, grade=args.grade))
+        if args.true_masks and args.true_boxes:
+            raise UserError("eval harvest: --true-masks and --true-boxes replace the same detector; choose one")
         res, detail = harvest.run(cfg, args.seed, args.sequences, args.frames, args.speed, args.true_masks,
-                                  log=lambda m: sys.stderr.write(f"ys3am-edge: {m}\n"))
+                                  log=lambda m: sys.stderr.write(f"ys3am-edge: {m}\n"), true_boxes=args.true_boxes)
         if args.out is not None:
             cmd = " ".join(["ys3am-edge eval harvest", f"--seed {args.seed}", f"--sequences {args.sequences}",
                             f"--frames {args.frames}", f"--speed {args.speed:g}"]
                            + ([f"--grade {args.grade}"] if args.grade else [])
                            + (["--true-masks"] if args.true_masks else [])
+                           + (["--true-boxes"] if args.true_boxes else [])
                            + ([f"--config {args.config}"] if args.config else []) + [f"--out {args.out}"])
             try:
                 files = harvest.write_report(args.out, res, detail, cmd)

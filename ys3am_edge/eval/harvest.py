@@ -2,11 +2,12 @@
 
 Each sequence (`sim/sequence.py`: one scene, the harvester's camera driving along the ridge, the
 odometry it would report) is played frame by frame through the real harvest loop
-(`runtime/loop.py`: the configured detector and segmenter, or the truth's masks with
-`true_masks`; the geometry; the plausibility gates, grade, field-frame tracker and ordering of
-`harvest/select.py`) which sends its targets over a private virtual CAN bus to the controller
-simulator. An acknowledged target is cut: the next frames are rendered without that spear above its
-cut height, so a cut can be verified the way the harvester would, by the spear being gone.
+(`runtime/loop.py`: the configured detector and segmenter, the truth's masks with `true_masks`, or
+the truth's boxes and the segmenter with `true_boxes`; the geometry; the plausibility gates, grade,
+field-frame tracker and ordering of `harvest/select.py`) which sends its targets over a private
+virtual CAN bus to the controller simulator. An acknowledged target is cut: the next frames are
+rendered without that spear above its cut height, so a cut can be verified the way the harvester
+would, by the spear being gone.
 
 Every target that went onto the bus is scored against the truth of the frame it came from, in the
 robot frame (the camera is fixed on the machine, so the nominal mount maps the true camera-frame cut
@@ -180,6 +181,19 @@ class TruthPerception:
         return self.labels, instances_from_labels(self.labels, self._dets)
 
 
+class TruthBoxPerception(TruthPerception):
+    """The detector replaced by the truth's boxes (as `TruthPerception`), the masks from the
+    configured segmenter: with `TruthPerception` and the real perception it tells which model loses
+    a spear (a spear lost here and not with true masks was lost by the segmenter)."""
+
+    def __init__(self, perception):
+        super().__init__()
+        self.perception = perception
+
+    def segment_instances(self, rgb: np.ndarray, dets: list[Detection]):
+        return self.perception.segment_instances(rgb, dets)
+
+
 def eval_workspace(ws_cfg, seq):
     """The configured workspace's extents, its x-middle moved under the point where the nominal
     optical axis meets the ridge (the sequences' robot origin is the camera)."""
@@ -230,14 +244,14 @@ def spear_of_instances(instances, truth_spears: list[dict], min_iou: float = 0.3
     return {i.label: vis[j][0] for i, j, v in zip(with_box, best, iou.max(axis=1)) if v >= min_iou}
 
 
-def why_missed(seen: dict, targeted: set, true_hit: set, harvestable: set) -> dict:
+def lost_spears(seen: dict, targeted: set, true_hit: set, harvestable: set) -> dict[int, str]:
     """For each harvestable spear without a true target, the stage that lost it: `not_detected`
     (no instance on it in any frame), `rejected:<reason>` (instances, none passed the single-frame
     gates; the most frequent reason), `not_confirmed` (passed them, but the tracker never confirmed
     it or the selector held it back: the most frequent later reason), `off_target` (a target went
     to it, not within the true tolerance). `seen`: spear id -> {reason or "target": frames}."""
     passed_gates = {"not_confirmed", "already_sent", "in_flight", "inconsistent_length", "target"}
-    out: dict[str, int] = {}
+    out: dict[int, str] = {}
     for sid in sorted(harvestable - true_hit):
         reasons = seen.get(sid, {})
         if sid in targeted:
@@ -249,6 +263,14 @@ def why_missed(seen: dict, targeted: set, true_hit: set, harvestable: set) -> di
         else:
             later = {r: n for r, n in reasons.items() if r in passed_gates}
             key = max(later, key=later.get)
+        out[sid] = key
+    return out
+
+
+def why_missed(seen: dict, targeted: set, true_hit: set, harvestable: set) -> dict:
+    """`lost_spears` counted by stage."""
+    out: dict[str, int] = {}
+    for key in lost_spears(seen, targeted, true_hit, harvestable).values():
         out[key] = out.get(key, 0) + 1
     return dict(sorted(out.items()))
 
@@ -285,9 +307,12 @@ def _field(odo, p) -> np.ndarray:
 
 
 def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2, true_masks: bool = False,
-        keep_false: int = 6, log=None) -> tuple[dict, dict]:
+        keep_false: int = 6, log=None, true_boxes: bool = False) -> tuple[dict, dict]:
     """Run the harvest loop over `sequences` drives of `frames` frames. Returns (the figures, the
-    material for the report: errors, false-target frames, per sequence)."""
+    material for the report: errors, false-target frames, per sequence). `true_masks`: the truth
+    instead of both models; `true_boxes`: the truth instead of the detector only."""
+    if true_masks and true_boxes:
+        raise ValueError("true_masks and true_boxes: choose one")
     from firmware_bridge.client import ClientSettings, ControllerClient
     from firmware_bridge.simulator import ControllerSimulator, SimulatorSettings
     from firmware_bridge.transport import LinkSettings, open_link
@@ -310,6 +335,8 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
         from ys3am_edge.runtime.perception import Perception
 
         perception = Perception.from_config(cfg.models)
+        if true_boxes:
+            perception = TruthBoxPerception(perception)
     rot = mount_rotation(seq)
     hand_eye = HandEye(rot, np.zeros(3))
     ws = eval_workspace(cfg.bridge.workspace, seq)
@@ -324,6 +351,7 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
     scored, harvest_sets, false_frames, per_seq = [], [], [], []
     rejections: dict[str, int] = {}
     missed: dict[str, int] = {}
+    lost_rows: list[dict] = []
     verified = not_verified = errors = pending_at_end = 0
     progress = Progress(sequences * frames, "eval harvest", "frames")
     number = 0
@@ -350,7 +378,7 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
                 truths.append(truth)
                 o = truth["odometry"]
                 odo = (o["x_m"], o["y_m"], o["yaw_rad"])
-                if true_masks:
+                if true_masks or true_boxes:
                     perception.labels = f.labels
                 frame = Frame(f.color, f.depth, f.intrinsics, time.monotonic(), number,
                               tuple(float(x) for x in truth["gravity"]), odo)
@@ -386,7 +414,9 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
                     if outcome.attempts == 0:
                         continue
                     v = score_target(target.position_m, spears, grade.min_length_m)
+                    true_len = next((s.length_m for s in spears if s.spear_id == v.spear_id), None)
                     row = {"sequence": q, "frame": k, "kind": v.kind, "spear_id": v.spear_id, "error_m": v.error_m,
+                           "true_length_m": None if true_len is None else round(float(true_len), 4),
                            "on_mother_stalk": v.kind != "true" and on_mother_stalk(target.position_m, stalks, spears),
                            "status": outcome.status, "position_m": [round(x, 4) for x in target.position_m],
                            "track_id": target.extras.get("track_id"), "tip_seen": target.extras.get("tip_seen"),
@@ -426,8 +456,11 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
                                cfg.sim.min_visible_fraction, cfg.sim.min_visible_pixels)
         harvest_sets.append(harv)
         true_hit = {t["spear_id"] for t in seq_targets if t["kind"] == "true"}
-        for key, n in why_missed(seen_as, targeted, true_hit, harv).items():
-            missed[key] = missed.get(key, 0) + n
+        lost = lost_spears(seen_as, targeted, true_hit, harv)
+        for key in lost.values():
+            missed[key] = missed.get(key, 0) + 1
+        lost_rows += [{"sequence": q, "spear_id": sid, "why": key, "seen_as": seen_as.get(sid, {})}
+                      for sid, key in lost.items()]
         scored += seq_targets
         s1 = summarise([{**t, "sequence": 0} for t in seq_targets], [harv], 1, frames)
         per_seq.append({"sequence": q, "spears": len(truths[0]["spears"]) if truths else 0,
@@ -435,14 +468,15 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
                                               "not_a_spear", "duplicates", "harvest_recall")}})
     res = summarise(scored, harvest_sets, sequences, sequences * frames, verified, not_verified)
     res.update({"verify_pending": pending_at_end, "seed": seed, "frames_per_sequence": frames, "speed_mps": speed_mps,
-                "masks": "true" if true_masks else "detected", "grade": grade.name,
+                "masks": "true" if true_masks else "true-box" if true_boxes else "detected",
+                "grade": grade.name,
                 "min_length_m": grade.min_length_m, "confirm_frames": rules.confirm_frames,
                 "workspace_m": [ws.x_min, ws.x_max, ws.y_min, ws.y_max, ws.z_min, ws.z_max],
                 "rejections": dict(sorted(rejections.items())), "missed": dict(sorted(missed.items())),
                 "frame_errors": errors,
                 "per_sequence": per_seq})
     detail = {"errors_mm": [t["error_m"] * 1e3 for t in scored if t["error_m"] is not None],
-              "false_frames": false_frames, "targets": scored}
+              "false_frames": false_frames, "targets": scored, "lost": lost_rows}
     return res, detail
 
 
@@ -561,6 +595,10 @@ def write_report(out: Path, res: dict, detail: dict, command: str) -> list[Path]
     lines += [f"- {k}: {v}" for k, v in res["rejections"].items()] or ["- none"]
     lines += ["", "## Where the harvestable spears without a true target were lost (spears)", ""]
     lines += [f"- {k}: {v}" for k, v in res.get("missed", {}).items()] or ["- none"]
+    if detail.get("lost"):
+        lines += ["", "| sequence | spear | lost at | frames seen as |", "|---|---|---|---|"]
+        lines += [f"| {r['sequence']} | {r['spear_id']} | {r['why']} | "
+                  f"{', '.join(f'{k} {n}' for k, n in sorted(r['seen_as'].items())) or '–'} |" for r in detail["lost"]]
     lines += ["", "## Per sequence", "", "| sequence | spears | harvestable | targets | true | wrong_spear | "
               "immature | not_a_spear | duplicates | recall |", "|---|---|---|---|---|---|---|---|---|---|"]
     for s in res["per_sequence"]:
@@ -586,11 +624,14 @@ def _target_table(targets: list[dict]) -> list[str]:
     def num(v, scale=1.0, digits=1):
         return "–" if v is None else f"{v * scale:.{digits}f}"
 
-    lines = ["", "## Every target", "", "| sequence | frame | kind | error (mm) | score | length (cm) | tip seen | "
-             "base seen | base gap (mm) | widening | on a stalk | verified |", "|---" * 12 + "|"]
+    lines = ["", "## Every target", "", "| sequence | frame | kind | error (mm) | score | length (cm) | "
+             "true length (cm) | uncertainty (mm) | tip seen | base seen | base gap (mm) | widening | on a stalk | "
+             "verified |",
+             "|---" * 14 + "|"]
     for t in targets:
         lines.append(f"| {t['sequence']} | {t['frame']} | {t['kind']} | {num(t['error_m'], 1e3)} | {t['score']} | "
-                     f"{num(t['length_m'], 100)} | {t.get('tip_seen')} | {t.get('base_seen')} | "
+                     f"{num(t['length_m'], 100)} | {num(t.get('true_length_m'), 100)} | "
+                     f"{num(t.get('uncertainty_m'), 1e3)} | {t.get('tip_seen')} | {t.get('base_seen')} | "
                      f"{num(t.get('base_gap_m'), 1e3)} | {num(t.get('base_widening'), 1.0, 2)} | "
                      f"{'yes' if t.get('on_mother_stalk') else 'no'} | {t.get('verified')} |")
     return lines if targets else lines[:3] + ["None."]
