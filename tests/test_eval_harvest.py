@@ -146,7 +146,11 @@ def test_with_true_boxes_the_segmenter_makes_the_masks_from_the_truths_boxes():
     assert res["masks"] == "true-box" and len(seen) == 2
     truth, labels, dets, inst = seen[0]
     assert dets and all(d.score == 1.0 for d in dets)
-    assert len({d.box_xyxy for d in dets}) == len(np.unique(truth[truth > 0]))  # one box a true spear
+    boxes = {}
+    for k in np.unique(truth[truth > 0]):
+        v, u = np.nonzero(truth == k)
+        boxes[(float(u.min()), float(v.min()), float(u.max() + 1), float(v.max() + 1))] = int(k)
+    assert len({d.box_xyxy for d in dets}) == len(dets) and all(d.box_xyxy in boxes for d in dets)  # true boxes
     assert labels.dtype == np.uint16 and not np.array_equal(labels > 0, truth > 0)  # the segmenter's masks
     assert inst and all(i.detection in dets for i in inst)
     with pytest.raises(ValueError, match="choose one"):

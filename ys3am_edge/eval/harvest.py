@@ -163,6 +163,7 @@ class TruthPerception:
 
     def __init__(self):
         self.labels: np.ndarray | None = None
+        self.keep: set[int] | None = None  # the truth ids to box (None: every labelled one)
 
     def detect(self, rgb: np.ndarray) -> list[Detection]:
         self._dets = {}
@@ -170,6 +171,8 @@ class TruthPerception:
         vs, us = np.nonzero(lab)
         ids = lab[vs, us]
         for k in (int(x) for x in np.unique(ids)):
+            if self.keep is not None and k not in self.keep:
+                continue
             sel = ids == k
             u, v = us[sel], vs[sel]
             self._dets[k] = Detection((float(u.min()), float(v.min()), float(u.max() + 1), float(v.max() + 1)), 1.0)
@@ -184,7 +187,9 @@ class TruthPerception:
 class TruthBoxPerception(TruthPerception):
     """The detector replaced by the truth's boxes (as `TruthPerception`), the masks from the
     configured segmenter: with `TruthPerception` and the real perception it tells which model loses
-    a spear (a spear lost here and not with true masks was lost by the segmenter)."""
+    a spear (a spear lost here and not with true masks was lost by the segmenter). Only spears a
+    detector is asked to find are boxed (`keep`: the labelling policy's visibility, not yet cut: the
+    stub of a cut spear is no spear)."""
 
     def __init__(self, perception):
         super().__init__()
@@ -380,6 +385,10 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
                 odo = (o["x_m"], o["y_m"], o["yaw_rad"])
                 if true_masks or true_boxes:
                     perception.labels = f.labels
+                if true_boxes:
+                    perception.keep = {s["id"] for s in truth["spears"] if s["id"] not in cut
+                                       and s["visible_pixels"] >= cfg.sim.min_visible_pixels
+                                       and s["visible_fraction"] >= cfg.sim.min_visible_fraction}
                 frame = Frame(f.color, f.depth, f.intrinsics, time.monotonic(), number,
                               tuple(float(x) for x in truth["gravity"]), odo)
                 number += 1
