@@ -87,7 +87,7 @@ def test_the_summary_counts_duplicates_and_false_cuts():
 
 def test_each_missed_spear_is_put_on_the_stage_that_lost_it():
     seen = {1: {"target": 2}, 2: {"radius_out_of_range": 3, "too_few_depth": 1}, 3: {"not_confirmed": 2,
-            "low_score": 5}, 5: {"target": 1}}
+            "low_score": 5}, 5: {"target": 1}, 7: {"target": 2, "not_confirmed": 1}}
     # 1: a true target (not missed); 2: only single-frame rejections; 3: passed them, never confirmed;
     # 4: never detected; 5: targeted, but not within the tolerance; 6: not harvestable
     got = why_missed(seen, targeted={1, 5}, true_hit={1}, harvestable={1, 2, 3, 4, 5})
@@ -95,6 +95,8 @@ def test_each_missed_spear_is_put_on_the_stage_that_lost_it():
     assert why_missed(seen, {1}, {1}, {1}) == {}
     assert lost_spears(seen, {1, 5}, {1}, {1, 2, 3, 4, 5}) == {
         2: "rejected:radius_out_of_range", 3: "not_confirmed", 4: "not_detected", 5: "off_target"}
+    # 7: its instance was sent, but the target was scored on a neighbour (not in `targeted`)
+    assert lost_spears(seen, {1}, {1}, {1, 7}) == {7: "target_on_another_spear"}
 
 
 def test_instances_are_put_on_the_truth_spear_their_box_overlaps_most():

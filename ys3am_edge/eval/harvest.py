@@ -253,8 +253,10 @@ def lost_spears(seen: dict, targeted: set, true_hit: set, harvestable: set) -> d
     """For each harvestable spear without a true target, the stage that lost it: `not_detected`
     (no instance on it in any frame), `rejected:<reason>` (instances, none passed the single-frame
     gates; the most frequent reason), `not_confirmed` (passed them, but the tracker never confirmed
-    it or the selector held it back: the most frequent later reason), `off_target` (a target went
-    to it, not within the true tolerance). `seen`: spear id -> {reason or "target": frames}."""
+    it or the selector held it back: the most frequent later reason; `target_on_another_spear` when
+    that is a target made from its instance that was scored on a neighbour, whose cut point is
+    nearer), `off_target` (a target went to it, not within the true tolerance). `seen`: spear id ->
+    {reason or "target": frames}."""
     passed_gates = {"not_confirmed", "already_sent", "in_flight", "inconsistent_length", "target"}
     out: dict[int, str] = {}
     for sid in sorted(harvestable - true_hit):
@@ -268,6 +270,7 @@ def lost_spears(seen: dict, targeted: set, true_hit: set, harvestable: set) -> d
         else:
             later = {r: n for r, n in reasons.items() if r in passed_gates}
             key = max(later, key=later.get)
+            key = "target_on_another_spear" if key == "target" else key
         out[sid] = key
     return out
 
@@ -628,17 +631,19 @@ def write_report(out: Path, res: dict, detail: dict, command: str) -> list[Path]
 
 def _target_table(targets: list[dict]) -> list[str]:
     """Every target sent, with what made it and how it scored: the table to read a false one from.
-    base gap: how far the modelled base lies below the lowest seen point (0 when the base is seen);
-    widening: the lowest section's radius over the body's (a joined neighbour widens it)."""
+    spear: the truth id it was scored on (the lost-spear table uses the same ids); base gap: how far
+    the modelled base lies below the lowest seen point (0 when the base is seen); widening: the
+    lowest section's radius over the body's (a joined neighbour widens it)."""
     def num(v, scale=1.0, digits=1):
         return "–" if v is None else f"{v * scale:.{digits}f}"
 
-    lines = ["", "## Every target", "", "| sequence | frame | kind | error (mm) | score | length (cm) | "
+    lines = ["", "## Every target", "", "| sequence | frame | kind | spear | error (mm) | score | length (cm) | "
              "true length (cm) | uncertainty (mm) | tip seen | base seen | base gap (mm) | widening | on a stalk | "
              "verified |",
-             "|---" * 14 + "|"]
+             "|---" * 15 + "|"]
     for t in targets:
-        lines.append(f"| {t['sequence']} | {t['frame']} | {t['kind']} | {num(t['error_m'], 1e3)} | {t['score']} | "
+        lines.append(f"| {t['sequence']} | {t['frame']} | {t['kind']} | {t['spear_id'] or '–'} | "
+                     f"{num(t['error_m'], 1e3)} | {t['score']} | "
                      f"{num(t['length_m'], 100)} | {num(t.get('true_length_m'), 100)} | "
                      f"{num(t.get('uncertainty_m'), 1e3)} | {t.get('tip_seen')} | {t.get('base_seen')} | "
                      f"{num(t.get('base_gap_m'), 1e3)} | {num(t.get('base_widening'), 1.0, 2)} | "
