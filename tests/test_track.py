@@ -7,8 +7,9 @@ from ys3am_edge.harvest.track import FieldTracker, Observation
 UP = np.array([0.0, 0.0, 1.0])
 
 
-def obs(length, key=1, base=(0.0, 0.0, 0.0), lower=False):
-    return Observation(key, np.array(base, float), UP, length, lower)
+def obs(length, key=1, base=(0.0, 0.0, 0.0), lower=False, lean_deg=0.0):
+    a = np.radians(lean_deg)
+    return Observation(key, np.array(base, float), np.array([np.sin(a), 0.0, np.cos(a)]), length, lower)
 
 
 def test_confirmed_after_k_frames_whose_lengths_agree():
@@ -79,6 +80,24 @@ def test_a_sent_track_of_lower_bounds_keeps_what_is_at_least_that_long():
     assert t.update([obs(0.12, base=(0.005, 0.0, 0.0))])[1][0] is not track  # 13 cm shorter: is not
 
 
+def test_what_leans_differently_from_a_sent_spear_is_a_neighbour_not_that_spear():
+    """A sent track takes an observation only when its axis agrees within sent_axis_deg: the cut
+    spear is gone, and a neighbour from its crown leans another way (3.4-23 degrees, measured), while
+    the same object seen again keeps its axis (within 2.6 degrees). Active tracks keep axis_deg."""
+    t = FieldTracker(radius_m=0.03, axis_deg=25.0, k=1, sent_radius_m=0.015, length_tol_m=0.04, sent_axis_deg=5.0)
+    track = t.update([obs(0.20)])[1][0]
+    t.mark_sent(track.track_id)
+    assert t.update([obs(0.20, base=(0.005, 0.0, 0.0), lean_deg=2.0)])[1] == (track, "already_sent")
+    other, state = t.update([obs(0.20, base=(0.005, 0.0, 0.0), lean_deg=9.0)])[1]
+    assert other is not track and state == "confirmed"  # same place, same length, leaning 9 degrees
+    # an active track still takes what leans up to axis_deg
+    assert t.update([obs(0.20, base=(0.005, 0.0, 0.0), lean_deg=25.0)])[1][0] is other
+    # without sent_axis_deg a sent track uses axis_deg: the 9-degree neighbour is swallowed
+    t2 = FieldTracker(radius_m=0.03, axis_deg=25.0, k=1, sent_radius_m=0.015, length_tol_m=0.04)
+    t2.mark_sent(t2.update([obs(0.20)])[1][0].track_id)
+    assert t2.update([obs(0.20, base=(0.005, 0.0, 0.0), lean_deg=9.0)])[1][1] == "already_sent"
+
+
 def test_the_sent_radius_is_15_mm_by_default_and_a_bad_one_is_refused(tmp_path):
     import pytest
 
@@ -96,6 +115,10 @@ def test_the_sent_radius_is_15_mm_by_default_and_a_bad_one_is_refused(tmp_path):
 
     t = tracker("[harvest]\ntrack_radius_m = 0.05\n")
     assert (t.radius_m, t.sent_radius_m) == (0.05, 0.015)
+    assert abs(t.cos_sent_axis - np.cos(np.radians(5.0))) < 1e-12  # the default sent axis tolerance
+    assert abs(tracker("[harvest]\ntrack_sent_axis_deg = 12.0\n").cos_sent_axis - np.cos(np.radians(12.0))) < 1e-12
+    with pytest.raises(UserError, match="track_sent_axis_deg"):
+        tracker("[harvest]\ntrack_sent_axis_deg = -1.0\n")
     t = tracker("[harvest]\ntrack_radius_m = 0.05\ntrack_sent_radius_m = 0.05\n")
     assert t.radius_m == t.sent_radius_m == 0.05
     with pytest.raises(UserError, match="track_sent_radius_m"):

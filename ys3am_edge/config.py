@@ -149,6 +149,9 @@ class HarvestConfig:
         "track_length_tolerance_m; farther (up to track_radius_m) only when its length agrees within it: a "
         "neighbour of a cut spear is not taken for it (docs/harvest.md)", range=(0.001, 0.5))
     track_axis_deg: float = _f(25.0, "...and whose axis is within this angle of the track's", range=(0.0, 180.0))
+    track_sent_axis_deg: float = _f(
+        5.0, "...and, for a sent track, within this angle: what stands where a spear was cut is a neighbour "
+        "from the same crown unless it stands as the cut spear stood (docs/harvest.md)", range=(0.0, 180.0))
     track_length_tolerance_m: float = _f(0.04, "lengths of one spear across frames agree within this, else "
                                          "inconsistent_length", range=(0.0, 1.0))
     track_forget_frames: int = _f(45, "a track not seen for this many frames ends (a sent one is kept "

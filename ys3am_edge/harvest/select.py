@@ -53,6 +53,7 @@ class SelectionRules:
     track_forget_frames: int = 45
     order: str = "leaving_first"
     track_sent_radius_m: float = 0.015
+    track_sent_axis_deg: float = 5.0
 
     @property
     def min_confidence(self) -> float:
@@ -68,7 +69,7 @@ class SelectionRules:
         conf, _ = resolve(h.min_confidence, detector_card, MIN_CONFIDENCE_FALLBACK)
         return cls(Grade.from_config(h), h.max_cut_uncertainty_m, GateParams.from_config(h.gates, conf),
                    h.confirm_frames, h.track_radius_m, h.track_axis_deg, h.track_length_tolerance_m,
-                   h.track_forget_frames, h.order, h.track_sent_radius_m)
+                   h.track_forget_frames, h.order, h.track_sent_radius_m, h.track_sent_axis_deg)
 
 
 def single_frame_reason(inst: Instance, soil_plane, gravity, rules: SelectionRules,
@@ -107,7 +108,7 @@ class TargetSelector:
         r = rules
         self.tracker = FieldTracker(r.track_radius_m, r.track_axis_deg, r.confirm_frames,
                                     r.track_length_tolerance_m, r.track_forget_frames,
-                                    sent_radius_m=r.track_sent_radius_m)
+                                    sent_radius_m=r.track_sent_radius_m, sent_axis_deg=r.track_sent_axis_deg)
         self._next_id = 1
         self._in_flight: set[int] = set()  # track ids handed to the sender, outcome not yet known
         centre = [(workspace.x_min + workspace.x_max) / 2, (workspace.y_min + workspace.y_max) / 2,

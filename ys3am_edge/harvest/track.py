@@ -17,9 +17,17 @@ median; the ones a 30 mm radius gave to sent tracks lay 13-27 mm away with lengt
 (seed 78: also 9-15 mm away with lengths 95-132 mm off). So an observation within `sent_radius_m` of
 a sent track is that spear unless its length is off by more than twice `length_tol_m`, and one
 farther out (up to `radius_m`) only when its length agrees within `length_tol_m`; a neighbour is then
-a new track. A track known only by lower bounds (tip never in view) is at least its longest one
-long. A radius alone (15 mm, no length check) also let a poorly placed target's object, seen again
-farther out with the same length, be sent twice (docs/harvest.md).
+a new track. And only when its axis agrees with the track's within `sent_axis_deg`: measured with
+both true and detected masks (`eval harvest`, seeds 77, 78, 5050, 8080, tracker instrumented), each of
+the 271 observations on a spear that sent tracks took was a neighbour from the same crown (the cut
+spear is gone; its stub is too short to reach the tracker), leaning away from the cut spear's axis by
+3.4-23 degrees (p50 9.8; one pair in 22 by 1.4), while the 14 of a targeted stalk seen again kept its
+axis within 2.6 degrees but once. At one angle for all tracks, those neighbours were never cut.
+(Keeping `axis_deg` for tracks sent from an inferred base, whose axis may be off, was measured and
+dropped: it gave back the neighbours won on seed 78 and guarded against no duplicate seen.) A track
+known only by lower bounds (tip never in view) is at least its longest one long. A radius alone
+(15 mm, no length check) also let a poorly placed target's object, seen again farther out with the
+same length, be sent twice (docs/harvest.md).
 """
 
 from __future__ import annotations
@@ -99,9 +107,11 @@ class Observation:
 
 class FieldTracker:
     def __init__(self, radius_m: float = 0.03, axis_deg: float = 25.0, k: int = 3, length_tol_m: float = 0.04,
-                 forget_frames: int = 45, max_sent: int = 100_000, sent_radius_m: float | None = None):
+                 forget_frames: int = 45, max_sent: int = 100_000, sent_radius_m: float | None = None,
+                 sent_axis_deg: float | None = None):
         self.radius_m, self.cos_axis = radius_m, math.cos(math.radians(axis_deg))
         self.sent_radius_m = radius_m if sent_radius_m is None else sent_radius_m
+        self.cos_sent_axis = self.cos_axis if sent_axis_deg is None else math.cos(math.radians(sent_axis_deg))
         self.k, self.length_tol_m, self.forget_frames, self.max_sent = k, length_tol_m, forget_frames, max_sent
         self.active: list[Track] = []
         self.sent: list[Track] = []
@@ -120,9 +130,11 @@ class FieldTracker:
         for i, o in enumerate(observations):
             for j, t in enumerate(tracks):
                 d = float(np.linalg.norm(o.base - t.base))
-                if d <= self.radius_m and float(o.axis @ t.axis) >= self.cos_axis and (
-                        not t.sent or t.length_ok(o.length, self.length_tol_m * (2 if d <= self.sent_radius_m else 1),
-                                                  o.length_lower_bound)):
+                cos = float(o.axis @ t.axis)
+                if d <= self.radius_m and cos >= self.cos_axis and (not t.sent or (
+                        cos >= self.cos_sent_axis
+                        and t.length_ok(o.length, self.length_tol_m * (2 if d <= self.sent_radius_m else 1),
+                                        o.length_lower_bound))):
                     pairs.append((d, i, j))
         pairs.sort()
         used_o, used_t, out = set(), set(), {}
