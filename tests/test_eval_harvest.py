@@ -83,6 +83,13 @@ def test_the_summary_counts_duplicates_and_false_cuts():
     assert s["targets"] == 4 and s["true_targets"] == 3 and s["duplicates"] == 1 and s["not_a_spear"] == 1
     assert s["false_cut_rate"] == 0.5 and s["harvestable"] == 3
     assert s["harvest_recall"] == pytest.approx(2 / 3, abs=1e-4)
+    assert s["duplicates_after_missed_cut"] == 0  # the first cut on spear 1 was true: a second cut
+    # a target 16 mm off (the cut missed), then a true one on the same spear: still a duplicate and a
+    # false cut, counted as a second try
+    retry = [{"sequence": 0, "spear_id": 2, "kind": "wrong_spear", "error_m": 0.016},
+             {"sequence": 0, "spear_id": 2, "kind": "true", "error_m": 0.003}]
+    s = summarise(retry, [{2}], 1, 20)
+    assert s["duplicates"] == 1 and s["duplicates_after_missed_cut"] == 1 and s["false_cut_rate"] == 1.0
 
 
 def test_each_missed_spear_is_put_on_the_stage_that_lost_it():

@@ -112,18 +112,23 @@ def summarise(targets: list[dict], harvestable: list[set], sequences: int, frame
     `kind`, `spear_id`, `error_m` (as `score_target` gives, in sending order); `harvestable`: per
     sequence, the harvestable spear ids. A duplicate is a target on a spear (the one its verdict
     names) that already had one in that sequence; a false cut is a target that is not `true` or is a
-    duplicate."""
+    duplicate. `duplicates_after_missed_cut`: those of them whose spear had only targets off its cut
+    point before (the earlier cut missed: a second try, not a second cut); still duplicates."""
     counts = {k: 0 for k in KINDS}
     seen: set = set()
-    duplicates = false_cuts = on_stalks = 0
+    hit_before: set = set()  # spears that had a true target
+    duplicates = false_cuts = on_stalks = retries = 0
     true_spears: set = set()
     errors, errors_true = [], []
     for t in targets:
         counts[t["kind"]] += 1
         key = (t["sequence"], t["spear_id"])
         dup = t["spear_id"] is not None and key in seen
+        retries += dup and key not in hit_before
         if t["spear_id"] is not None:
             seen.add(key)
+            if t["kind"] == "true":
+                hit_before.add(key)
         duplicates += dup
         false_cuts += dup or t["kind"] != "true"
         on_stalks += t["kind"] != "true" and bool(t.get("on_mother_stalk"))
@@ -143,7 +148,7 @@ def summarise(targets: list[dict], harvestable: list[set], sequences: int, frame
     return {"sequences": sequences, "frames": frames, "harvestable": n_harv, "targets": n,
             "true_targets": counts["true"], "wrong_spear": counts["wrong_spear"], "immature": counts["immature"],
             "not_a_spear": counts["not_a_spear"], "duplicates": duplicates,
-            "false_on_mother_stalks": on_stalks,
+            "duplicates_after_missed_cut": retries, "false_on_mother_stalks": on_stalks,
             "false_cut_rate": round(false_cuts / n, 4) if n else 0.0,
             "harvest_recall": round(hit / n_harv, 4) if n_harv else None,
             "cut_error_mm": {"p50": pct(errors, 50), "p95": pct(errors, 95)},
@@ -595,6 +600,8 @@ def write_report(out: Path, res: dict, detail: dict, command: str) -> list[Path]
              "| figure | value |", "|---|---|"]
     for k in ("harvestable", "targets", "true_targets", "wrong_spear", "immature", "not_a_spear", "duplicates"):
         lines.append(f"| {k} | {res[k]} |")
+    lines.append(f"| duplicates after a missed cut (of the duplicates: the earlier targets on that spear were all off "
+                 f"its cut point) | {res.get('duplicates_after_missed_cut', 0)} |")
     lines.append(f"| false targets on a mother stalk (of any kind above) | {res.get('false_on_mother_stalks', 0)} |")
     lines += [f"| false_cut_rate | {fmt(res['false_cut_rate'])} |",
               f"| harvest_recall | {fmt(res['harvest_recall'])} |",
@@ -656,6 +663,7 @@ def text_summary(res: dict) -> str:
     return (f"{res['sequences']} sequences, {res['frames']} frames ({res['masks']} masks, grade {res['grade']}): "
             f"{res['harvestable']} harvestable spears, {res['targets']} targets: {res['true_targets']} true, "
             f"{res['wrong_spear']} wrong_spear, {res['immature']} immature, {res['not_a_spear']} not_a_spear, "
-            f"{res['duplicates']} duplicates; false_cut_rate {res['false_cut_rate']:.2%}, harvest_recall "
+            f"{res['duplicates']} duplicates ({res.get('duplicates_after_missed_cut', 0)} after a missed cut); "
+            f"false_cut_rate {res['false_cut_rate']:.2%}, harvest_recall "
             f"{'n/a' if res['harvest_recall'] is None else format(res['harvest_recall'], '.2%')}, cut error p50 "
             f"{ce['p50']} / p95 {ce['p95']} mm; cuts verified {res['verified']}, not verified {res['not_verified']}")
