@@ -28,6 +28,7 @@ from __future__ import annotations
 import math
 import os
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -282,10 +283,7 @@ def lost_spears(seen: dict, targeted: set, true_hit: set, harvestable: set) -> d
 
 def why_missed(seen: dict, targeted: set, true_hit: set, harvestable: set) -> dict:
     """`lost_spears` counted by stage."""
-    out: dict[str, int] = {}
-    for key in lost_spears(seen, targeted, true_hit, harvestable).values():
-        out[key] = out.get(key, 0) + 1
-    return dict(sorted(out.items()))
+    return dict(sorted(Counter(lost_spears(seen, targeted, true_hit, harvestable).values()).items()))
 
 
 @dataclass
@@ -363,7 +361,6 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
                                      host_timeout_s=30.0)
     scored, harvest_sets, false_frames, per_seq = [], [], [], []
     rejections: dict[str, int] = {}
-    missed: dict[str, int] = {}
     lost_rows: list[dict] = []
     verified = not_verified = errors = pending_at_end = 0
     progress = Progress(sequences * frames, "eval harvest", "frames")
@@ -473,11 +470,8 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
                                cfg.sim.min_visible_fraction, cfg.sim.min_visible_pixels)
         harvest_sets.append(harv)
         true_hit = {t["spear_id"] for t in seq_targets if t["kind"] == "true"}
-        lost = lost_spears(seen_as, targeted, true_hit, harv)
-        for key in lost.values():
-            missed[key] = missed.get(key, 0) + 1
         lost_rows += [{"sequence": q, "spear_id": sid, "why": key, "seen_as": seen_as.get(sid, {})}
-                      for sid, key in lost.items()]
+                      for sid, key in lost_spears(seen_as, targeted, true_hit, harv).items()]
         scored += seq_targets
         s1 = summarise([{**t, "sequence": 0} for t in seq_targets], [harv], 1, frames)
         per_seq.append({"sequence": q, "spears": len(truths[0]["spears"]) if truths else 0,
@@ -489,7 +483,8 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
                 "grade": grade.name,
                 "min_length_m": grade.min_length_m, "confirm_frames": rules.confirm_frames,
                 "workspace_m": [ws.x_min, ws.x_max, ws.y_min, ws.y_max, ws.z_min, ws.z_max],
-                "rejections": dict(sorted(rejections.items())), "missed": dict(sorted(missed.items())),
+                "rejections": dict(sorted(rejections.items())),
+                "missed": dict(sorted(Counter(r["why"] for r in lost_rows).items())),
                 "frame_errors": errors,
                 "per_sequence": per_seq})
     detail = {"errors_mm": [t["error_m"] * 1e3 for t in scored if t["error_m"] is not None],
