@@ -176,6 +176,12 @@ class ControllerClient(LinkWorker):
         self._pending: _Pending | None = None
         self._gave_up: dict[int, float] = {}  # wire_id -> when the client gave up on it (the last 256)
         self.late_replies: deque = deque(maxlen=1000)  # LateReply, until take_late_replies()
+        # Cuts, from CTRL_STATUS's cuts_done counter: the controller works through its queue in the
+        # order it accepted, so each step of the counter is the oldest accepted target not yet cut.
+        self._to_cut: deque[int] = deque()  # wire ids accepted (live targets), cut not yet reported
+        self._cuts_seen: int | None = None  # cuts_done of the last status (None: no status yet)
+        self.cuts_done: deque = deque(maxlen=1000)  # wire ids whose cut the controller finished
+        self.cuts_aborted: deque = deque(maxlen=1000)  # wire ids accepted, then dropped by an e-stop/stop
         self._cond = threading.Condition()
         self._target_lock = threading.Lock()
         self._tx_lock = threading.Lock()  # the alive counters are shared by the worker and the caller
@@ -207,6 +213,7 @@ class ControllerClient(LinkWorker):
     def stop(self, reason: int = 0) -> None:
         """Tell the controller to abort motion and clear its queue (also sent on shutdown)."""
         self._send_message(StopResume("stop", reason))
+        self._abort_cuts()
 
     def stopping(self) -> None:
         """The host is shutting down: from now on (and at once) the heartbeat says `stopping`."""
@@ -237,6 +244,7 @@ class ControllerClient(LinkWorker):
         self.counters["interlock_refusals"] += 1
         self._event("interlock_refused", f"{why}; no more targets are sent (STOP sent)")
         self._send_message(StopResume("stop"))
+        self._abort_cuts()
 
     def current_host_state(self) -> str:
         if self._stopping:
@@ -336,6 +344,48 @@ class ControllerClient(LinkWorker):
         """The late replies that came since the last call (oldest first)."""
         return drain(self.late_replies)
 
+    def take_cuts_done(self) -> list[int]:
+        """Wire ids of the accepted targets whose cut the controller reported finished since the last
+        call (its status's cuts_done counter), oldest first."""
+        return drain(self.cuts_done)
+
+    def take_cuts_aborted(self) -> list[int]:
+        """Wire ids of accepted targets the controller dropped uncut (an e-stop or a STOP clears its
+        queue) since the last call."""
+        return drain(self.cuts_aborted)
+
+    def wait_cuts_reported(self, timeout: float) -> bool:
+        """Wait until every accepted target's cut was reported finished (or aborted); whether it was."""
+        with self._cond:
+            return self._cond.wait_for(lambda: not self._to_cut, timeout)
+
+    def _queued_for_cut(self, wire_id: int) -> None:
+        """An acceptance of a live target (called on the receiving thread, in bus order, so that a
+        cut reported right after its acceptance finds it queued). Retries reuse the id: once only."""
+        if self.settings.dry_run:
+            return
+        with self._cond:
+            if wire_id not in self._to_cut:
+                self._to_cut.append(wire_id)
+
+    def _count_cuts(self, status: ControllerStatus) -> None:
+        with self._cond:
+            if status.state in ("estop", "fault"):  # the controller aborted and cleared its queue
+                self.cuts_aborted.extend(self._to_cut)
+                self._to_cut.clear()
+            elif self._cuts_seen is not None:
+                n = (status.cuts_done - self._cuts_seen) % 0x10000
+                for _ in range(min(n, len(self._to_cut))):
+                    self.cuts_done.append(self._to_cut.popleft())
+            self._cuts_seen = status.cuts_done
+            self._cond.notify_all()
+
+    def _abort_cuts(self) -> None:
+        with self._cond:
+            self.cuts_aborted.extend(self._to_cut)
+            self._to_cut.clear()
+            self._cond.notify_all()
+
     def _outcome(self, status: str, reason: str, wire_id: int, attempts: int, rtt: float | None = None,
                  detail: str = "") -> TargetOutcome:
         with self._cond:
@@ -423,6 +473,7 @@ class ControllerClient(LinkWorker):
             self._estop = True
             self._cond.notify_all()
         self._event("estop", why)
+        self._abort_cuts()  # an e-stop aborts the controller's motion and clears its queue
 
     def _handle(self, frame: WireFrame) -> None:
         if frame.is_error:
@@ -453,6 +504,7 @@ class ControllerClient(LinkWorker):
         if isinstance(d.message, ControllerStatus):
             self.status = d.message
             self._last_status = time.monotonic()
+            self._count_cuts(d.message)
             if d.message.state == "estop":
                 self._latch_estop("controller reports e-stop")
             self._set_link(True, f"controller status {d.message.state}")
@@ -466,11 +518,15 @@ class ControllerClient(LinkWorker):
             with self._cond:
                 p = self._pending
                 if p is not None and p.reply is None and reply.target_id == p.wire_id:
+                    if reply.accepted and not reply.dry_run:
+                        self._queued_for_cut(reply.target_id)
                     p.reply = reply
                     self._cond.notify_all()
                     return
                 gave_up_at = self._gave_up.pop(reply.target_id, None) if reply.reason != "malformed" else None
             if gave_up_at is not None:
+                if reply.accepted and not reply.dry_run:
+                    self._queued_for_cut(reply.target_id)
                 late = LateReply(reply.target_id, reply.accepted, "dry_run" if reply.dry_run else reply.reason,
                                  time.monotonic() - gave_up_at)
                 self.late_replies.append(late)

@@ -223,6 +223,22 @@ def test_stop_aborts_and_clears_the_queue(rig):
     assert sim.counters["stops"] == 1
 
 
+def test_finished_cuts_are_reported_in_queue_order_and_an_estop_reports_the_rest_aborted(rig):
+    """The status's cuts_done counter steps once per finished cut, oldest accepted first; an e-stop
+    clears the controller's queue, so what it held is reported aborted, never done."""
+    sim, client = rig
+    ids = [client.send_target(fresh()).wire_id for _ in range(3)]
+    assert client.wait_cuts_reported(2.0)
+    assert client.take_cuts_done() == ids and client.take_cuts_aborted() == []
+    sim.settings = SimulatorSettings(cycle_time_s=5.0, queue_size=8)
+    held = [client.send_target(fresh()).wire_id for _ in range(2)]
+    assert not client.wait_cuts_reported(0.1)
+    sim.set_fault("estop", True)
+    assert wait_for(lambda: client.estop_latched)
+    assert client.wait_cuts_reported(1.0)
+    assert client.take_cuts_aborted() == held and client.take_cuts_done() == []
+
+
 def test_controller_aborts_when_the_host_goes_quiet(rig):
     sim, client = rig
     sim.settings = SimulatorSettings(cycle_time_s=5.0, queue_size=8, host_timeout_s=0.3)

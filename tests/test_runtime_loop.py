@@ -95,6 +95,8 @@ def test_loop_detects_models_and_sends_targets_that_are_acknowledged(perception,
     log = FieldLog(tmp_path, images="every_n", images_every=2)
     loop = make_loop(ListSource(sim_frames), perception, client, log)
     results = run_to_end(loop)
+    assert client.wait_cuts_reported(2.0)  # the controller has cut all it accepted ...
+    loop.take_cuts()  # ... and the loop has heard of it
     log.close()
     assert len(results) == len(sim_frames) and all(r.error is None for r in results)
     assert sum(r.detections for r in results) >= len(sim_frames)  # the shipped detector finds spears
@@ -110,6 +112,10 @@ def test_loop_detects_models_and_sends_targets_that_are_acknowledged(perception,
     assert sum(r["topic"] == "target" for r in recs) == loop.targets_sent
     colors = [m.sequence for m in LogReader(log.dir).messages(["/camera/color"])]
     assert colors == list(range(0, len(sim_frames), 2))
+    # each finished cut the controller reported is an event, with the target it was
+    done = [e for e in read_records(log.dir, "event") if e["kind"] == "cut_done"]
+    assert len(done) == s["cuts_done"] > 0
+    assert {e["target_id"] for e in done} <= {r["target_id"] for r in recs if r["topic"] == "target"}
 
 
 def test_targets_in_the_robot_frame_are_inside_the_workspace(perception, sim_frames, bus):
@@ -135,6 +141,11 @@ def test_the_same_spear_is_not_sent_twice(perception, sim_frames, bus):
     assert len(sent) == len(set(sent)) == loop.targets_acked  # each spear once, all acknowledged
     assert all(r.targets == 0 for r in results[10:])  # already accepted: remembered
     assert results[-1].choice.skipped.get("already_sent") == len(sent)
+    # the controller reported each cut finished; the same frame still shows every spear standing at
+    # its cut point, so no cut is verified (the sent tracks keep the wide angle)
+    s = loop.summary(1.0)
+    assert s["cuts_done"] == loop.targets_acked and s["cuts_aborted"] == 0
+    assert s["cuts_not_verified"] == loop.targets_acked and s["cuts_verified"] == 0
 
 
 def test_link_down_mid_run_holds_targets_back_and_never_queues_them(perception, sim_frames, bus):

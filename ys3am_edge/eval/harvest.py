@@ -6,8 +6,9 @@ odometry it would report) is played frame by frame through the real harvest loop
 the truth's boxes and the segmenter with `true_boxes`; the geometry; the plausibility gates, grade,
 field-frame tracker and ordering of `harvest/select.py`) which sends its targets over a private
 virtual CAN bus to the controller simulator. An acknowledged target is cut: the next frames are
-rendered without that spear above its cut height, so a cut can be verified the way the harvester
-would, by the spear being gone.
+rendered without that spear above its cut height, and the runtime's own verification (`harvest/select.py`:
+after the controller reports the cut finished, nothing taller than the stub stands at the cut point
+in the next frames) says whether it sees the spear gone.
 
 Every target that went onto the bus is scored against the truth of the frame it came from, in the
 robot frame (the camera is fixed on the machine, so the nominal mount maps the true camera-frame cut
@@ -29,7 +30,7 @@ import math
 import os
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -40,10 +41,6 @@ KINDS = ("true", "wrong_spear", "immature", "not_a_spear")
 TRUE_TOLERANCE_M = 0.010  # a target within this of a ripe spear's true cut point is true
 SPEAR_TOLERANCE_M = 0.030  # no spear axis within this: the target is on no spear at all
 CUT_REACH_M = 0.015  # an acknowledged target cuts the spear whose axis passes this close
-# A cut is verified when, in the `confirm_frames` frames after it, no modelled stem longer than the
-# stub by STUB_MARGIN_M has its cut point within VERIFY_RADIUS_M of where the cut was (field frame).
-VERIFY_RADIUS_M = 0.015
-STUB_MARGIN_M = 0.03
 
 
 # --- scoring (pure: tested on hand-made truth) ------------------------------------------------
@@ -286,37 +283,6 @@ def why_missed(seen: dict, targeted: set, true_hit: set, harvestable: set) -> di
     return dict(sorted(Counter(lost_spears(seen, targeted, true_hit, harvestable).values()).items()))
 
 
-@dataclass
-class _Tap:
-    """Wraps the selector: keeps the instances the loop handed it (what the harvester saw this frame,
-    for verifying cuts), otherwise the selector itself."""
-
-    selector: object
-    instances: list = field(default_factory=list)
-
-    def choose(self, instances, *a, **kw):
-        self.instances = instances
-        return self.selector.choose(instances, *a, **kw)
-
-    def __getattr__(self, name):  # accepted, handed_over, released, hand_eye, ...: the selector's own
-        return getattr(self.selector, name)
-
-
-@dataclass
-class _Pending:
-    field_point: np.ndarray
-    frames_left: int
-    row: dict
-    seen_again: bool = False
-
-
-def _field(odo, p) -> np.ndarray:
-    from ys3am_edge.harvest.track import field_from_robot
-
-    r, t = field_from_robot(odo)
-    return r @ np.asarray(p, float) + t
-
-
 def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2, true_masks: bool = False,
         keep_false: int = 6, log=None, true_boxes: bool = False) -> tuple[dict, dict]:
     """Run the harvest loop over `sequences` drives of `frames` frames. Returns (the figures, the
@@ -373,11 +339,10 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
         try:
             if not client.wait_link_up(30.0):
                 raise RuntimeError("eval harvest: the controller simulator did not answer on the virtual bus")
-            tap = _Tap(TargetSelector(rules, hand_eye, ws))
-            loop = HarvestLoop(None, perception, params, tap, client, None,
+            loop = HarvestLoop(None, perception, params, TargetSelector(rules, hand_eye, ws), client, None,
                                max_targets_per_frame=2, log=log)
             cut: set[int] = set()
-            pending: list[_Pending] = []
+            rows_by_target: dict[int, dict] = {}  # target id -> its row (for the runtime's verification)
             truths = []
             seq_targets = []
             targeted: set[int] = set()
@@ -401,6 +366,9 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
                 # the controller's answers to this frame's targets before the next frame: a harvester
                 # whose arm cuts a spear before the camera sees that place again
                 arrived = res.arrived + loop.drain(5.0)
+                # ... and its report of the cuts finished (the runtime starts verifying from it)
+                client.wait_cuts_reported(2.0)
+                loop.take_cuts()
                 errors += res.error is not None
                 if res.choice is not None:
                     sent = {t.extras.get("stem_id") for t in res.choice.targets}
@@ -408,20 +376,10 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
                         why = "target" if label in sent else getattr(res.choice.reasons.get(label), "value", "unknown")
                         seen_as.setdefault(sid, {})
                         seen_as[sid][why] = seen_as[sid].get(why, 0) + 1
-                # verification: is an acknowledged spear still standing where it was cut? (the stub
-                # below the cut stays: only a stem taller than it counts)
-                seen = [_field(odo, hand_eye.point(i.stem.cut_point_m)) for i in tap.instances
-                        if i.stem is not None and i.stem.ok
-                        and i.stem.length_m > cfg.harvest.cut_height_m + STUB_MARGIN_M]
-                for p in list(pending):
-                    if any(np.linalg.norm(s - p.field_point) <= VERIFY_RADIUS_M for s in seen):
-                        p.seen_again = True
-                    p.frames_left -= 1
-                    if p.frames_left == 0:
-                        pending.remove(p)
-                        p.row["verified"] = not p.seen_again
-                        verified += not p.seen_again
-                        not_verified += p.seen_again
+                for target_id, gone in res.choice.verified if res.choice is not None else ():
+                    rows_by_target[target_id]["verified"] = gone
+                    verified += gone
+                    not_verified += not gone
                 spears = _truth_spears(truth, rot)
                 stalks = _truth_stalks(truth, rot)
                 for target, outcome in ((a.target, a.outcome) for a in arrived):
@@ -440,6 +398,7 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
                            "score": round(float(target.confidence), 3), "length_m": round(float(target.length_m), 4),
                            "verified": None}
                     seq_targets.append(row)
+                    rows_by_target[target.target_id] = row
                     dup = v.spear_id is not None and v.spear_id in targeted
                     if v.spear_id is not None:
                         targeted.add(v.spear_id)
@@ -457,9 +416,9 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
                         for s in spears:
                             if distance_to_polyline(target.position_m, s.axis) <= CUT_REACH_M:
                                 cut.add(s.spear_id)
-                        pending.append(_Pending(_field(odo, target.position_m), max(1, rules.confirm_frames), row))
                 progress.update()
-            pending_at_end += len(pending)  # cut in the last frames: too few frames left to verify
+            # cut in the last frames: too few frames left to verify
+            pending_at_end += sum(r["status"] == "acked" and r["verified"] is None for r in seq_targets)
             loop.close()
             for key, n in loop.stats.rejections.items():
                 rejections[key] = rejections.get(key, 0) + n

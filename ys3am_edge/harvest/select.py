@@ -8,6 +8,13 @@ the arm's workspace, then the field-frame tracker (track.py): only a spear seen 
 `confirm_frames` frames is a target, and a spear once sent is never sent again. Each stop is a
 `Reason`, counted in `Choice.skipped` by its value.
 
+A sent spear's cut is verified the way a person would check it: once the controller reports the cut
+finished (`cut_done`), the next `confirm_frames` frames captured after it must show nothing taller than
+the stub (by `STUB_MARGIN_M`) whose cut point stands within `VERIFY_RADIUS_M` of where the target was
+(field frame). A verified spear's track then claims only what stands as the cut spear stood
+(`track_sent_axis_deg`); an unverified one keeps the wide angle, so a missed spear is not sent twice.
+Each verdict is in `Choice.verified`.
+
 Order: `leaving_first` (the harvester drives along robot +x, so the spear with the smallest x
 leaves the workspace first and is cut first), or `nearest` to the workspace centre.
 """
@@ -23,6 +30,9 @@ from ys3am_edge.harvest.handeye import HandEye
 from ys3am_edge.harvest.instance import Instance
 from ys3am_edge.harvest.track import FieldTracker, Observation, field_from_robot, levelling
 from ys3am_edge.types import CutTarget
+
+VERIFY_RADIUS_M = 0.015  # a standing stem's cut point this near a finished cut's: the spear is still there
+STUB_MARGIN_M = 0.03  # ... when the stem is taller than the stub (the cut height) by this
 
 
 @dataclass(frozen=True)
@@ -54,6 +64,7 @@ class SelectionRules:
     order: str = "leaving_first"
     track_sent_radius_m: float = 0.015
     track_sent_axis_deg: float = 5.0
+    cut_height_m: float = 0.02  # the stub a cut leaves: what is not taller is not the spear standing
 
     @property
     def min_confidence(self) -> float:
@@ -69,7 +80,7 @@ class SelectionRules:
         conf, _ = resolve(h.min_confidence, detector_card, MIN_CONFIDENCE_FALLBACK)
         return cls(Grade.from_config(h), h.max_cut_uncertainty_m, GateParams.from_config(h.gates, conf),
                    h.confirm_frames, h.track_radius_m, h.track_axis_deg, h.track_length_tolerance_m,
-                   h.track_forget_frames, h.order, h.track_sent_radius_m, h.track_sent_axis_deg)
+                   h.track_forget_frames, h.order, h.track_sent_radius_m, h.track_sent_axis_deg, h.cut_height_m)
 
 
 def single_frame_reason(inst: Instance, soil_plane, gravity, rules: SelectionRules,
@@ -98,6 +109,16 @@ class Choice:
     skipped: dict[str, int] = field(default_factory=dict)  # Reason value -> spears
     reasons: dict[int, Reason] = field(default_factory=dict)  # instance label -> why it is not a target
     over_ripe: int = 0
+    verified: list[tuple[int, bool]] = field(default_factory=list)  # (target_id, gone) decided this frame
+
+
+@dataclass
+class _Verification:
+    target_id: int
+    track: object  # the sent Track
+    done_at: float  # monotonic s the controller reported the cut finished
+    frames_left: int
+    standing: bool = False
 
 
 class TargetSelector:
@@ -111,6 +132,7 @@ class TargetSelector:
                                     sent_radius_m=r.track_sent_radius_m, sent_axis_deg=r.track_sent_axis_deg)
         self._next_id = 1
         self._in_flight: set[int] = set()  # track ids handed to the sender, outcome not yet known
+        self._verifying: list[_Verification] = []  # finished cuts whose spear is being looked for
         centre = [(workspace.x_min + workspace.x_max) / 2, (workspace.y_min + workspace.y_max) / 2,
                   (workspace.z_min + workspace.z_max) / 2]
         self._centre = np.array(centre)
@@ -131,6 +153,7 @@ class TargetSelector:
         # field frame: the machine's pitch and roll from the IMU's gravity, its heading and place from odometry
         he_r, he_t = np.asarray(self.hand_eye.rotation, float), np.asarray(self.hand_eye.translation, float)
         rot_f, t_f = rot_f @ he_r @ levelling(gravity, he_r), rot_f @ he_t + t_f  # camera -> field
+        self._verify(instances, capture_time, rot_f, t_f, choice)
         candidates, observations = {}, []
         for inst in instances:
             why = single_frame_reason(inst, soil_plane, gravity, r, frame_reason)
@@ -164,6 +187,7 @@ class TargetSelector:
                 skip(inst, Reason.NOT_CONFIRMED)
                 continue
             s = inst.stem
+            track.cut_point = rot_f @ np.asarray(s.cut_point_m) + t_f
             over = bool(s.length_m > r.grade.max_length_m)
             choice.over_ripe += over
             out.append(CutTarget(self._next_id, p, self.hand_eye.direction(s.approach), s.cut_radius_m, s.length_m,
@@ -180,6 +204,32 @@ class TargetSelector:
             out.sort(key=lambda t: t.position_m[0])
         choice.targets = out
         return choice
+
+    def _verify(self, instances, capture_time: float, rot_f, t_f, choice: Choice) -> None:
+        """One frame's look at the finished cuts: is a stem taller than the stub standing there?"""
+        if not self._verifying:
+            return
+        tall = self.rules.cut_height_m + STUB_MARGIN_M
+        standing = [rot_f @ np.asarray(i.stem.cut_point_m) + t_f for i in instances
+                    if i.stem is not None and i.stem.ok and i.stem.length_m > tall]
+        for v in list(self._verifying):
+            if capture_time <= v.done_at:  # captured before the cut finished: it shows the spear, says nothing
+                continue
+            v.standing |= any(float(np.linalg.norm(p - v.track.cut_point)) <= VERIFY_RADIUS_M for p in standing)
+            v.frames_left -= 1
+            if v.frames_left <= 0:
+                self._verifying.remove(v)
+                v.track.verified = not v.standing
+                choice.verified.append((v.target_id, not v.standing))
+
+    def cut_done(self, target: CutTarget, at: float) -> None:
+        """The controller reported this target's cut finished at monotonic `at`: look for its spear in
+        the next frames captured after it."""
+        track = self.tracker.sent_track(target.extras["track_id"])
+        if track is None or track.cut_point is None:
+            return
+        self._verifying.append(_Verification(target.target_id, track, at, max(1, self.rules.confirm_frames)))
+        del self._verifying[: max(len(self._verifying) - 1000, 0)]
 
     def handed_over(self, target: CutTarget) -> None:
         """Given to the sender: its spear is not chosen again until its outcome says what to do."""

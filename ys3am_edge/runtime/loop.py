@@ -91,6 +91,8 @@ class HarvestLoop:
         self.stats = LoopStats(skipped=lambda: self.frames_skipped)
         self._busy_at_depth: int | None = None
         self._gave_up: dict[int, object] = {}  # wire_id -> target, for a late reply (the last 256)
+        self._awaiting_cut: dict[int, object] = {}  # wire_id -> accepted target, until its cut is reported
+        self._cut_unmatched: dict[int, str] = {}  # wire_id -> "done"/"aborted" reported before its outcome came
         self.last_step_end = time.monotonic()
         self._pipeline = None
         if pipeline and frames is not None:
@@ -194,6 +196,13 @@ class HarvestLoop:
             return res
         res.stems_ok = sum(s.ok for s in geo.stems)
         res.choice, res.instances = choice, instances
+        for target_id, gone in getattr(choice, "verified", ()):
+            self.stats.add("cuts_verified" if gone else "cuts_not_verified")
+            if self.fieldlog is not None:
+                what = "gone in the next frames" if gone else "a stem still stands at its cut point"
+                self.fieldlog.record("event", kind="cut_verified" if gone else "cut_not_verified",
+                                     target_id=target_id, detail=f"target {target_id}: {what}",
+                                     sequence=frame.sequence)
         t0 = time.perf_counter()
         if self.sender is None:  # no controller (a dry run): what would have been handed over
             res.outcomes = [(t, None) for t in choice.targets[: self.max_targets_per_frame]]
@@ -239,7 +248,42 @@ class HarvestLoop:
         for sent in arrived:
             self._outcome(sent)
         self.take_late_replies()
+        self.take_cuts()
         return arrived
+
+    def take_cuts(self) -> None:
+        """The cuts the controller reported finished (or dropped uncut by an e-stop or a STOP): a
+        finished one starts the selector's verification of its spear (gone in the next frames?)."""
+        if self.client is None or not hasattr(self.client, "take_cuts_done"):
+            return
+        now = time.monotonic()
+        for kind, ids in (("done", self.client.take_cuts_done()), ("aborted", self.client.take_cuts_aborted())):
+            for wire_id in ids:
+                target = self._awaiting_cut.pop(wire_id, None)
+                if target is None:  # its outcome has not come back from the sender yet
+                    self._cut_unmatched[wire_id] = kind
+                    while len(self._cut_unmatched) > 256:
+                        del self._cut_unmatched[next(iter(self._cut_unmatched))]
+                    continue
+                self._cut_reported(target, wire_id, kind, now)
+
+    def _cut_reported(self, target, wire_id: int, kind: str, at: float) -> None:
+        self.stats.add("cuts_done" if kind == "done" else "cuts_aborted")
+        if kind == "done" and hasattr(self.selector, "cut_done"):
+            self.selector.cut_done(target, at)
+        if self.fieldlog is not None:
+            self.fieldlog.record("event", kind=f"cut_{kind}", target_id=target.target_id, wire_id=wire_id,
+                                 detail=f"target {target.target_id} (wire id {wire_id}): the controller reported "
+                                 + ("its cut finished" if kind == "done" else "it dropped uncut (e-stop or STOP)"))
+
+    def _awaits_cut(self, target, wire_id: int) -> None:
+        kind = self._cut_unmatched.pop(wire_id, None)
+        if kind is not None:  # reported before the sender's outcome came back
+            self._cut_reported(target, wire_id, kind, time.monotonic())
+            return
+        self._awaiting_cut[wire_id] = target
+        while len(self._awaiting_cut) > 256:  # a controller that never reports cuts: keep the newest
+            del self._awaiting_cut[next(iter(self._awaiting_cut))]
 
     def _outcome(self, sent) -> None:
         target, outcome = sent.target, sent.outcome
@@ -260,6 +304,8 @@ class HarvestLoop:
                 del self._gave_up[next(iter(self._gave_up))]
         if outcome.acked:
             st.add("targets_acked")
+            if outcome.reason == "none":  # a live target in the controller's queue: its cut will be reported
+                self._awaits_cut(target, outcome.wire_id)
         elif outcome.status == "dry_run":
             st.add("targets_dry_run")
         elif outcome.status == "rejected":
@@ -285,6 +331,8 @@ class HarvestLoop:
             if late.accepted:
                 self.stats.add("targets_acked")
                 self.stats.add("targets_late_acked")
+                if late.reason == "none":
+                    self._awaits_cut(target, late.wire_id)
             else:
                 self.stats.add("targets_rejected")
             self._log_target(target, late.wire_id, "acked" if late.accepted else "rejected",

@@ -34,6 +34,10 @@ COUNTERS = (
     "targets_late_acked",             # given up on, then the controller's late reply said accepted
     "targets_over_ripe",              # longer than the grade's window (cut all the same)
     "frames_waiting_for_controller",  # frames whose targets waited for a full controller queue
+    "cuts_done",                      # the controller reported the cut finished (CTRL_STATUS cuts_done)
+    "cuts_aborted",                   # accepted, then dropped uncut by an e-stop or a STOP
+    "cuts_verified",                  # a finished cut's spear was gone in the next frames
+    "cuts_not_verified",              # ... still standing there (a missed cut: never sent again)
 )
 
 WINDOW = 100_000  # frames kept for the percentiles (an hour at 30 fps): bounded on a day-long run
