@@ -132,6 +132,14 @@ def test_with_true_masks_a_standing_sequence_gives_targets_within_10_mm_and_no_d
     assert sum(res["missed"].values()) == res["harvestable"] - res["true_targets"]  # every miss has a stage
     assert len(detail["lost"]) == sum(res["missed"].values())
     assert all(t["true_length_m"] is not None for t in detail["targets"])  # a true target is on a spear
+    # every rejected stem-frame is put on what it was: a harvestable spear, another spear, or none
+    by = res["rejections_by_truth"]
+    assert set(by) == set(res["rejections"]) and res["rejections"]
+    assert all(sum(by[k].values()) == n for k, n in res["rejections"].items())
+    # the truth's masks are all on true spears; too short ones are rejected as such, never as no spear
+    assert all(v["no_spear"] == 0 for v in by.values())
+    assert by.get("too_short_to_harvest", {}).get("harvestable", 0) == 0
+    assert by["too_short_to_harvest"]["cut"] > 0  # the stubs of the spears cut, seen in the frames after
 
 
 def test_with_true_boxes_the_segmenter_makes_the_masks_from_the_truths_boxes():

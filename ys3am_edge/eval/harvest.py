@@ -41,6 +41,9 @@ KINDS = ("true", "wrong_spear", "immature", "not_a_spear")
 TRUE_TOLERANCE_M = 0.010  # a target within this of a ripe spear's true cut point is true
 SPEAR_TOLERANCE_M = 0.030  # no spear axis within this: the target is on no spear at all
 CUT_REACH_M = 0.015  # an acknowledged target cuts the spear whose axis passes this close
+# what a rejected stem-frame was on: a harvestable spear, another (too short, out of reach, rarely
+# seen), the stub of a spear already cut, or no spear (its box overlaps no true spear's)
+BY_TRUTH = ("harvestable", "other_spear", "cut", "no_spear")
 
 
 # --- scoring (pure: tested on hand-made truth) ------------------------------------------------
@@ -327,6 +330,8 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
                                      host_timeout_s=30.0)
     scored, harvest_sets, false_frames, per_seq = [], [], [], []
     rejections: dict[str, int] = {}
+    # reason -> {"harvestable", "other_spear", "cut", "no_spear": stem-frames}: which gate costs harvestable spears
+    by_truth: dict[str, Counter] = {}
     lost_rows: list[dict] = []
     verified = not_verified = errors = pending_at_end = 0
     progress = Progress(sequences * frames, "eval harvest", "frames")
@@ -347,6 +352,7 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
             seq_targets = []
             targeted: set[int] = set()
             seen_as: dict[int, dict[str, int]] = {}  # truth spear -> {why not a target / "target": frames}
+            rejected_on: list[tuple[str, int | None]] = []  # (reason, truth spear, -1 its stub, None) per stem-frame
             for k in range(frames):
                 f = render_sequence_frame(seed, q, k, settings, seq, cut=frozenset(cut))
                 truth = f.truth
@@ -372,7 +378,10 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
                 errors += res.error is not None
                 if res.choice is not None:
                     sent = {t.extras.get("stem_id") for t in res.choice.targets}
-                    for label, sid in spear_of_instances(res.instances, truth["spears"]).items():
+                    on_spear = spear_of_instances(res.instances, truth["spears"])
+                    rejected_on += [(why.value, -1 if on_spear.get(label) in cut else on_spear.get(label))
+                                    for label, why in res.choice.reasons.items()]
+                    for label, sid in on_spear.items():
                         why = "target" if label in sent else getattr(res.choice.reasons.get(label), "value", "unknown")
                         seen_as.setdefault(sid, {})
                         seen_as[sid][why] = seen_as[sid].get(why, 0) + 1
@@ -428,6 +437,9 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
         harv = harvestable_ids(truths, rot, ws, grade.min_length_m, rules.confirm_frames,
                                cfg.sim.min_visible_fraction, cfg.sim.min_visible_pixels)
         harvest_sets.append(harv)
+        for why, sid in rejected_on:
+            by_truth.setdefault(why, Counter())["no_spear" if sid is None else "cut" if sid == -1 else
+                                                "harvestable" if sid in harv else "other_spear"] += 1
         true_hit = {t["spear_id"] for t in seq_targets if t["kind"] == "true"}
         lost_rows += [{"sequence": q, "spear_id": sid, "why": key, "seen_as": seen_as.get(sid, {})}
                       for sid, key in lost_spears(seen_as, targeted, true_hit, harv).items()]
@@ -443,6 +455,7 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
                 "min_length_m": grade.min_length_m, "confirm_frames": rules.confirm_frames,
                 "workspace_m": [ws.x_min, ws.x_max, ws.y_min, ws.y_max, ws.z_min, ws.z_max],
                 "rejections": dict(sorted(rejections.items())),
+                "rejections_by_truth": {k: {w: int(by_truth[k][w]) for w in BY_TRUTH} for k in sorted(by_truth)},
                 "missed": dict(sorted(Counter(r["why"] for r in lost_rows).items())),
                 "frame_errors": errors,
                 "per_sequence": per_seq})
@@ -564,8 +577,15 @@ def write_report(out: Path, res: dict, detail: dict, command: str) -> list[Path]
               f"| cut error p50 / p95 (mm), true targets | {res['cut_error_true_mm']['p50']} / "
               f"{res['cut_error_true_mm']['p95']} |",
               f"| cuts verified / not verified | {res['verified']} / {res['not_verified']} |", "",
-              f"![cut-point errors]({hist.name})", "", "## Why stems did not become targets (stem-frames)", ""]
-    lines += [f"- {k}: {v}" for k, v in res["rejections"].items()] or ["- none"]
+              f"![cut-point errors]({hist.name})", "", "## Why stems did not become targets (stem-frames)", "",
+              "On a harvestable spear: what that reason cost the harvest; on another spear (too short, out of "
+              "reach, seen too rarely), on the stub of a spear already cut, or on no spear (its box overlaps no "
+              "true spear's): what it saved.", "",
+              "| reason | stem-frames | on a harvestable spear | on another spear | on a cut stub | on no spear |",
+              "|---|---|---|---|---|---|"]
+    by = res.get("rejections_by_truth", {})
+    lines += [f"| {k} | {v} | " + " | ".join(str(by.get(k, {}).get(w, "–")) for w in BY_TRUTH) + " |"
+              for k, v in res["rejections"].items()] or ["| none | 0 | – | – | – | – |"]
     lines += ["", "## Where the harvestable spears without a true target were lost (spears)", ""]
     lines += [f"- {k}: {v}" for k, v in res.get("missed", {}).items()] or ["- none"]
     if detail.get("lost"):
