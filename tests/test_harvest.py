@@ -150,5 +150,7 @@ def test_a_finished_cut_is_verified_by_the_spear_being_gone_in_the_next_frames()
     assert verdicts == [(tid, False)] and track.verified is False  # still standing 5 mm away: missed
     tid, track, verdicts = cut_and_look([[], [instance(5, spear(x=0.03))]], before=[instance(5, spear())])
     assert verdicts == [(tid, True)]  # a neighbour 30 mm off; the pre-cut frame did not count
+    tid, track, verdicts = cut_and_look([[instance(5, spear(x=0.004, tilt_deg=12.0))]] * 2)
+    assert verdicts == [(tid, True)]  # 4 mm off but leaning 12 degrees away: a neighbour from the crown
     tid, track, verdicts = cut_and_look([[]])
     assert verdicts == [] and track.verified is None  # one frame of two: not decided yet

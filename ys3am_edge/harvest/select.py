@@ -11,9 +11,11 @@ the arm's workspace, then the field-frame tracker (track.py): only a spear seen 
 A sent spear's cut is verified the way a person would check it: once the controller reports the cut
 finished (`cut_done`), the next `confirm_frames` frames captured after it must show nothing taller than
 the stub (by `STUB_MARGIN_M`) whose cut point stands within `VERIFY_RADIUS_M` of where the target was
-(field frame). A verified spear's track then claims only what stands as the cut spear stood
-(`track_sent_axis_deg`); an unverified one keeps the wide angle, so a missed spear is not sent twice.
-Each verdict is in `Choice.verified`.
+and whose axis is within `track_sent_axis_deg` of the cut spear's (field frame): a neighbour from the
+same crown stands that close too, leaning another way (track.py), and is not the spear. A verified
+spear's track then claims only what stands as the cut spear stood (`track_sent_axis_deg`); an
+unverified one keeps the wide angle, so a missed spear is not sent twice. Each verdict is in
+`Choice.verified`.
 
 Order: `leaving_first` (the harvester drives along robot +x, so the spear with the smallest x
 leaves the workspace first and is cut first), or `nearest` to the workspace centre.
@@ -210,12 +212,17 @@ class TargetSelector:
         if not self._verifying:
             return
         tall = self.rules.cut_height_m + STUB_MARGIN_M
-        standing = [rot_f @ np.asarray(i.stem.cut_point_m) + t_f for i in instances
-                    if i.stem is not None and i.stem.ok and i.stem.length_m > tall]
+        standing = []  # (cut point, unit axis), field frame
+        for i in instances:
+            if i.stem is not None and i.stem.ok and i.stem.length_m > tall:
+                a = rot_f @ np.subtract(i.stem.top_m, i.stem.bottom_m)
+                standing.append((rot_f @ np.asarray(i.stem.cut_point_m) + t_f, a / (np.linalg.norm(a) + 1e-15)))
+        cos_same = self.tracker.cos_sent_axis
         for v in list(self._verifying):
             if capture_time <= v.done_at:  # captured before the cut finished: it shows the spear, says nothing
                 continue
-            v.standing |= any(float(np.linalg.norm(p - v.track.cut_point)) <= VERIFY_RADIUS_M for p in standing)
+            v.standing |= any(float(np.linalg.norm(p - v.track.cut_point)) <= VERIFY_RADIUS_M
+                              and float(a @ v.track.axis) >= cos_same for p, a in standing)
             v.frames_left -= 1
             if v.frames_left <= 0:
                 self._verifying.remove(v)
