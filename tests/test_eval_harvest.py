@@ -90,6 +90,12 @@ def test_the_summary_counts_duplicates_and_false_cuts():
              {"sequence": 0, "spear_id": 2, "kind": "true", "error_m": 0.003}]
     s = summarise(retry, [{2}], 1, 20)
     assert s["duplicates"] == 1 and s["duplicates_after_missed_cut"] == 1 and s["false_cut_rate"] == 1.0
+    # the runtime's verdicts against what each cut did; targets without a verdict are left out
+    cuts = [{"sequence": 0, "spear_id": k, "kind": "true", "error_m": 0.002, "verified": v, "cut_spears": c}
+            for k, (v, c) in enumerate([(True, [1]), (True, []), (False, [3]), (False, []), (False, []),
+                                        (None, [6])])]
+    assert summarise(cuts, [set()], 1, 20)["verification_vs_truth"] == {
+        "verified_cut": 1, "verified_nothing_cut": 1, "not_verified_cut": 1, "not_verified_nothing_cut": 2}
 
 
 def test_each_missed_spear_is_put_on_the_stage_that_lost_it():
@@ -129,6 +135,7 @@ def test_with_true_masks_a_standing_sequence_gives_targets_within_10_mm_and_no_d
     assert all(t["error_m"] <= 0.010 for t in detail["targets"])
     assert len({t["spear_id"] for t in detail["targets"]}) == res["targets"]
     assert res["verified"] >= 1 and res["not_verified"] == 0  # cut spears are gone in the next frames
+    assert res["verification_vs_truth"]["verified_cut"] == res["verified"]  # ... and each did cut its spear
     assert sum(res["missed"].values()) == res["harvestable"] - res["true_targets"]  # every miss has a stage
     assert len(detail["lost"]) == sum(res["missed"].values())
     assert all(t["true_length_m"] is not None for t in detail["targets"])  # a true target is on a spear

@@ -124,9 +124,9 @@ def test_a_spear_handed_to_the_sender_waits_for_its_outcome_before_it_is_chosen_
 
 def test_a_finished_cut_is_verified_by_the_spear_being_gone_in_the_next_frames():
     """After the controller reports the cut finished, the next confirm_frames frames captured after it
-    decide: nothing taller than the stub at the cut point -> verified (and the sent track then claims
-    only what stands as the cut spear stood); a stem still standing there -> not verified (the sent
-    track keeps the wide angle). Frames captured before the cut finished say nothing."""
+    decide: nothing taller than the stub, leaning as the cut spear did, at the cut point -> verified;
+    such a stem still standing there -> not verified (a missed cut). Frames captured before the cut
+    finished say nothing."""
     from tests.spears import instance, spear
 
     def cut_and_look(after: list, before: list | None = None):
@@ -134,7 +134,6 @@ def test_a_finished_cut_is_verified_by_the_spear_being_gone_in_the_next_frames()
         for k in range(2):
             targets = sel.choose([instance(1, spear())], time.monotonic(), k).targets
         sel.accepted(targets[0])
-        track = sel.tracker.sent_track(targets[0].extras["track_id"])
         done_at = time.monotonic()
         sel.cut_done(targets[0], done_at)
         verdicts = []
@@ -142,15 +141,15 @@ def test_a_finished_cut_is_verified_by_the_spear_being_gone_in_the_next_frames()
             verdicts += sel.choose(before, done_at - 0.01, 10).verified
         for k, insts in enumerate(after):
             verdicts += sel.choose(insts, done_at + 0.03 * (k + 1), 11 + k).verified
-        return targets[0].target_id, track, verdicts
+        return targets[0].target_id, verdicts
 
-    tid, track, verdicts = cut_and_look([[], [instance(5, spear(length=0.04))]])  # only a 4 cm stub remains
-    assert verdicts == [(tid, True)] and track.verified is True
-    tid, track, verdicts = cut_and_look([[], [instance(5, spear(x=0.005))]], before=[instance(5, spear())])
-    assert verdicts == [(tid, False)] and track.verified is False  # still standing 5 mm away: missed
-    tid, track, verdicts = cut_and_look([[], [instance(5, spear(x=0.03))]], before=[instance(5, spear())])
+    tid, verdicts = cut_and_look([[], [instance(5, spear(length=0.04))]])  # only a 4 cm stub remains
+    assert verdicts == [(tid, True)]
+    tid, verdicts = cut_and_look([[], [instance(5, spear(x=0.005))]], before=[instance(5, spear())])
+    assert verdicts == [(tid, False)]  # still standing 5 mm away: missed
+    tid, verdicts = cut_and_look([[], [instance(5, spear(x=0.03))]], before=[instance(5, spear())])
     assert verdicts == [(tid, True)]  # a neighbour 30 mm off; the pre-cut frame did not count
-    tid, track, verdicts = cut_and_look([[instance(5, spear(x=0.004, tilt_deg=12.0))]] * 2)
+    tid, verdicts = cut_and_look([[instance(5, spear(x=0.004, tilt_deg=12.0))]] * 2)
     assert verdicts == [(tid, True)]  # 4 mm off but leaning 12 degrees away: a neighbour from the crown
-    tid, track, verdicts = cut_and_look([[]])
-    assert verdicts == [] and track.verified is None  # one frame of two: not decided yet
+    tid, verdicts = cut_and_look([[]])
+    assert verdicts == []  # one frame of two: not decided yet

@@ -81,15 +81,13 @@ def test_a_sent_track_of_lower_bounds_keeps_what_is_at_least_that_long():
 
 
 def test_what_leans_differently_from_a_sent_spear_is_a_neighbour_not_that_spear():
-    """A sent track whose cut was verified (the spear gone) takes an observation only when its axis
-    agrees within sent_axis_deg: a neighbour from its crown leans another way (3.4-23 degrees,
-    measured), while the same object seen again keeps its axis (within 2.6 degrees). Active tracks
-    keep axis_deg."""
+    """A sent track takes an observation only when its axis agrees within sent_axis_deg: the cut
+    spear is gone, and a neighbour from its crown leans another way (3.4-23 degrees, measured), while
+    the same object seen again keeps its axis (within 2.6 degrees). Active tracks keep axis_deg."""
     t = FieldTracker(radius_m=0.03, axis_deg=25.0, k=1, sent_radius_m=0.015, length_tol_m=0.04, sent_axis_deg=5.0)
     track = t.update([obs(0.20)])[1][0]
     t.mark_sent(track.track_id)
     assert t.sent_track(track.track_id) is track
-    track.verified = True
     assert t.update([obs(0.20, base=(0.005, 0.0, 0.0), lean_deg=2.0)])[1] == (track, "already_sent")
     other, state = t.update([obs(0.20, base=(0.005, 0.0, 0.0), lean_deg=9.0)])[1]
     assert other is not track and state == "confirmed"  # same place, same length, leaning 9 degrees
@@ -99,20 +97,6 @@ def test_what_leans_differently_from_a_sent_spear_is_a_neighbour_not_that_spear(
     t2 = FieldTracker(radius_m=0.03, axis_deg=25.0, k=1, sent_radius_m=0.015, length_tol_m=0.04)
     t2.mark_sent(t2.update([obs(0.20)])[1][0].track_id)
     assert t2.update([obs(0.20, base=(0.005, 0.0, 0.0), lean_deg=9.0)])[1][1] == "already_sent"
-
-
-def test_a_sent_spear_not_verified_gone_keeps_the_wide_angle():
-    """Until its cut is verified (None), or when a stem was seen standing at its cut point after the
-    cut (False: the arm missed it), a sent track takes what leans up to axis_deg: that may be the
-    missed spear itself, and a second target on it would be a second cut."""
-    for verdict in (None, False):
-        t = FieldTracker(radius_m=0.03, axis_deg=25.0, k=1, sent_radius_m=0.015, length_tol_m=0.04,
-                         sent_axis_deg=5.0)
-        track = t.update([obs(0.20)])[1][0]
-        t.mark_sent(track.track_id)
-        track.verified = verdict
-        assert t.update([obs(0.20, base=(0.005, 0.0, 0.0), lean_deg=9.0)])[1] == (track, "already_sent")
-        assert t.update([obs(0.20, base=(0.005, 0.0, 0.0), lean_deg=30.0)])[1][0] is not track  # beyond axis_deg
 
 
 def test_the_sent_radius_is_15_mm_by_default_and_a_bad_one_is_refused(tmp_path):

@@ -114,7 +114,9 @@ def summarise(targets: list[dict], harvestable: list[set], sequences: int, frame
     sequence, the harvestable spear ids. A duplicate is a target on a spear (the one its verdict
     names) that already had one in that sequence; a false cut is a target that is not `true` or is a
     duplicate. `duplicates_after_missed_cut`: those of them whose spear had only targets off its cut
-    point before (the earlier cut missed: a second try, not a second cut); still duplicates."""
+    point before (the earlier cut missed: a second try, not a second cut); still duplicates.
+    `verification_vs_truth`: the runtime's verdicts (`verified`) against whether the target cut a
+    spear (`cut_spears`), for the targets that have both."""
     counts = {k: 0 for k in KINDS}
     seen: set = set()
     hit_before: set = set()  # spears that had a true target
@@ -145,6 +147,9 @@ def summarise(targets: list[dict], harvestable: list[set], sequences: int, frame
     def pct(v, q):
         return round(float(np.percentile(v, q)), 2) if v else None
 
+    # the runtime's verdict on each cut against what the cut did (targets with both known)
+    vt = Counter(("verified" if t["verified"] else "not_verified") + ("_cut" if t["cut_spears"] else "_nothing_cut")
+                 for t in targets if t.get("verified") is not None and "cut_spears" in t)
     n = len(targets)
     return {"sequences": sequences, "frames": frames, "harvestable": n_harv, "targets": n,
             "true_targets": counts["true"], "wrong_spear": counts["wrong_spear"], "immature": counts["immature"],
@@ -155,7 +160,9 @@ def summarise(targets: list[dict], harvestable: list[set], sequences: int, frame
             "cut_error_mm": {"p50": pct(errors, 50), "p95": pct(errors, 95)},
             "cut_error_true_mm": {"p50": pct(errors_true, 50), "p95": pct(errors_true, 95)},
             "true_targets_not_harvestable": len(true_spears) - hit,
-            "verified": verified, "not_verified": not_verified}
+            "verified": verified, "not_verified": not_verified,
+            "verification_vs_truth": {k: vt[k] for k in ("verified_cut", "verified_nothing_cut", "not_verified_cut",
+                                                         "not_verified_nothing_cut")}}
 
 
 # --- the loop over simulated drives -----------------------------------------------------------
@@ -422,9 +429,9 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
                                              "truth_cut_points": [(s.spear_id, s.cut_point, s.length_m)
                                                                   for s in spears]})
                     if outcome.acked:
-                        for s in spears:
-                            if distance_to_polyline(target.position_m, s.axis) <= CUT_REACH_M:
-                                cut.add(s.spear_id)
+                        row["cut_spears"] = [s.spear_id for s in spears if s.spear_id not in cut and
+                                             distance_to_polyline(target.position_m, s.axis) <= CUT_REACH_M]
+                        cut.update(row["cut_spears"])
                 progress.update()
             # cut in the last frames: too few frames left to verify
             pending_at_end += sum(r["status"] == "acked" and r["verified"] is None for r in seq_targets)
@@ -576,7 +583,12 @@ def write_report(out: Path, res: dict, detail: dict, command: str) -> list[Path]
               f"{res['cut_error_mm']['p95']} |",
               f"| cut error p50 / p95 (mm), true targets | {res['cut_error_true_mm']['p50']} / "
               f"{res['cut_error_true_mm']['p95']} |",
-              f"| cuts verified / not verified | {res['verified']} / {res['not_verified']} |", "",
+              f"| cuts verified / not verified | {res['verified']} / {res['not_verified']} |",
+              "| ... against what the cut did: verified and a spear cut / verified, none cut / not verified, a "
+              "spear cut / not verified, none cut | " + " / ".join(str(res.get("verification_vs_truth", {}).get(k, "–"))
+                                                          for k in ("verified_cut", "verified_nothing_cut",
+                                                                    "not_verified_cut", "not_verified_nothing_cut"))
+              + " |", "",
               f"![cut-point errors]({hist.name})", "", "## Why stems did not become targets (stem-frames)", "",
               "On a harvestable spear: what that reason cost the harvest; on another spear (too short, out of "
               "reach, seen too rarely), on the stub of a spear already cut, or on no spear (its box overlaps no "

@@ -12,10 +12,9 @@ A sent spear's cut is verified the way a person would check it: once the control
 finished (`cut_done`), the next `confirm_frames` frames captured after it must show nothing taller than
 the stub (by `STUB_MARGIN_M`) whose cut point stands within `VERIFY_RADIUS_M` of where the target was
 and whose axis is within `track_sent_axis_deg` of the cut spear's (field frame): a neighbour from the
-same crown stands that close too, leaning another way (track.py), and is not the spear. A verified
-spear's track then claims only what stands as the cut spear stood (`track_sent_axis_deg`); an
-unverified one keeps the wide angle, so a missed spear is not sent twice. Each verdict is in
-`Choice.verified`.
+same crown stands that close too, leaning another way (track.py), and is not the spear. Each verdict
+is in `Choice.verified` (the loop counts it and writes it to the field log); the tracker does not
+use it (measured: docs/harvest.md, "Cut verification in the runtime").
 
 Order: `leaving_first` (the harvester drives along robot +x, so the spear with the smallest x
 leaves the workspace first and is cut first), or `nearest` to the workspace centre.
@@ -226,7 +225,6 @@ class TargetSelector:
             v.frames_left -= 1
             if v.frames_left <= 0:
                 self._verifying.remove(v)
-                v.track.verified = not v.standing
                 choice.verified.append((v.target_id, not v.standing))
 
     def cut_done(self, target: CutTarget, at: float) -> None:

@@ -17,17 +17,15 @@ median; the ones a 30 mm radius gave to sent tracks lay 13-27 mm away with lengt
 (seed 78: also 9-15 mm away with lengths 95-132 mm off). So an observation within `sent_radius_m` of
 a sent track is that spear unless its length is off by more than twice `length_tol_m`, and one
 farther out (up to `radius_m`) only when its length agrees within `length_tol_m`; a neighbour is then
-a new track. And, once the spear's cut was verified (`verified`: the controller reported the cut
-finished and nothing taller than the stub stood at the cut point in the next frames: `select.py`), only
-when its axis agrees with the track's within `sent_axis_deg`: measured with
+a new track. And only when its axis agrees with the track's within `sent_axis_deg`: measured with
 both true and detected masks (`eval harvest`, seeds 77, 78, 5050, 8080, tracker instrumented), each of
 the 271 observations on a spear that sent tracks took was a neighbour from the same crown (the cut
 spear is gone; its stub is too short to reach the tracker), leaning away from the cut spear's axis by
 3.4-23 degrees (p50 9.8; one pair in 22 by 1.4), while the 14 of a targeted stalk seen again kept its
 axis within 2.6 degrees but once. At one angle for all tracks, those neighbours were never cut.
-Before the cut is verified, or when the spear was seen standing after it (a missed cut), a sent
-track keeps `axis_deg`: the spear it claims then may be the one the arm missed, and a second target
-on it would be a second cut (measured on seed 9090: docs/harvest.md).
+(Keeping `axis_deg` for a sent track until the runtime verified its cut, and for good when a stem
+stood at its cut point after it, was measured over the seven seeds and dropped: 4 fewer true targets,
+as many duplicates: docs/harvest.md, "Cut verification in the runtime".)
 (Keeping `axis_deg` for tracks sent from an inferred base, whose axis may be off, was measured and
 dropped: it gave back the neighbours won on seed 78 and guarded against no duplicate seen.) A track
 known only by lower bounds (tip never in view) is at least its longest one long. A radius alone
@@ -79,7 +77,6 @@ class Track:
     sent: bool = False
     at_least: float = 0.0  # the longest lower bound seen (tip out of view): the spear is at least this long
     cut_point: np.ndarray | None = None  # field frame: where its (last chosen) target's cut point was
-    verified: bool | None = None  # sent: the cut verified (gone), seen standing after it (False), not known (None)
 
     def length_ok(self, length: float, tol: float, lower_bound: bool = False) -> bool:
         """A measured length agrees with the track's median; a lower bound (tip out of view) agrees
@@ -139,7 +136,7 @@ class FieldTracker:
                 d = float(np.linalg.norm(o.base - t.base))
                 cos = float(o.axis @ t.axis)
                 if d <= self.radius_m and cos >= self.cos_axis and (not t.sent or (
-                        (cos >= self.cos_sent_axis or not t.verified)
+                        cos >= self.cos_sent_axis
                         and t.length_ok(o.length, self.length_tol_m * (2 if d <= self.sent_radius_m else 1),
                                         o.length_lower_bound))):
                     pairs.append((d, i, j))
