@@ -153,3 +153,26 @@ def test_a_finished_cut_is_verified_by_the_spear_being_gone_in_the_next_frames()
     assert verdicts == [(tid, True)]  # 4 mm off but leaning 12 degrees away: a neighbour from the crown
     tid, verdicts = cut_and_look([[]])
     assert verdicts == []  # one frame of two: not decided yet
+
+
+def test_two_instances_of_one_spear_in_a_frame_make_one_target_and_both_are_remembered():
+    """Two boxes (two masks) on one spear: both tracks confirm in the same frame and would be two cuts
+    on it. Cut points within track_sent_radius_m and axes within track_sent_axis_deg are one spear:
+    the surer instance is the target, the other `same_spear`, and once the target is accepted neither
+    is chosen again. A crown neighbour as close that leans away is its own target."""
+    from tests.spears import instance, spear
+
+    sel = TargetSelector(SelectionRules(confirm_frames=2), HandEye.from_config(HandEyeConfig()), Workspace())
+    twins = [instance(1, spear(), score=0.7), instance(2, spear(x=0.004), score=0.9)]
+    assert sel.choose(twins, time.monotonic(), 1).targets == []  # seen once: not confirmed
+    choice = sel.choose(twins, time.monotonic(), 2)
+    assert [t.extras["stem_id"] for t in choice.targets] == [2] and choice.reasons[1].value == "same_spear"
+    sel.handed_over(choice.targets[0])
+    assert sel.choose(twins, time.monotonic(), 3).skipped == {"in_flight": 2}  # the twin waits too
+    sel.accepted(choice.targets[0])
+    for k in range(4, 10):
+        assert sel.choose(twins, time.monotonic(), k).skipped == {"already_sent": 2}
+    # a neighbour 4 mm away leaning 12 degrees: two spears, two targets
+    sel = TargetSelector(SelectionRules(confirm_frames=1), HandEye.from_config(HandEyeConfig()), Workspace())
+    pair = [instance(1, spear(), score=0.7), instance(2, spear(x=0.004, tilt_deg=12.0), score=0.9)]
+    assert sorted(t.extras["stem_id"] for t in sel.choose(pair, time.monotonic(), 1).targets) == [1, 2]

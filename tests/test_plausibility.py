@@ -38,10 +38,11 @@ GATE_CASES = {
     Reason.BASE_OFF_SOIL: lambda: instance(1, spear(base_gap=0.06)),
     Reason.NOT_UPRIGHT: lambda: instance(1, spear(tilt_deg=50)),
 }
-# reasons decided after the gates (selection and tracking), tested below
+# reasons decided after the gates (selection and tracking), tested below and in test_harvest.py
+# (same_spear: test_two_instances_of_one_spear_in_a_frame_make_one_target_and_both_are_remembered)
 LATER = {Reason.SOIL_NOT_LEVEL, Reason.TOO_SHORT_TO_HARVEST, Reason.THIN_BASE, Reason.UNCERTAIN_CUT_POINT,
          Reason.OUT_OF_REACH, Reason.NOT_CONFIRMED, Reason.INCONSISTENT_LENGTH, Reason.ALREADY_SENT,
-         Reason.IN_FLIGHT}
+         Reason.IN_FLIGHT, Reason.SAME_SPEAR}
 
 
 def test_a_plausible_spear_passes_every_gate():

@@ -55,6 +55,7 @@ class Reason(str, Enum):
     INCONSISTENT_LENGTH = "inconsistent_length"
     ALREADY_SENT = "already_sent"
     IN_FLIGHT = "in_flight"  # handed to the sender, its outcome not yet back
+    SAME_SPEAR = "same_spear"  # another instance of a spear targeted in this frame (two boxes on one spear)
 
 
 _GEOMETRY = {r.value: r for r in (Reason.EMPTY_MASK, Reason.MASK_TOO_SMALL, Reason.TOUCHES_BORDER,

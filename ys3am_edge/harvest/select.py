@@ -134,6 +134,7 @@ class TargetSelector:
         self._next_id = 1
         self._in_flight: set[int] = set()  # track ids handed to the sender, outcome not yet known
         self._verifying: list[_Verification] = []  # finished cuts whose spear is being looked for
+        self._twins: dict[int, set[int]] = {}  # track id -> tracks of the same spear it was chosen over
         centre = [(workspace.x_min + workspace.x_max) / 2, (workspace.y_min + workspace.y_max) / 2,
                   (workspace.z_min + workspace.z_max) / 2]
         self._centre = np.array(centre)
@@ -169,11 +170,11 @@ class TargetSelector:
             base_f = rot_f @ np.asarray(s.bottom_m) + t_f
             axis_f = rot_f @ np.subtract(s.top_m, s.bottom_m)
             axis_f /= np.linalg.norm(axis_f) + 1e-15
-            candidates[inst.label] = (inst, p)
+            candidates[inst.label] = (inst, p, axis_f)
             observations.append(Observation(inst.label, base_f, axis_f, float(s.length_m), not s.tip_seen))
         states = self.tracker.update(observations)
-        out = []
-        for label, (inst, p) in candidates.items():
+        confirmed = []
+        for label, (inst, p, axis_f) in candidates.items():
             track, state = states[label]
             if state == "already_sent":
                 skip(inst, Reason.ALREADY_SENT)
@@ -187,8 +188,18 @@ class TargetSelector:
             if state == "not_confirmed":
                 skip(inst, Reason.NOT_CONFIRMED)
                 continue
+            track.cut_point = rot_f @ np.asarray(inst.stem.cut_point_m) + t_f
+            confirmed.append((inst, p, axis_f, track))
+        twin_of = self._same_spear(confirmed)
+        out = []
+        for inst, p, _, track in confirmed:
+            if track.track_id in twin_of:
+                skip(inst, Reason.SAME_SPEAR)
+                self._twins.setdefault(twin_of[track.track_id], set()).add(track.track_id)
+                while len(self._twins) > 1000:  # chosen over a twin, never sent (left the view): forget
+                    del self._twins[next(iter(self._twins))]
+                continue
             s = inst.stem
-            track.cut_point = rot_f @ np.asarray(s.cut_point_m) + t_f
             over = bool(s.length_m > r.grade.max_length_m)
             choice.over_ripe += over
             out.append(CutTarget(self._next_id, p, self.hand_eye.direction(s.approach), s.cut_radius_m, s.length_m,
@@ -205,6 +216,22 @@ class TargetSelector:
             out.sort(key=lambda t: t.position_m[0])
         choice.targets = out
         return choice
+
+    def _same_spear(self, confirmed) -> dict[int, int]:
+        """Two instances of one spear in a frame (two boxes, two masks on it: both tracks confirmed
+        together) would be two cuts on it. The sent tracks' rule tells one spear from two: cut points
+        within `track_sent_radius_m` and axes within `track_sent_axis_deg` (a crown neighbour stands
+        as close but leans away). Returns track id -> the track id of the surest twin it yields to."""
+        r, cos_same = self.rules, self.tracker.cos_sent_axis
+        kept, twin_of = [], {}
+        for _, _, axis_f, track in sorted(confirmed, key=lambda c: -float(c[0].detection.score)):
+            twin = next((k for k in kept if float(axis_f @ k[0]) >= cos_same
+                         and float(np.linalg.norm(track.cut_point - k[1].cut_point)) <= r.track_sent_radius_m), None)
+            if twin is None:
+                kept.append((axis_f, track))
+            else:
+                twin_of[track.track_id] = twin[1].track_id
+        return twin_of
 
     def _verify(self, instances, capture_time: float, rot_f, t_f, choice: Choice) -> None:
         """One frame's look at the finished cuts: is a stem taller than the stub standing there?"""
@@ -238,13 +265,17 @@ class TargetSelector:
 
     def handed_over(self, target: CutTarget) -> None:
         """Given to the sender: its spear is not chosen again until its outcome says what to do."""
-        self._in_flight.add(target.extras["track_id"])
+        tid = target.extras["track_id"]
+        self._in_flight.update({tid} | self._twins.get(tid, set()))
 
     def released(self, target: CutTarget) -> None:
         """Not sent, or refused by the controller: its spear may be chosen again."""
-        self._in_flight.discard(target.extras["track_id"])
+        tid = target.extras["track_id"]
+        self._in_flight -= {tid} | self._twins.pop(tid, set())
 
     def accepted(self, target: CutTarget) -> None:
-        """The controller has (or may have) it: its spear is never sent again."""
-        self._in_flight.discard(target.extras["track_id"])
-        self.tracker.mark_sent(target.extras["track_id"])
+        """The controller has (or may have) it: its spear is never sent again (nor its twins')."""
+        tid = target.extras["track_id"]
+        for t in {tid} | self._twins.pop(tid, set()):
+            self._in_flight.discard(t)
+            self.tracker.mark_sent(t)
