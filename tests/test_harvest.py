@@ -159,7 +159,9 @@ def test_two_instances_of_one_spear_in_a_frame_make_one_target_and_both_are_reme
     """Two boxes (two masks) on one spear: both tracks confirm in the same frame and would be two cuts
     on it. Cut points within track_sent_radius_m and axes within track_sent_axis_deg are one spear:
     the surer instance is the target, the other `same_spear`, and once the target is accepted neither
-    is chosen again. A crown neighbour as close that leans away is its own target."""
+    is chosen again. So is one whose cut point lies inside the other's spear (nearer than its cut
+    radius: two spears cannot share that space), however it leans. A crown neighbour within 15 mm
+    that leans away is its own target."""
     from tests.spears import instance, spear
 
     sel = TargetSelector(SelectionRules(confirm_frames=2), HandEye.from_config(HandEyeConfig()), Workspace())
@@ -172,7 +174,13 @@ def test_two_instances_of_one_spear_in_a_frame_make_one_target_and_both_are_reme
     sel.accepted(choice.targets[0])
     for k in range(4, 10):
         assert sel.choose(twins, time.monotonic(), k).skipped == {"already_sent": 2}
-    # a neighbour 4 mm away leaning 12 degrees: two spears, two targets
-    sel = TargetSelector(SelectionRules(confirm_frames=1), HandEye.from_config(HandEyeConfig()), Workspace())
-    pair = [instance(1, spear(), score=0.7), instance(2, spear(x=0.004, tilt_deg=12.0), score=0.9)]
-    assert sorted(t.extras["stem_id"] for t in sel.choose(pair, time.monotonic(), 1).targets) == [1, 2]
+
+    def targets(other) -> list[int]:
+        sel = TargetSelector(SelectionRules(confirm_frames=1), HandEye.from_config(HandEyeConfig()), Workspace())
+        choice = sel.choose([instance(1, spear(), score=0.7), instance(2, other, score=0.9)], time.monotonic(), 1)
+        return sorted(t.extras["stem_id"] for t in choice.targets)
+
+    assert targets(spear(x=0.012, tilt_deg=2.0)) == [2]  # cut points 12.7 mm apart, leaning alike: one spear
+    assert targets(spear(x=0.002, tilt_deg=12.0)) == [2]  # 6 mm apart, inside the 8 mm cut radius: one spear
+    assert targets(spear(x=0.014, tilt_deg=-12.0)) == [1, 2]  # 10 mm apart leaning 12 degrees away: a neighbour
+    assert targets(spear(x=0.02)) == [1, 2]  # 20 mm apart: two spears

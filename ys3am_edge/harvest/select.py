@@ -219,16 +219,20 @@ class TargetSelector:
 
     def _same_spear(self, confirmed) -> dict[int, int]:
         """Two instances of one spear in a frame (two boxes, two masks on it: both tracks confirmed
-        together) would be two cuts on it. The sent tracks' rule tells one spear from two: cut points
-        within `track_sent_radius_m` and axes within `track_sent_axis_deg` (a crown neighbour stands
-        as close but leans away). Returns track id -> the track id of the surest twin it yields to."""
+        together) would be two cuts on it. One spear, not two, when a cut point lies inside the other's
+        spear (nearer than the larger cut radius: two spears cannot share that space), or by the sent
+        tracks' rule: cut points within `track_sent_radius_m` and axes within `track_sent_axis_deg` (a
+        crown neighbour stands as close but leans away). Returns track id -> the surer twin's."""
         r, cos_same = self.rules, self.tracker.cos_sent_axis
         kept, twin_of = [], {}
-        for _, _, axis_f, track in sorted(confirmed, key=lambda c: -float(c[0].detection.score)):
-            twin = next((k for k in kept if float(axis_f @ k[0]) >= cos_same
-                         and float(np.linalg.norm(track.cut_point - k[1].cut_point)) <= r.track_sent_radius_m), None)
+        for inst, _, axis_f, track in sorted(confirmed, key=lambda c: -float(c[0].detection.score)):
+            def same(k, inst=inst, axis_f=axis_f, track=track) -> bool:
+                d = float(np.linalg.norm(track.cut_point - k[1].cut_point))
+                inside = d <= max(float(inst.stem.cut_radius_m), k[2])
+                return inside or (d <= r.track_sent_radius_m and float(axis_f @ k[0]) >= cos_same)
+            twin = next((k for k in kept if same(k)), None)
             if twin is None:
-                kept.append((axis_f, track))
+                kept.append((axis_f, track, float(inst.stem.cut_radius_m)))
             else:
                 twin_of[track.track_id] = twin[1].track_id
         return twin_of
