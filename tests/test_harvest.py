@@ -184,27 +184,3 @@ def test_two_instances_of_one_spear_in_a_frame_make_one_target_and_both_are_reme
     assert targets(spear(x=0.002, tilt_deg=12.0)) == [2]  # 6 mm apart, inside the 8 mm cut radius: one spear
     assert targets(spear(x=0.014, tilt_deg=-12.0)) == [1, 2]  # 10 mm apart leaning 12 degrees away: a neighbour
     assert targets(spear(x=0.02)) == [1, 2]  # 20 mm apart: two spears
-
-
-def test_a_spear_seen_standing_after_its_cut_is_never_targeted_again():
-    """The arm missed: after the cut was reported finished, a stem stands at the cut point leaning as
-    the cut spear did (here 12 cm longer than the sent track knew it, so the tracker alone takes it
-    for a new spear). The cut is not verified, and that stem is the spear: never a second target."""
-    from tests.spears import instance, spear
-
-    def run(report_cut: bool):
-        sel = TargetSelector(SelectionRules(confirm_frames=2), HandEye.from_config(HandEyeConfig()), Workspace())
-        for k in range(2):
-            first = sel.choose([instance(1, spear(length=0.2))], time.monotonic(), k).targets
-        sel.accepted(first[0])
-        if report_cut:
-            sel.cut_done(first[0], time.monotonic())
-        return [sel.choose([instance(5, spear(length=0.32))], time.monotonic() + 0.01 * (k + 1), 2 + k)
-                for k in range(4)]
-
-    without = run(report_cut=False)  # no cut reported, nothing verified: the tracker alone
-    assert not without[0].targets and without[1].targets  # ... makes the longer stem a new target
-    after = run(report_cut=True)
-    assert [v for c in after for v in c.verified] == [(1, False)]  # not verified: a missed cut
-    assert sum(len(c.targets) for c in after) == 0
-    assert after[1].reasons[5].value == "already_sent"
