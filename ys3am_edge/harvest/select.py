@@ -119,7 +119,7 @@ class _Verification:
     track: object  # the sent Track
     done_at: float  # monotonic s the controller reported the cut finished
     frames_left: int
-    standing: tuple | None = None  # (cut point, unit axis), field frame: the stem seen standing there
+    standing: bool = False
 
 
 class TargetSelector:
@@ -134,7 +134,6 @@ class TargetSelector:
         self._next_id = 1
         self._in_flight: set[int] = set()  # track ids handed to the sender, outcome not yet known
         self._verifying: list[_Verification] = []  # finished cuts whose spear is being looked for
-        self._missed: list[tuple] = []  # (cut point, unit axis), field frame: spears seen standing after their cut
         self._twins: dict[int, set[int]] = {}  # track id -> tracks of the same spear it was chosen over
         centre = [(workspace.x_min + workspace.x_max) / 2, (workspace.y_min + workspace.y_max) / 2,
                   (workspace.z_min + workspace.z_max) / 2]
@@ -190,10 +189,6 @@ class TargetSelector:
                 skip(inst, Reason.NOT_CONFIRMED)
                 continue
             track.cut_point = rot_f @ np.asarray(inst.stem.cut_point_m) + t_f
-            if self._was_missed(track.cut_point, axis_f):
-                skip(inst, Reason.ALREADY_SENT)
-                self.tracker.mark_sent(track.track_id)
-                continue
             confirmed.append((inst, p, axis_f, track))
         twin_of = self._same_spear(confirmed)
         out = []
@@ -221,13 +216,6 @@ class TargetSelector:
             out.sort(key=lambda t: t.position_m[0])
         choice.targets = out
         return choice
-
-    def _was_missed(self, cut_point, axis_f) -> bool:
-        """Stands where a stem was seen standing after its cut, leaning as it did (the sent tracks'
-        rule): the spear the arm missed. A second target on it would be a second target on one spear."""
-        r, cos_same = self.rules, self.tracker.cos_sent_axis
-        return any(float(axis_f @ a) >= cos_same and float(np.linalg.norm(cut_point - p)) <= r.track_sent_radius_m
-                   for p, a in self._missed)
 
     def _same_spear(self, confirmed) -> dict[int, int]:
         """Two instances of one spear in a frame (two boxes, two masks on it: both tracks confirmed
@@ -263,16 +251,12 @@ class TargetSelector:
         for v in list(self._verifying):
             if capture_time <= v.done_at:  # captured before the cut finished: it shows the spear, says nothing
                 continue
-            if v.standing is None:
-                v.standing = next(((p, a) for p, a in standing if float(a @ v.track.axis) >= cos_same
-                                   and float(np.linalg.norm(p - v.track.cut_point)) <= VERIFY_RADIUS_M), None)
+            v.standing |= any(float(np.linalg.norm(p - v.track.cut_point)) <= VERIFY_RADIUS_M
+                              and float(a @ v.track.axis) >= cos_same for p, a in standing)
             v.frames_left -= 1
             if v.frames_left <= 0:
                 self._verifying.remove(v)
-                choice.verified.append((v.target_id, v.standing is None))
-                if v.standing is not None:  # a missed cut: that stem is the spear, never sent again
-                    self._missed.append(v.standing)
-                    del self._missed[: max(len(self._missed) - 100_000, 0)]
+                choice.verified.append((v.target_id, not v.standing))
 
     def cut_done(self, target: CutTarget, at: float) -> None:
         """The controller reported this target's cut finished at monotonic `at`: look for its spear in
