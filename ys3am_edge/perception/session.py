@@ -24,6 +24,26 @@ PROVIDERS = {"cpu": "CPUExecutionProvider", "cuda": "CUDAExecutionProvider",
              "tensorrt": "TensorrtExecutionProvider", "openvino": "OpenVINOExecutionProvider"}
 
 
+def int8_dot_product(cpuinfo: str | None = None) -> str:
+    """How this CPU multiplies int8: "vnni" (AVX512-VNNI, AVX-VNNI or AMX: exact 32-bit sums), "avx2"
+    (pairs summed into saturating 16 bits first: an int8 model can give other outputs there), or
+    "other" (not x86, or not read). The shipped int8 models were measured and their references made on
+    VNNI machines; on an AVX2-only CPU (this project's VM of 2026-12-22, an AMD EPYC) the detector
+    gives other boxes (docs/harvest.md)."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            return "other"
+    flags = set()
+    for line in cpuinfo.splitlines():
+        if line.startswith("flags"):
+            flags.update(line.split(":", 1)[-1].split())
+    if flags & {"avx512_vnni", "avx_vnni", "amx_int8"}:
+        return "vnni"
+    return "avx2" if "avx2" in flags else "other"
+
+
 def sha256_of(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
