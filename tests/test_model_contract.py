@@ -79,6 +79,15 @@ def test_doctor_loads_and_runs_each_model(tmp_path, capsys):
     assert any(ln.startswith("[FAIL] model segmenter") and "onnxruntime cannot load it" in ln for ln in out)
 
 
+def test_doctor_warns_on_a_cpu_whose_int8_sums_saturate():
+    from ys3am_edge.runtime.doctor import check_int8_cpu
+
+    avx2 = check_int8_cpu("flags\t\t: fpu sse2 avx2 fma\n")
+    assert avx2.ok and avx2.warn and "no VNNI (avx2)" in avx2.line()
+    vnni = check_int8_cpu("flags\t\t: fpu avx2 avx512_vnni\n")
+    assert vnni.ok and not vnni.warn
+
+
 def test_doctor_passes_a_calibrated_hand_eye_for_a_real_controller(tmp_path, capsys):
     cfg = tmp_path / "h.toml"
     cfg.write_text('[camera]\nsource = "realsense"\n[bridge]\nsimulate_controller = false\n'

@@ -145,7 +145,7 @@ def _free_port() -> int:
 
 def test_doctor_passes_on_the_embedded_default_and_fails_on_a_missing_device(tmp_path):
     r = subprocess.run([*CLI, "doctor"], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 0 and "8/8 checks passed" in r.stdout, r.stdout
+    assert r.returncode == 0 and "9/9 checks passed" in r.stdout, r.stdout
     assert "[ok  ] safety interlock: synthetic source (sim) -> simulated controller" in r.stdout
     cfg = tmp_path / "h.toml"  # the harvester's shape (live camera, real controller) with nothing plugged in
     cfg.write_text('[camera]\nsource = "realsense"\nserial = "000000000000"\n'
@@ -158,7 +158,7 @@ def test_doctor_passes_on_the_embedded_default_and_fails_on_a_missing_device(tmp
     assert any(ln.startswith("[FAIL] controller link") and "/dev/ys3am-nonexistent" in ln for ln in lines)
     assert any(ln.startswith("[ok  ] safety interlock: live source (realsense) -> real controller") for ln in lines)
     assert any(ln.startswith("[FAIL] hand-eye: [hand_eye] is the uncalibrated placeholder") for ln in lines)
-    assert "5/8 checks passed" in r.stdout
+    assert "6/9 checks passed" in r.stdout
     rec = tmp_path / "r.toml"
     rec.write_text('[camera]\nsource = "recording"\nrecording_path = "/nonexistent.db3"\n')
     r = subprocess.run([*CLI, "doctor", "--config", str(rec)], capture_output=True, text=True, timeout=60)

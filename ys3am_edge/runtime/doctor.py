@@ -59,7 +59,20 @@ def check_models(cfg) -> list[Check]:
                              f"loads, fits the {role} contract (input {list(s.input_shape)}) and runs"))
         except UserError as err:
             out.append(Check(f"model {role}", False, str(err)))
+    out.append(check_int8_cpu())
     return out
+
+
+def check_int8_cpu(cpuinfo: str | None = None) -> Check:
+    """The int8 models' figures were measured on CPUs with VNNI; without it ORT's int8 sums saturate
+    and the detector gives other boxes (perception/session.py: `int8_dot_product`)."""
+    from ys3am_edge.perception.session import int8_dot_product
+
+    kind = int8_dot_product(cpuinfo)
+    if kind == "vnni":
+        return Check("int8 CPU", True, "VNNI: the int8 models run as they were measured")
+    return Check("int8 CPU", True, f"no VNNI ({kind}): the int8 models' sums saturate here and give other boxes "
+                 "than the figures in models/ (docs/perception-field.md §23)", warn=True)
 
 
 def check_hand_eye(cfg) -> Check:
