@@ -369,10 +369,9 @@ class ControllerClient(LinkWorker):
                 self._to_cut.append(wire_id)
 
     def _count_cuts(self, status: ControllerStatus) -> None:
-        with self._cond:
+        with self._cond:  # an RLock: `_abort_cuts` takes it again
             if status.state in ("estop", "fault"):  # the controller aborted and cleared its queue
-                self.cuts_aborted.extend(self._to_cut)
-                self._to_cut.clear()
+                self._abort_cuts()
             elif self._cuts_seen is not None:
                 n = (status.cuts_done - self._cuts_seen) % 0x10000
                 for _ in range(min(n, len(self._to_cut))):

@@ -36,6 +36,12 @@ VERIFY_RADIUS_M = 0.015  # a standing stem's cut point this near a finished cut'
 STUB_MARGIN_M = 0.03  # ... when the stem is taller than the stub (the cut height) by this
 
 
+def field_axis(stem, rot_f) -> np.ndarray:
+    """The stem's unit axis, bottom to top, turned into the field frame by `rot_f`."""
+    a = rot_f @ np.subtract(stem.top_m, stem.bottom_m)
+    return a / (np.linalg.norm(a) + 1e-15)
+
+
 @dataclass(frozen=True)
 class Grade:
     name: str
@@ -168,8 +174,7 @@ class TargetSelector:
                 skip(inst, Reason.OUT_OF_REACH)
                 continue
             base_f = rot_f @ np.asarray(s.bottom_m) + t_f
-            axis_f = rot_f @ np.subtract(s.top_m, s.bottom_m)
-            axis_f /= np.linalg.norm(axis_f) + 1e-15
+            axis_f = field_axis(s, rot_f)
             candidates[inst.label] = (inst, p, axis_f)
             observations.append(Observation(inst.label, base_f, axis_f, float(s.length_m), not s.tip_seen))
         states = self.tracker.update(observations)
@@ -224,17 +229,16 @@ class TargetSelector:
         tracks' rule: cut points within `track_sent_radius_m` and axes within `track_sent_axis_deg` (a
         crown neighbour stands as close but leans away). Returns track id -> the surer twin's."""
         r, cos_same = self.rules, self.tracker.cos_sent_axis
-        kept, twin_of = [], {}
-        for inst, _, axis_f, track in sorted(confirmed, key=lambda c: -float(c[0].detection.score)):
-            def same(k, inst=inst, axis_f=axis_f, track=track) -> bool:
-                d = float(np.linalg.norm(track.cut_point - k[1].cut_point))
-                inside = d <= max(float(inst.stem.cut_radius_m), k[2])
-                return inside or (d <= r.track_sent_radius_m and float(axis_f @ k[0]) >= cos_same)
-            twin = next((k for k in kept if same(k)), None)
-            if twin is None:
-                kept.append((axis_f, track, float(inst.stem.cut_radius_m)))
+        kept, twin_of = [], {}  # kept: (axis, track, cut radius), surest first
+        for inst, _, axis, track in sorted(confirmed, key=lambda c: -float(c[0].detection.score)):
+            radius = float(inst.stem.cut_radius_m)
+            for k_axis, k_track, k_radius in kept:
+                d = float(np.linalg.norm(track.cut_point - k_track.cut_point))
+                if d <= max(radius, k_radius) or (d <= r.track_sent_radius_m and float(axis @ k_axis) >= cos_same):
+                    twin_of[track.track_id] = k_track.track_id
+                    break
             else:
-                twin_of[track.track_id] = twin[1].track_id
+                kept.append((axis, track, radius))
         return twin_of
 
     def _verify(self, instances, capture_time: float, rot_f, t_f, choice: Choice) -> None:
@@ -242,11 +246,8 @@ class TargetSelector:
         if not self._verifying:
             return
         tall = self.rules.cut_height_m + STUB_MARGIN_M
-        standing = []  # (cut point, unit axis), field frame
-        for i in instances:
-            if i.stem is not None and i.stem.ok and i.stem.length_m > tall:
-                a = rot_f @ np.subtract(i.stem.top_m, i.stem.bottom_m)
-                standing.append((rot_f @ np.asarray(i.stem.cut_point_m) + t_f, a / (np.linalg.norm(a) + 1e-15)))
+        standing = [(rot_f @ np.asarray(i.stem.cut_point_m) + t_f, field_axis(i.stem, rot_f))  # field frame
+                    for i in instances if i.stem is not None and i.stem.ok and i.stem.length_m > tall]
         cos_same = self.tracker.cos_sent_axis
         for v in list(self._verifying):
             if capture_time <= v.done_at:  # captured before the cut finished: it shows the spear, says nothing

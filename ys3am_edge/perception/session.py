@@ -29,7 +29,7 @@ def int8_dot_product(cpuinfo: str | None = None) -> str:
     (pairs summed into saturating 16 bits first: an int8 model can give other outputs there), or
     "other" (not x86, or not read). The shipped int8 models were measured and their references made on
     VNNI machines; on an AVX2-only CPU (this project's VM of 2026-12-22, an AMD EPYC) the detector
-    gives other boxes (docs/harvest.md)."""
+    gives other boxes (docs/perception-field.md §23)."""
     if cpuinfo is None:
         try:
             cpuinfo = Path("/proc/cpuinfo").read_text()

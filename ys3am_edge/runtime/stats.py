@@ -37,7 +37,7 @@ COUNTERS = (
     "cuts_done",                      # the controller reported the cut finished (CTRL_STATUS cuts_done)
     "cuts_aborted",                   # accepted, then dropped uncut by an e-stop or a STOP
     "cuts_verified",                  # a finished cut's spear was gone in the next frames
-    "cuts_not_verified",              # ... still standing there (a missed cut: never sent again)
+    "cuts_not_verified",              # ... a stem still stood there leaning alike (a missed cut, or a neighbour)
 )
 
 WINDOW = 100_000  # frames kept for the percentiles (an hour at 30 fps): bounded on a day-long run
