@@ -239,6 +239,28 @@ def test_finished_cuts_are_reported_in_queue_order_and_an_estop_reports_the_rest
     assert client.take_cuts_aborted() == held and client.take_cuts_done() == []
 
 
+def test_the_cut_counter_wraps_and_a_count_beyond_what_was_queued_is_ignored():
+    """cuts_done is 16 bits: a step across 0xFFFF -> 0 is still one cut each. A controller that counts
+    more cuts than it had accepted targets (a restarted controller, a foreign one) names no target: the
+    extra steps are dropped, never put on a later target. A fault clears the queue: aborted."""
+    from firmware_bridge.protocol import ControllerStatus
+
+    client = ControllerClient(open_link(LinkSettings(interface="virtual", channel=f"cuts-{uuid.uuid4().hex}")))
+    try:
+        for wire_id in (11, 12, 12, 13):  # 12 twice: a retry's acceptance under the same id, queued once
+            client._queued_for_cut(wire_id)
+        for done in (0xFFFE, 0xFFFF, 0x0001):  # the first status sets the count; +1, then +2 across the wrap
+            client._count_cuts(ControllerStatus("idle", 0, 0, 0, done))
+        assert client.take_cuts_done() == [11, 12, 13] and client.wait_cuts_reported(0.0)
+        client._count_cuts(ControllerStatus("idle", 0, 0, 0, 0x0009))  # 8 more with nothing queued
+        client._queued_for_cut(14)
+        assert client.take_cuts_done() == [] and not client.wait_cuts_reported(0.0)
+        client._count_cuts(ControllerStatus("fault", 0, 1, 0, 0x0009))
+        assert client.take_cuts_aborted() == [14] and client.take_cuts_done() == []
+    finally:
+        client.link.close()
+
+
 def test_controller_aborts_when_the_host_goes_quiet(rig):
     sim, client = rig
     sim.settings = SimulatorSettings(cycle_time_s=5.0, queue_size=8, host_timeout_s=0.3)
