@@ -79,13 +79,28 @@ def test_doctor_loads_and_runs_each_model(tmp_path, capsys):
     assert any(ln.startswith("[FAIL] model segmenter") and "onnxruntime cannot load it" in ln for ln in out)
 
 
-def test_doctor_warns_on_a_cpu_whose_int8_sums_saturate():
+def test_doctor_warns_on_a_cpu_whose_int8_sums_saturate_only_for_8_bit_weights():
     from ys3am_edge.runtime.doctor import check_int8_cpu
 
-    avx2 = check_int8_cpu("flags\t\t: fpu sse2 avx2 fma\n")
-    assert avx2.ok and avx2.warn and "no VNNI (avx2)" in avx2.line()
-    vnni = check_int8_cpu("flags\t\t: fpu avx2 avx512_vnni\n")
-    assert vnni.ok and not vnni.warn
+    seven = {"det-int8.onnx": {"precision": "int8 static QDQ", "weight_bits": 7},
+             "seg-fp32.onnx": {"precision": "fp32"}}
+    eight = {"det-int8.onnx": {"precision": "int8 static QDQ"},
+             "seg-int8.onnx": {"precision": "int8", "weight_bits": 7}}
+    avx2, vnni = "flags\t\t: fpu sse2 avx2 fma\n", "flags\t\t: fpu avx2 avx512_vnni\n"
+    warned = check_int8_cpu(eight, avx2)
+    assert warned.ok and warned.warn and warned.line().startswith("[warn] int8 CPU: no VNNI (avx2)")
+    assert "det-int8.onnx has 8-bit" in warned.line()
+    assert "seg-int8" not in warned.line() and "models requantize" in warned.line()
+    quiet = check_int8_cpu(seven, avx2)
+    assert quiet.ok and not quiet.warn and "7-bit weights" in quiet.line()
+    assert not check_int8_cpu(eight, vnni).warn
+    # the shipped models, as doctor loads them
+    from ys3am_edge.config import parse_config
+    from ys3am_edge.runtime.doctor import check_models
+
+    (model_checks) = check_models(parse_config({}))
+    int8_line = next(c for c in model_checks if c.name == "int8 CPU")
+    assert not int8_line.warn, int8_line.line()
 
 
 def test_doctor_passes_a_calibrated_hand_eye_for_a_real_controller(tmp_path, capsys):
@@ -144,13 +159,10 @@ def test_int8_dot_product_kind_is_read_from_the_cpu_flags():
 
 def test_the_shipped_detector_fits_a_4_3_frame_into_256_rows_and_finds_the_same_spears():
     """A free input height: a 640x480 camera frame runs at 320 x 256 (a fifth fewer pixels), a square
-    photo at 320 x 320. On the same frames every confident spear of one canvas is found in the other
-    (the scores move a little: coordinate attention pools over the grey rows too)."""
-    from ys3am_edge.perception.session import int8_dot_product
-
-    if int8_dot_product() != "vnni":  # a known defect there, not a flaky test: re-quantize (7-bit weights)
-        pytest.xfail("on a CPU without VNNI the int8 detector's saturating sums move one spear's box "
-                     "(IoU 0.43 on an AVX2-only AMD EPYC, 2026-12-22): re-quantize with 7-bit weights")
+    photo at 320 x 320. On the same frames the smaller canvas finds as many of the simulator's spears
+    with no more false boxes (within two over six frames), and most confident boxes of one canvas are
+    the other's (the scores move a little: coordinate attention pools over the grey rows too, so in a
+    dense cluster a box at 0.5 can merge two spears in one canvas and not in the other)."""
     from ys3am_edge.eval.detect import iou_matrix
     from ys3am_edge.perception.detector import Detector
     from ys3am_edge.sim.render import render_frame
@@ -158,19 +170,32 @@ def test_the_shipped_detector_fits_a_4_3_frame_into_256_rows_and_finds_the_same_
     det = Detector.open(DET, conf=0.3)
     assert det.height is None and det.input_shape_for((480, 640)) == (1, 3, 256, 320)
     assert det.input_shape_for((640, 640)) == (1, 3, 320, 320)
-    confident = 0
-    for seed in (5, 6, 7):
-        rgb = render_frame(seed, 0).color
+    true_boxes, false_boxes = {"fit": 0, "square": 0}, {"fit": 0, "square": 0}
+    same = confident = 0
+    for seed in range(5, 11):
+        frame = render_frame(seed, 0)
+        spears = [np.nonzero(frame.labels == k) for k in range(1, int(frame.labels.max()) + 1)]
+        truth = np.array([[x.min(), y.min(), x.max() + 1, y.max() + 1] for y, x in spears if len(x) > 30],
+                         float).reshape(-1, 4)
         det.height = None
-        fit = det(rgb)
+        fit = det(frame.color)
         det.height = 320  # the square canvas the model was trained with
-        square = det(rgb)
+        square = det(frame.color)
+        for name, dets in (("fit", fit), ("square", square)):
+            sure = np.array([d.box_xyxy for d in dets if d.score >= 0.5]).reshape(-1, 4)
+            hit = iou_matrix(sure, truth).max(axis=1) >= 0.5 if len(sure) and len(truth) else np.zeros(len(sure), bool)
+            true_boxes[name] += int(hit.sum())
+            false_boxes[name] += int((~hit).sum())
         for a, b in ((fit, square), (square, fit)):
             sure = np.array([d.box_xyxy for d in a if d.score >= 0.5]).reshape(-1, 4)
             confident += len(sure)
             if len(sure):
-                assert (iou_matrix(sure, np.array([d.box_xyxy for d in b]).reshape(-1, 4)).max(axis=1) >= 0.7).all()
-    assert confident >= 10
+                other = np.array([d.box_xyxy for d in b]).reshape(-1, 4)
+                same += int((iou_matrix(sure, other).max(axis=1) >= 0.7).sum())
+    # measured 2026-12-22 (7-bit weights): true 18 / 17, false 7 / 7, 43 of 49 confident boxes the same
+    assert true_boxes["square"] >= 12 and true_boxes["fit"] >= true_boxes["square"] - 2, true_boxes
+    assert false_boxes["fit"] <= false_boxes["square"] + 2, false_boxes
+    assert confident >= 20 and same >= 0.8 * confident, (same, confident)
 
 
 def test_the_detector_benchmarks_run_the_shipped_free_height_model_at_its_frame_canvas():

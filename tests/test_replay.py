@@ -70,15 +70,9 @@ def test_the_process_replay_regression_matches_its_committed_reference():
     """CI fails here on an unexplained change of detections, stems or targets on the committed log.
     When a change is meant to change them: `ys3am-edge replay tests/data/replay/sim-pool.mcap
     --refs tests/data/replay/sim-pool.refs.json --update-refs`, and say why in the commit."""
-    from ys3am_edge.perception.session import int8_dot_product
-
-    # int8 convolutions sum differently without VNNI (saturating 16-bit pairs): other detections, so
-    # such a CPU has its own reference (made on one, 2026-12-22); a CPU of neither kind has none
-    kind = int8_dot_product()
-    log = FIXTURE / "sim-pool.mcap"
-    refs = FIXTURE / ("sim-pool.refs.json" if kind == "vnni" else f"sim-pool.refs.{kind}.json")
-    if not refs.exists():
-        pytest.skip(f"no replay reference for a CPU whose int8 dot product is {kind!r}")
+    # One reference for every CPU: the shipped int8 models have 7-bit weights, so their sums are exact
+    # with VNNI and without (made on an AVX2-only AMD EPYC, 2026-12-22; docs/perception-field.md §23)
+    log, refs = FIXTURE / "sim-pool.mcap", FIXTURE / "sim-pool.refs.json"
     r = replay(log)
     expected = read_refs(refs)
     assert sum(len(f["targets"]) for f in expected) > 0 and sum(len(f["stems"]) for f in expected) > 0

@@ -46,6 +46,10 @@ def test_train_export_quantize_run_eval(tmp_path, capsys):
     for kind in ("fp32", "int8"):
         card = json.loads((tmp_path / "models" / f"tiny-{kind}.json").read_text())
         assert card["input_size"] == 64 and len(card["sha256"]) == 64
+    from ys3am_edge.train.qdq import weight_bits
+
+    # 7-bit weights: the int8 sums are exact on CPUs without VNNI too (train/qdq.py)
+    assert weight_bits(tmp_path / "models" / "tiny-int8.onnx") == 7 == card["weight_bits"]
     # a rectangular input (a 4:3 camera frame without the square canvas's grey rows)
     assert main(["export", "detector", "--checkpoint", str(out / "best.pt"), "--out", str(tmp_path / "models" / "wide"),
                  "--calib", str(sim / "yolo"), "--calib-images", "4", "--height", "96", "--size", "128"]) == 0
@@ -78,6 +82,7 @@ def test_train_export_quantize_run_eval(tmp_path, capsys):
                  "--batch", "8", "--max-steps", "2"]) == 0
     assert main(["export", "segmenter", "--checkpoint", str(seg_run / "best.pt"), "--out",
                  str(tmp_path / "models" / "tinyseg"), "--calib", str(sim / "yolo"), "--calib-crops", "8"]) == 0
+    assert weight_bits(tmp_path / "models" / "tinyseg-int8.onnx") == 7
     capsys.readouterr()
     assert main(["eval", "detect", "--data", str(sim / "yolo"), "--model", str(tmp_path / "models" / "tiny-int8.onnx"),
                  "--segmenter", str(tmp_path / "models" / "tinyseg-int8.onnx"), "--json"]) == 0

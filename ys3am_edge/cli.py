@@ -129,6 +129,16 @@ def build_parser() -> argparse.ArgumentParser:
     mthr.add_argument("--write", action="store_true", help="write operating_threshold into the model card")
     mthr.add_argument("--json", action="store_true", help="print the operating_threshold object as JSON")
 
+    mreq = msub.add_parser("requantize", help="an int8 model with its weights narrowed to 7 bits (same calibration): "
+                           "exact on CPUs without VNNI, where 8-bit weights saturate (needs the onnx package)")
+    mreq.add_argument("model", type=Path, help="int8 QDQ .onnx (its card beside it)")
+    mreq.add_argument("--out", type=Path, required=True, help="the new .onnx (its card is written beside it)")
+    mreq.add_argument("--weight-bits", type=_int_in(4, 7), default=7, help="bits per weight (default 7)")
+    mdeq = msub.add_parser("dequantize", help="the float model an int8 QDQ model stands for (weights dequantized, "
+                           "activations clipped to their int8 ranges): the fp32 reference when its export is gone")
+    mdeq.add_argument("model", type=Path, help="int8 QDQ .onnx (its card beside it)")
+    mdeq.add_argument("--out", type=Path, required=True, help="the new .onnx (its card is written beside it)")
+
     doc = sub.add_parser("doctor", help="check camera, controller link, models, disk and config; one line each")
     doc.add_argument("--config", type=Path, help="TOML config file (default: the embedded default)")
 
@@ -730,6 +740,45 @@ def _cmd_models_threshold(args) -> int:
     return 0
 
 
+def _cmd_models_rewrite(args) -> int:
+    """`models requantize` / `models dequantize`: a new model from an int8 one, its card derived from the
+    source's (provenance, contract, threshold kept; precision, sha256 and the source named)."""
+    import datetime as dt
+
+    from ys3am_edge.perception.session import card_path, load_card, sha256_of
+
+    src_card = load_card(args.model, require=True)
+    if args.out.resolve() == args.model.resolve():
+        raise UserError(f"--out {args.out}: must not be the source model")
+    try:
+        from ys3am_edge.train import qdq
+    except ImportError as err:
+        raise UserError(f"models {args.models_command}: needs the onnx package ({err}); pip install onnx") from None
+    try:
+        if args.models_command == "requantize":
+            n = qdq.narrow_int8_weights(args.model, args.out, args.weight_bits)
+            bits = qdq.weight_bits(args.out)
+            what = (f"{src_card.get('precision', 'int8')}; weights narrowed to {bits} bits in the {n} matrix-product "
+                    "convolutions, depthwise ones keep 8 (`ys3am-edge models requantize`: exact sums on CPUs "
+                    "without VNNI)")
+            extra = {"weight_bits": bits}
+        else:
+            n = qdq.float_from_qdq(args.model, args.out)
+            what = (f"fp32 dequantized from {args.model.name} (`ys3am-edge models dequantize`): weights on its int8 "
+                    f"grid, {n} activations clipped to their int8 ranges")
+            extra = {"weight_bits": None}
+    except (ValueError, KeyError) as err:
+        raise UserError(f"{args.model}: not an int8 QDQ model this can rewrite ({err})") from None
+    card = {**src_card, **extra, "file": args.out.name, "sha256": sha256_of(args.out),
+            "bytes": args.out.stat().st_size, "date": dt.date.today().isoformat(), "precision": what,
+            "derived_from": {"file": args.model.name, "sha256": src_card["sha256"]}}
+    if extra["weight_bits"] is None:
+        del card["weight_bits"]
+    card_path(args.out).write_text(json.dumps(card, indent=2) + "\n")
+    print(f"wrote {args.out} and {card_path(args.out).name}: {what}")
+    return 0
+
+
 def _cmd_models(args) -> int:
     import datetime as dt
 
@@ -737,6 +786,8 @@ def _cmd_models(args) -> int:
 
     if args.models_command == "threshold":
         return _cmd_models_threshold(args)
+    if args.models_command in ("requantize", "dequantize"):
+        return _cmd_models_rewrite(args)
     m = args.model
     if not m.is_file():
         raise UserError(f"{m}: no such file")

@@ -28,7 +28,7 @@ class Check:
     warn: bool = False
 
     def line(self) -> str:
-        mark = "ok  " if self.ok else ("warn" if self.warn else "FAIL")
+        mark = ("warn" if self.warn else "ok  ") if self.ok else "FAIL"
         return f"[{mark}] {self.name}: {self.detail}"
 
 
@@ -50,29 +50,38 @@ def check_models(cfg) -> list[Check]:
 
     out = []
     m = cfg.models
+    cards = {}
     for role in ("detector", "segmenter"):
         name = getattr(m, role)
         try:
             p = resolve_model(name)
             s = open_session(p, m.provider, getattr(m, f"{role}_threads"), True, warmup=True, role=role)
+            cards[p.name] = s.card
             out.append(Check(f"model {role}", True, f"{p.name} matches its card (sha256 {s.card['sha256'][:12]}...), "
                              f"loads, fits the {role} contract (input {list(s.input_shape)}) and runs"))
         except UserError as err:
             out.append(Check(f"model {role}", False, str(err)))
-    out.append(check_int8_cpu())
+    out.append(check_int8_cpu(cards))
     return out
 
 
-def check_int8_cpu(cpuinfo: str | None = None) -> Check:
-    """The int8 models' figures were measured on CPUs with VNNI; without it ORT's int8 sums saturate
-    and the detector gives other boxes (perception/session.py: `int8_dot_product`)."""
+def check_int8_cpu(cards: dict[str, dict], cpuinfo: str | None = None) -> Check:
+    """Without VNNI, ORT sums pairs of int8 products in saturating 16 bits: a model with 8-bit weights
+    gives other boxes there than where it was measured; one with 7-bit weights (its card's
+    `weight_bits`, train/qdq.py) computes the same (perception/session.py: `int8_dot_product`)."""
     from ys3am_edge.perception.session import int8_dot_product
 
     kind = int8_dot_product(cpuinfo)
+    int8 = {name: c for name, c in cards.items() if "int8" in str((c or {}).get("precision", ""))}
+    wide = sorted(name for name, c in int8.items() if not isinstance(c.get("weight_bits"), int) or c["weight_bits"] > 7)
     if kind == "vnni":
-        return Check("int8 CPU", True, "VNNI: the int8 models run as they were measured")
-    return Check("int8 CPU", True, f"no VNNI ({kind}): the int8 models' sums saturate here and give other boxes "
-                 "than the figures in models/ (docs/perception-field.md §23)", warn=True)
+        return Check("int8 CPU", True, "VNNI: int8 sums are exact here")
+    if not wide:
+        why = "the int8 models have 7-bit weights, whose sums are exact here too" if int8 else "no int8 model"
+        return Check("int8 CPU", True, f"no VNNI ({kind}); {why}")
+    return Check("int8 CPU", True, f"no VNNI ({kind}): {', '.join(wide)} has 8-bit weights, whose sums saturate here "
+                 "and give other boxes than where it was measured; `ys3am-edge models requantize` makes a 7-bit copy "
+                 "(docs/perception-field.md §23)", warn=True)
 
 
 def check_hand_eye(cfg) -> Check:

@@ -2,9 +2,9 @@
 
 - The train-time branches are folded first (`reparameterize`), so the ONNX graph is plain
   conv + HardSwish, which ORT fuses in fp32.
-- int8: static QDQ, per-channel weights, activations calibrated on training images
-  (onnxruntime.quantization). In int8 ORT keeps HardSwish as a float HardSigmoid between
-  DequantizeLinear and QuantizeLinear plus an int8 Mul; `bench detect` measures what that costs.
+- int8: static QDQ, per-channel 7-bit weights (exact on CPUs without VNNI too, train/qdq.py),
+  activations calibrated on training images (onnxruntime.quantization); HardSwish written as
+  x * clip(x + 3, 0, 6) / 6 so it stays int8 (QLinearAdd, QLinearMul) instead of a float island.
 - The model card (same stem, .json) records sha256, input size and pre/post-processing contract,
   classes, training data and its attribution, metrics and date; the runtime checks the sha256.
 """
@@ -113,7 +113,9 @@ class _Reader:
 
 
 def _quantize_static(fp32: Path, out: Path, reader: _Reader, exclude_tail: bool, skip_symbolic: bool) -> Path:
-    """int8 static QDQ, per-channel weights, MinMax calibration, shared by both models."""
+    """int8 static QDQ, per-channel weights (7-bit where a matrix product uses them), MinMax calibration,
+    shared by both models. 7 bits: on CPUs without VNNI ORT sums pairs of u8 x s8 products in saturating 16-bit lanes,
+    and only weights in [-64, 63] keep those sums exact (train/qdq.py)."""
     import contextlib
     import tempfile
 
@@ -131,6 +133,9 @@ def _quantize_static(fp32: Path, out: Path, reader: _Reader, exclude_tail: bool,
                         calibrate_method=CalibrationMethod.MinMax,
                         nodes_to_exclude=postprocess_tail(pre) if exclude_tail else None)
     pre.unlink(missing_ok=True)
+    from ys3am_edge.train.qdq import narrow_int8_weights
+
+    narrow_int8_weights(out, out)  # not ORT's reduce_range: that narrows the depthwise ones too, which are exact
     return out
 
 
@@ -239,8 +244,9 @@ def export_detector_models(checkpoint: Path, out: str, calib: str, calib_images:
     if arch == "lite0":
         common["provenance"] = BACKBONE_PROVENANCE
     write_card(fp32, precision="fp32", **common)
-    write_card(int8, precision="int8 static QDQ, per-channel weights, MinMax calibration on "
-               f"{len(imgs)} training images; HardSwish as Add/Clip/Mul (QLinearAdd, QLinearMul)", **common)
+    write_card(int8, precision="int8 static QDQ, per-channel 7-bit weights, MinMax calibration on "
+               f"{len(imgs)} training images; HardSwish as Add/Clip/Mul (QLinearAdd, QLinearMul)", weight_bits=7,
+               **common)
     return fp32, int8
 
 
@@ -273,5 +279,6 @@ def export_segmenter_models(checkpoint: Path, out: str, calib: str, calib_crops:
     if lite0:
         common["provenance"] = SEGMENTER_ENCODER_PROVENANCE
     write_card(fp32, precision="fp32", **common)
-    write_card(int8, precision=f"int8 static QDQ, per-channel, MinMax on {n} crops", **common)
+    write_card(int8, precision=f"int8 static QDQ, per-channel 7-bit weights, MinMax on {n} crops", weight_bits=7,
+               **common)
     return fp32, int8
