@@ -301,6 +301,13 @@ def build_parser() -> argparse.ArgumentParser:
                     help="unexplained detections scored at least this become pseudo labels (trained as "
                     "spears) instead of ignore regions; default: none")
 
+    tf = tsub.add_parser("from-model", help="a training checkpoint rebuilt from an exported detector (fp32 or "
+                         "int8 ONNX with its card), for `train detector --init` when the original checkpoint is gone")
+    tf.add_argument("--model", type=Path, required=True, help="detector .onnx (its card carries training.config)")
+    tf.add_argument("--calib", required=True, help="DIR[,DIR...]: images for the BatchNorm statistics")
+    tf.add_argument("--calib-images", type=_int_in(1, 10000), default=64, help="how many of them")
+    tf.add_argument("--out", type=Path, required=True, help="the checkpoint (.pt) to write")
+
     ts = tsub.add_parser("segmenter", help="the box-prompted segmenter")
     ts.add_argument("--data", required=True, help="DIR[,DIR...]: YOLO-seg folders or COCO JSON")
     ts.add_argument("--epochs", type=_int_in(1, 10000), required=True)
@@ -550,6 +557,16 @@ def _cmd_train(args) -> int:
         from ys3am_edge.train.segmenter import SegConfig, train_segmenter
     except ImportError as err:
         raise UserError(f"train: needs the `train` extra ({err}); pip install torch==2.13.0") from None
+    if args.train_command == "from-model":
+        from ys3am_edge.data import read_any
+        from ys3am_edge.train.from_onnx import checkpoint_from_model
+
+        imgs = [s.image for s in read_any(args.calib).samples]
+        imgs = imgs[:: max(len(imgs) // args.calib_images, 1)][: args.calib_images]
+        cfg = checkpoint_from_model(args.model, args.out, imgs)
+        print(json.dumps({"checkpoint": str(args.out), "calib_images": len(imgs), "arch": cfg.get("arch"),
+                          "init": cfg["init"]}))
+        return 0
     if args.train_command == "segmenter":
         scfg = SegConfig(epochs=args.epochs, batch=args.batch, seed=args.seed, max_steps=args.max_steps,
                          crop=args.crop, channels=args.channels, context=args.context, lr=args.seg_lr,
