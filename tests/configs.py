@@ -6,14 +6,19 @@ from __future__ import annotations
 import uuid
 from pathlib import Path
 
+# Scenes the simulated camera of a test run serves in a loop: enough spears that some become targets
+# whichever detector is shipped (3 once gave none: the 2026-12-22 detector on frames 0-2 of the seed).
+POOL_FRAMES = 8
+
 
 def small_config(tmp_path: Path, extra: str = "", *, camera: str = "", run: str = "", bridge: str = "",
-                 simulator: str = "", name: str = "c.toml") -> Path:
-    """`extra`: whole tables appended; `camera`, `run`, `bridge`, `simulator`: more lines for those tables."""
+                 simulator: str = "", name: str = "c.toml", pool_frames: int = POOL_FRAMES) -> Path:
+    """`extra`: whole tables appended; `camera`, `run`, `bridge`, `simulator`: more lines for those tables;
+    `pool_frames`: scenes the simulated camera serves in a loop (more: more spears to target)."""
     cfg = tmp_path / name
     cfg.write_text(f"""
 [camera]
-sim_pool_frames = 3
+sim_pool_frames = {pool_frames}
 {camera}
 [run]
 output_dir = "{tmp_path / 'out'}"

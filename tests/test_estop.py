@@ -18,6 +18,7 @@ from firmware_bridge.client import ClientSettings, ControllerClient
 from firmware_bridge.protocol import CUT_TARGET, HOST_HEARTBEAT, HostHeartbeat, WireFrame, decode, encode_message
 from firmware_bridge.simulator import ControllerSimulator, Faults, SimulatorSettings
 from firmware_bridge.transport import LinkSettings, open_link
+from tests.configs import POOL_FRAMES
 from ys3am_edge.cli import main
 from ys3am_edge.config import load_config
 from ys3am_edge.errors import UserError
@@ -238,7 +239,7 @@ def _cfg(tmp_path: Path):
     f = tmp_path / "c.toml"
     f.write_text(f"""
 [camera]
-sim_pool_frames = 3
+sim_pool_frames = {POOL_FRAMES}
 [run]
 output_dir = "{tmp_path / 'out'}"
 [bridge]

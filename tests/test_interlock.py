@@ -25,6 +25,7 @@ from firmware_bridge.ptycable import PtyCable
 from firmware_bridge.simulator import ControllerSimulator, SimulatorSettings
 from firmware_bridge.tools import TestTarget as HandTarget  # (not collected as a test class)
 from firmware_bridge.transport import Link, LinkError, LinkSettings, hardware_reason, open_link
+from tests.configs import POOL_FRAMES
 from ys3am_edge.cli import main
 from ys3am_edge.config import parse_config
 from ys3am_edge.errors import UserError
@@ -260,7 +261,7 @@ def _run_config(tmp_path: Path, name: str, source_sim_controller: bool) -> Path:
     f = tmp_path / f"{name}.toml"
     f.write_text(f"""
 [camera]
-sim_pool_frames = 3
+sim_pool_frames = {POOL_FRAMES}
 [run]
 output_dir = "{tmp_path / name}"
 [bridge]

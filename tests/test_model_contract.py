@@ -192,7 +192,7 @@ def test_the_shipped_detector_fits_a_4_3_frame_into_256_rows_and_finds_the_same_
             if len(sure):
                 other = np.array([d.box_xyxy for d in b]).reshape(-1, 4)
                 same += int((iou_matrix(sure, other).max(axis=1) >= 0.7).sum())
-    # measured 2026-12-22 (7-bit weights): true 18 / 17, false 7 / 7, 43 of 49 confident boxes the same
+    # measured 2026-12-22 (the 7-bit student E, re-exported): true 16 / 17, false 10 / 9, 49 of 52 boxes the same
     assert true_boxes["square"] >= 12 and true_boxes["fit"] >= true_boxes["square"] - 2, true_boxes
     assert false_boxes["fit"] <= false_boxes["square"] + 2, false_boxes
     assert confident >= 20 and same >= 0.8 * confident, (same, confident)

@@ -7,7 +7,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from tests.configs import small_config
+from tests.configs import POOL_FRAMES, small_config
 from ys3am_edge.camera.simulated import SimulatedSource, render_pool
 from ys3am_edge.config import Config
 from ys3am_edge.fieldlog.reader import logged_frames
@@ -44,7 +44,7 @@ def test_run_on_a_driving_sequence_sends_each_spear_once(tmp_path):
     """Served in a loop, the sequence comes round again with its odometry: nothing already sent is
     sent a second time."""
     cfg = small_config(tmp_path, camera='sim_mode = "sequence"')
-    cfg.write_text(cfg.read_text().replace("sim_pool_frames = 3", "sim_pool_frames = 12"))
+    cfg.write_text(cfg.read_text().replace(f"sim_pool_frames = {POOL_FRAMES}", "sim_pool_frames = 12"))
     out = tmp_path / "s.json"
     r = subprocess.run([sys.executable, "-m", "ys3am_edge", "run", "--config", str(cfg), "--duration", "6",
                         "--summary-json", str(out)], capture_output=True, text=True, timeout=240)
