@@ -26,10 +26,10 @@ PROVIDERS = {"cpu": "CPUExecutionProvider", "cuda": "CUDAExecutionProvider",
 
 def int8_dot_product(cpuinfo: str | None = None) -> str:
     """How this CPU multiplies int8: "vnni" (AVX512-VNNI, AVX-VNNI or AMX: exact 32-bit sums), "avx2"
-    (pairs summed into saturating 16 bits first: an int8 model can give other outputs there), or
-    "other" (not x86, or not read). The shipped int8 models were measured and their references made on
-    VNNI machines; on an AVX2-only CPU (this project's VM of 2026-12-22, an AMD EPYC) the detector
-    gives other boxes (docs/perception-field.md §23)."""
+    (pairs summed into saturating 16 bits first: a model with 8-bit weights can give other outputs
+    there), or "other" (not x86, or not read). The shipped int8 models have 7-bit weights, whose sums
+    are exact on both kinds (train/qdq.py, docs/perception-field.md §23); `doctor` warns for a model
+    without them on a CPU without VNNI."""
     if cpuinfo is None:
         try:
             cpuinfo = Path("/proc/cpuinfo").read_text()
