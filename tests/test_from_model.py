@@ -12,6 +12,7 @@ import pytest
 torch = pytest.importorskip("torch", reason="torch (the `train` extra) is not installed")
 pytest.importorskip("onnx", reason="the onnx package (dev extra) is not installed")
 
+from tests.nets import trained_looking_batchnorms  # noqa: E402
 from ys3am_edge.errors import UserError  # noqa: E402
 from ys3am_edge.train.detector import TrainConfig  # noqa: E402
 from ys3am_edge.train.export import FIT, export_onnx, load_checkpoint, write_card  # noqa: E402
@@ -34,12 +35,7 @@ def exported(tmp_path_factory):
     torch.manual_seed(0)
     cfg = asdict(TrainConfig(size=64, arch="lite0", width=0.5))
     model = build_detector("lite0", 0.5, pretrained=False)
-    for mod in model.modules():
-        if isinstance(mod, torch.nn.BatchNorm2d):
-            mod.running_mean.uniform_(-0.3, 0.3)
-            mod.running_var.uniform_(0.5, 2.0)
-            mod.weight.data.uniform_(0.5, 1.5)
-            mod.bias.data.uniform_(-0.2, 0.2)
+    trained_looking_batchnorms(model)
     model.eval()
     path = d / "det-fp32.onnx"
     export_onnx(model, 64, path, int8_friendly=True, height=FIT)

@@ -8,6 +8,7 @@ import pytest
 
 torch = pytest.importorskip("torch", reason="torch (the `train` extra) is not installed")
 
+from tests.nets import trained_looking_batchnorms  # noqa: E402
 from ys3am_edge.cli import main  # noqa: E402
 from ys3am_edge.train.model import ExportHead, RepConv, YS3AMLite  # noqa: E402
 
@@ -17,12 +18,7 @@ def test_reparameterized_model_computes_the_same(act):
     torch.manual_seed(0)
     m = YS3AMLite(width=0.5, act=act)
     assert any(isinstance(mod, torch.nn.ReLU6 if act == "relu6" else torch.nn.Hardswish) for mod in m.modules())
-    for mod in m.modules():  # non-trivial BN statistics, so folding is really exercised
-        if isinstance(mod, torch.nn.BatchNorm2d):
-            mod.running_mean.uniform_(-0.5, 0.5)
-            mod.running_var.uniform_(0.5, 2.0)
-            mod.weight.data.uniform_(0.5, 1.5)
-            mod.bias.data.uniform_(-0.2, 0.2)
+    trained_looking_batchnorms(m)
     m.eval()
     x = torch.randn(2, 3, 128, 128)
     with torch.no_grad():

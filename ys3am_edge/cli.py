@@ -558,11 +558,10 @@ def _cmd_train(args) -> int:
     except ImportError as err:
         raise UserError(f"train: needs the `train` extra ({err}); pip install torch==2.13.0") from None
     if args.train_command == "from-model":
-        from ys3am_edge.data import read_any
+        from ys3am_edge.train.export import calibration_images
         from ys3am_edge.train.from_onnx import checkpoint_from_model
 
-        imgs = [s.image for s in read_any(args.calib).samples]
-        imgs = imgs[:: max(len(imgs) // args.calib_images, 1)][: args.calib_images]
+        imgs = calibration_images(args.calib, args.calib_images)
         cfg = checkpoint_from_model(args.model, args.out, imgs)
         print(json.dumps({"checkpoint": str(args.out), "calib_images": len(imgs), "arch": cfg.get("arch"),
                           "init": cfg["init"]}))
@@ -778,19 +777,19 @@ def _cmd_models_rewrite(args) -> int:
             what = (f"{src_card.get('precision', 'int8')}; weights narrowed to {bits} bits in the {n} matrix-product "
                     "convolutions, depthwise ones keep 8 (`ys3am-edge models requantize`: exact sums on CPUs "
                     "without VNNI)")
-            extra = {"weight_bits": bits}
         else:
             n = qdq.float_from_qdq(args.model, args.out)
             what = (f"fp32 dequantized from {args.model.name} (`ys3am-edge models dequantize`): weights on its int8 "
                     f"grid, {n} activations clipped to their int8 ranges")
-            extra = {"weight_bits": None}
+            bits = None  # a float model: no int8 weights
     except (ValueError, KeyError) as err:
         raise UserError(f"{args.model}: not an int8 QDQ model this can rewrite ({err})") from None
-    card = {**src_card, **extra, "file": args.out.name, "sha256": sha256_of(args.out),
-            "bytes": args.out.stat().st_size, "date": dt.date.today().isoformat(), "precision": what,
-            "derived_from": {"file": args.model.name, "sha256": src_card["sha256"]}}
-    if extra["weight_bits"] is None:
-        del card["weight_bits"]
+    card = {k: v for k, v in src_card.items() if k != "weight_bits"}
+    card.update({"file": args.out.name, "sha256": sha256_of(args.out), "bytes": args.out.stat().st_size,
+                 "date": dt.date.today().isoformat(), "precision": what,
+                 "derived_from": {"file": args.model.name, "sha256": src_card["sha256"]}})
+    if bits is not None:
+        card["weight_bits"] = bits
     card_path(args.out).write_text(json.dumps(card, indent=2) + "\n")
     print(f"wrote {args.out} and {card_path(args.out).name}: {what}")
     return 0

@@ -155,6 +155,14 @@ def quantize_int8(fp32: Path, out: Path, calib_images: list[Path], size: int, he
     return _quantize_static(fp32, out, _Reader("images", inputs), exclude_tail=True, skip_symbolic=False)
 
 
+def calibration_images(calib: str, n: int) -> list[Path]:
+    """At most `n` image files of `calib` (DIR[,DIR...]), spread evenly over it."""
+    from ys3am_edge.data import read_any
+
+    imgs = [s.image for s in read_any(calib).samples]
+    return imgs[:: max(len(imgs) // n, 1)][:n]
+
+
 def postprocess_tail(model_path: Path) -> list[str]:
     """Names of the nodes after the last convolutions (box decoding, sigmoid, concat): they stay
     float. Quantized, the concatenated output (boxes in pixels next to scores in [0, 1]) would
@@ -219,7 +227,6 @@ def export_detector_models(checkpoint: Path, out: str, calib: str, calib_images:
     `size` is the input width (default: the training size), `height` its height (default: square;
     "fit": each frame's own, see `export_onnx`); the network is fully convolutional, so a 4:3
     camera needs no square canvas."""
-    from ys3am_edge.data import read_any
     from ys3am_edge.errors import UserError
 
     model, cfg = load_checkpoint(checkpoint)
@@ -230,8 +237,7 @@ def export_detector_models(checkpoint: Path, out: str, calib: str, calib_images:
     # fp32 keeps HardSwish as one op (ORT fuses it into the convolution); the int8 copy is quantized
     # from the same weights written as x * clip(x + 3, 0, 6) / 6, which stays int8 end to end.
     export_onnx(model, size, fp32, int8_friendly=False, height=height)
-    imgs = [s.image for s in read_any(calib).samples]
-    imgs = imgs[:: max(len(imgs) // calib_images, 1)][:calib_images]
+    imgs = calibration_images(calib, calib_images)
     _int8_from_decomposed(out, lambda p: export_onnx(model, size, p, int8_friendly=True, height=height),
                           lambda p: quantize_int8(p, int8, imgs, size, height))
     arch = cfg.get("arch", "lite")

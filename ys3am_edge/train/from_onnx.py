@@ -10,9 +10,8 @@ batch statistics of a training step are about the running ones, and the first st
 exported model is instead of re-learning every normalization. A RepConv's extra branches (1x1 and
 identity) start at zero (gamma = beta = 0), so they contribute nothing until trained.
 
-With an int8 source the weights are on the int8 grid (the float model `qdq.float_from_qdq` gives,
-without its activation clips): a starting point for fine-tuning, within a mAP50 point of the int8
-model (docs/perception-field.md §24).
+With an int8 source the weights are on the int8 grid (dequantized: `qdq.conv_weights`): a starting
+point for fine-tuning, within a mAP50 point of the int8 model (docs/perception-field.md §24).
 """
 
 from __future__ import annotations
@@ -34,7 +33,7 @@ BN_AFTER = {"_expand_conv": "_bn0", "_depthwise_conv": "_bn1", "_project_conv": 
 def module_path(node_name: str) -> str:
     """'/model/fuse/fuse.0/dw/fused/Conv' -> 'fuse.0.dw.fused' (the exporter writes a container's
     child as 'parent.index' after the parent's own scope)."""
-    parts = [p for p in node_name.strip("/").split("/")[:-1]]
+    parts = node_name.strip("/").split("/")[:-1]
     if parts and parts[0] == "model":
         parts = parts[1:]
     out: list[str] = []
@@ -48,27 +47,15 @@ def module_path(node_name: str) -> str:
 
 def _float_convs(onnx_path: Path) -> list[tuple[str, np.ndarray, np.ndarray | None]]:
     """(module path, weight, bias) of every convolution, int8 weights dequantized."""
-    import tempfile
-
     import onnx
-    from onnx import numpy_helper
 
-    from ys3am_edge.train.qdq import float_from_qdq
+    from ys3am_edge.train.qdq import conv_weights
 
-    m = onnx.load(str(onnx_path))
-    if any(n.op_type == "DequantizeLinear" for n in m.graph.node):
-        with tempfile.TemporaryDirectory() as d:
-            float_from_qdq(onnx_path, Path(d) / "f.onnx")
-            m = onnx.load(str(Path(d) / "f.onnx"))
-    inits = {i.name: numpy_helper.to_array(i) for i in m.graph.initializer}
     out = []
-    for n in m.graph.node:
-        if n.op_type == "Conv":
-            w = inits.get(n.input[1])
-            if w is None:
-                raise UserError(f"{onnx_path}: convolution {n.name} has no constant weight")
-            b = inits.get(n.input[2]) if len(n.input) > 2 and n.input[2] else None
-            out.append((module_path(n.name), w, b))
+    for n, w, b in conv_weights(onnx.load(str(onnx_path))):
+        if w is None:
+            raise UserError(f"{onnx_path}: convolution {n.name} has no constant weight")
+        out.append((module_path(n.name), w, b))
     return out
 
 
@@ -142,12 +129,11 @@ def detector_from_onnx(onnx_path: Path, config: dict, calib: list[np.ndarray]) -
     for k, (bn, _, b) in enumerate(bns):
         if k not in stats:
             continue
-        m1, m2 = torch.stack(stats[k]).mean(dim=0)
-        mean = m1
-        std = torch.sqrt(torch.clamp(m2 - m1 * m1, min=1e-6))
+        mean, m2 = torch.stack(stats[k]).mean(dim=0)
+        std = torch.sqrt(torch.clamp(m2 - mean * mean, min=1e-6))
         bn.running_mean.copy_(mean)
         bn.running_var.copy_(std * std - bn.eps)
-        bn.weight.copy_(torch.sqrt(bn.running_var + bn.eps))
+        bn.weight.copy_(std)
         bn.bias.copy_(mean + b)
     return model
 

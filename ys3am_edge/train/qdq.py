@@ -41,6 +41,42 @@ def _axis(node, default: int = 1) -> int:
     return next((a.i for a in node.attribute if a.name == "axis"), default)
 
 
+def dequantized(node, value) -> np.ndarray:
+    """The float64 values of a DequantizeLinear of a constant (a weight, a bias): (q - zero point) x
+    scale, per channel along its axis where the scale is a vector. `value`: initializer name -> array."""
+    q = value(node.input[0]).astype(np.float64)
+    s = value(node.input[1]).astype(np.float64)
+    zp = value(node.input[2]).astype(np.float64) if len(node.input) > 2 and node.input[2] else np.zeros_like(s)
+    if s.ndim and q.ndim > 1 and s.size > 1:
+        shape = [1] * q.ndim
+        shape[_axis(node)] = -1
+        s, zp = s.reshape(shape), zp.reshape(shape)
+    return (q - zp) * s
+
+
+def conv_weights(model) -> list[tuple[object, np.ndarray, np.ndarray | None]]:
+    """(node, float weight, float bias or None) of every convolution of an ONNX model, fp32 or int8 QDQ
+    (weights and biases dequantized)."""
+    from onnx import numpy_helper
+
+    inits = {i.name: i for i in model.graph.initializer}
+    producer = {o: n for n in model.graph.node for o in n.output}
+
+    def value(name: str) -> np.ndarray:
+        return numpy_helper.to_array(inits[name])
+
+    def constant(name: str) -> np.ndarray | None:
+        if name in inits:
+            return value(name)
+        n = producer.get(name)
+        if n is not None and n.op_type == "DequantizeLinear" and n.input[0] in inits:
+            return dequantized(n, value)
+        return None
+
+    return [(n, constant(n.input[1]), constant(n.input[2]) if len(n.input) > 2 and n.input[2] else None)
+            for n in model.graph.node if n.op_type == "Conv"]
+
+
 def _depthwise(conv, weight_shape) -> bool:
     """One filter per input channel: ORT's depthwise int8 kernels widen to 16 bits before multiplying
     and sum in 32 bits, exact with 8-bit weights on AVX2 too (measured: tests/test_qdq.py)."""
@@ -82,16 +118,16 @@ def narrow_int8_weights(src: Path, dst: Path, bits: int = 7) -> int:
         shape = [1] * q.ndim
         if per_channel:
             shape[_axis(wdq)] = -1
-        w = q * scale.reshape(shape)
+        w = dequantized(wdq, value)
         amax = np.abs(w).reshape(w.shape[0], -1).max(axis=1) if per_channel else np.abs(w).max()
         new_scale = np.where(amax > 0, amax / qmax, scale)
         bdq = producer.get(conv.input[2]) if len(conv.input) > 2 and conv.input[2] else None
         if bdq is not None:
-            b_scale = value(bdq.input[1]).astype(np.float64)
-            bias = value(bdq.input[0]).astype(np.float64) * b_scale
-            ok = np.broadcast_to(scale, np.shape(bias)) > 0
-            x_scale = float(np.median((np.broadcast_to(b_scale, np.shape(bias))
-                                       / np.where(ok, np.broadcast_to(scale, np.shape(bias)), 1))[ok]))
+            xdq = producer.get(conv.input[0])  # the bias scale is the input's scale x the weight's
+            if xdq is None or xdq.op_type != "DequantizeLinear" or xdq.input[1] not in inits:
+                raise ValueError(f"{src}: convolution {conv.name} has a quantized bias but no quantized input")
+            x_scale = float(value(xdq.input[1]))
+            bias = dequantized(bdq, value)
             # half the int32 range as headroom: the bias must still fit after rounding
             new_scale = np.maximum(new_scale, np.abs(bias) / (x_scale * INT32_MAX * 0.5))
         new_scale = new_scale.astype(np.float32)
@@ -133,18 +169,14 @@ def float_from_qdq(src: Path, dst: Path) -> int:
 
     m, inits, producer, nh = _load(Path(src))
     g = m.graph
+
+    def value(name: str) -> np.ndarray:
+        return nh.to_array(inits[name])
+
     new_inits, keep, clips = [], [], 0
     for n in g.node:
         if n.op_type == "DequantizeLinear" and n.input[0] in inits:  # a weight, a bias or a constant
-            q = nh.to_array(inits[n.input[0]]).astype(np.float64)
-            s = nh.to_array(inits[n.input[1]]).astype(np.float64)
-            zp = (nh.to_array(inits[n.input[2]]).astype(np.float64) if len(n.input) > 2 and n.input[2]
-                  else np.zeros_like(s))
-            if s.ndim and q.ndim > 1 and s.size > 1:
-                shape = [1] * q.ndim
-                shape[_axis(n)] = -1
-                s, zp = s.reshape(shape), zp.reshape(shape)
-            new_inits.append(nh.from_array(((q - zp) * s).astype(np.float32), n.output[0]))
+            new_inits.append(nh.from_array(dequantized(n, value).astype(np.float32), n.output[0]))
         elif n.op_type == "DequantizeLinear" and getattr(producer.get(n.input[0]), "op_type", "") == "QuantizeLinear":
             qn = producer[n.input[0]]
             s = float(nh.to_array(inits[qn.input[1]]))
