@@ -123,11 +123,24 @@ def test_an_intact_recording_is_not_damaged(rs, tmp_path):
     written = record_frames(_small(12), path)
     if db3_contents(path)[0] != written:
         pytest.skip("librealsense's recorder dropped frames while writing (a loaded machine)")
-    src = RecordingSource(Config().camera, str(path))
-    played = _drain(src)
-    it = src.integrity
-    assert (it.in_file, it.file_problem, it.gaps, it.out_of_order) == (12, "", 0, 0)
-    assert played == it.played >= 12 - SYNC_START_LOSS and not it.damaged, it.line()
+    # librealsense's syncer drops the first frame pairs at playback start, more of them on a loaded
+    # machine (3 seen once in CI): an intact file plays within SYNC_START_LOSS in one of three tries,
+    # while a damaged one (gaps, reordering, a bad file) is damaged in every try.
+    lines = []
+    for _ in range(3):
+        src = RecordingSource(Config().camera, str(path))
+        try:
+            played = _drain(src)
+        finally:
+            src.close()
+        it = src.integrity
+        assert (it.in_file, it.file_problem, it.gaps, it.out_of_order) == (12, "", 0, 0), it.line()
+        assert played == it.played
+        lines.append(it.line())
+        if it.played >= 12 - SYNC_START_LOSS and not it.damaged:
+            break
+    else:
+        raise AssertionError("an intact recording played as damaged three times: " + " | ".join(lines))
 
 
 def _run_config(tmp_path: Path, recording: Path) -> Path:
