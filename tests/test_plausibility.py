@@ -41,8 +41,8 @@ GATE_CASES = {
 # reasons decided after the gates (selection and tracking), tested below and in test_harvest.py
 # (same_spear: test_two_instances_of_one_spear_in_a_frame_make_one_target_and_both_are_remembered)
 LATER = {Reason.SOIL_NOT_LEVEL, Reason.TOO_SHORT_TO_HARVEST, Reason.THIN_BASE, Reason.UNCERTAIN_CUT_POINT,
-         Reason.OUT_OF_REACH, Reason.NOT_CONFIRMED, Reason.INCONSISTENT_LENGTH, Reason.ALREADY_SENT,
-         Reason.IN_FLIGHT, Reason.SAME_SPEAR}
+         Reason.OUT_OF_REACH, Reason.NOT_CONFIRMED, Reason.AWAITING_BASE, Reason.INCONSISTENT_LENGTH,
+         Reason.ALREADY_SENT, Reason.IN_FLIGHT, Reason.SAME_SPEAR}
 
 
 def test_a_plausible_spear_passes_every_gate():
@@ -175,6 +175,26 @@ def test_a_spear_is_a_target_after_k_consistent_frames_and_inconsistent_lengths_
         seen.append(c.reasons.get(1, "target") if not c.targets else "target")
     assert seen == [Reason.NOT_CONFIRMED, Reason.NOT_CONFIRMED, Reason.INCONSISTENT_LENGTH, "target"]
     assert c.targets[0].extras["base_widening"] == pytest.approx(0.008 / 0.0075)  # the shape travels along
+
+
+def test_a_spear_whose_base_is_hidden_waits_for_a_view_of_it_or_for_more_frames():
+    """Confirmed after 2 frames; with its base hidden it waits up to 3 more consistent frames, and goes
+    at once from the first view that shows the base."""
+    def run(base_gaps, extra=3):
+        sel = selector(confirm_frames=2, inferred_base_extra_frames=extra)
+        seen = []
+        for gap in base_gaps:
+            c = sel.choose([instance(1, spear(base_gap=gap))], time.monotonic(), 1, PLANE, GRAVITY)
+            seen.append("target" if c.targets else c.reasons[1])
+            for t in c.targets:
+                sel.accepted(t)
+        return seen
+
+    hidden, shown = 0.03, 0.0
+    assert run([hidden] * 6) == [Reason.NOT_CONFIRMED] + [Reason.AWAITING_BASE] * 3 + ["target", Reason.ALREADY_SENT]
+    assert run([hidden, hidden, shown]) == [Reason.NOT_CONFIRMED, Reason.AWAITING_BASE, "target"]
+    assert run([shown, shown]) == [Reason.NOT_CONFIRMED, "target"]
+    assert run([hidden, hidden], extra=0) == [Reason.NOT_CONFIRMED, "target"]
 
 
 def test_odometry_places_spears_in_the_field_frame():

@@ -152,6 +152,10 @@ class HarvestConfig:
     track_sent_axis_deg: float = _f(
         5.0, "...and, for a sent track, within this angle: what stands where a spear was cut is a neighbour "
         "from the same crown unless it stands as the cut spear stood (docs/harvest.md)", range=(0.0, 180.0))
+    inferred_base_extra_frames: int = _f(
+        3, "a confirmed spear whose base the current view hides (base extrapolated to the soil) waits for a "
+        "view of its base or this many more consistent frames (awaiting_base; 0: send at once; "
+        "docs/harvest.md)", range=(0, 100))
     track_length_tolerance_m: float = _f(0.04, "lengths of one spear across frames agree within this, else "
                                          "inconsistent_length", range=(0.0, 1.0))
     track_forget_frames: int = _f(45, "a track not seen for this many frames ends (a sent one is kept "

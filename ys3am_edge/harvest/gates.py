@@ -52,6 +52,7 @@ class Reason(str, Enum):
     UNCERTAIN_CUT_POINT = "uncertain_cut_point"
     OUT_OF_REACH = "out_of_reach"
     NOT_CONFIRMED = "not_confirmed"  # tracked, not yet seen consistently in k frames
+    AWAITING_BASE = "awaiting_base"  # confirmed, its base hidden in this view: waiting for a better one
     INCONSISTENT_LENGTH = "inconsistent_length"
     ALREADY_SENT = "already_sent"
     IN_FLIGHT = "in_flight"  # handed to the sender, its outcome not yet back

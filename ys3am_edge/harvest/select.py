@@ -8,6 +8,14 @@ the arm's workspace, then the field-frame tracker (track.py): only a spear seen 
 `confirm_frames` frames is a target, and a spear once sent is never sent again. Each stop is a
 `Reason`, counted in `Choice.skipped` by its value.
 
+A confirmed spear whose base the current view hides (its cut point stands on a base extrapolated
+to the soil) waits for a view that shows the base, or for `inferred_base_extra_frames` more
+consistent frames, and is then sent from the latest view (`awaiting_base`). Why: the cut points of
+inferred bases scatter most, mostly in depth (std 4.9 mm against 2.9 with the base seen, tuning
+seeds), and most targets that miss their spear stood on one. The camera comes closer every frame,
+so a later view is the better one; averaging the track's views instead was measured worse
+(docs/harvest.md, "Waiting for the base").
+
 A sent spear's cut is verified the way a person would check it: once the controller reports the cut
 finished (`cut_done`), the next `confirm_frames` frames captured after it must show nothing taller than
 the stub (by `STUB_MARGIN_M`) whose cut point stands within `VERIFY_RADIUS_M` of where the target was
@@ -72,6 +80,7 @@ class SelectionRules:
     track_sent_radius_m: float = 0.015
     track_sent_axis_deg: float = 5.0
     cut_height_m: float = 0.02  # the stub a cut leaves: what is not taller is not the spear standing
+    inferred_base_extra_frames: int = 3  # a confirmed spear whose base this view hides waits this many more
 
     @property
     def min_confidence(self) -> float:
@@ -87,7 +96,8 @@ class SelectionRules:
         conf, _ = resolve(h.min_confidence, detector_card, MIN_CONFIDENCE_FALLBACK)
         return cls(Grade.from_config(h), h.max_cut_uncertainty_m, GateParams.from_config(h.gates, conf),
                    h.confirm_frames, h.track_radius_m, h.track_axis_deg, h.track_length_tolerance_m,
-                   h.track_forget_frames, h.order, h.track_sent_radius_m, h.track_sent_axis_deg, h.cut_height_m)
+                   h.track_forget_frames, h.order, h.track_sent_radius_m, h.track_sent_axis_deg, h.cut_height_m,
+                   h.inferred_base_extra_frames)
 
 
 def single_frame_reason(inst: Instance, soil_plane, gravity, rules: SelectionRules,
@@ -192,6 +202,9 @@ class TargetSelector:
                 continue
             if state == "not_confirmed":
                 skip(inst, Reason.NOT_CONFIRMED)
+                continue
+            if not inst.stem.base_seen and track.hits < r.confirm_frames + r.inferred_base_extra_frames:
+                skip(inst, Reason.AWAITING_BASE)
                 continue
             track.cut_point = rot_f @ np.asarray(inst.stem.cut_point_m) + t_f
             confirmed.append((inst, p, axis_f, track))
