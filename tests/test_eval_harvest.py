@@ -15,7 +15,9 @@ from ys3am_edge.eval.harvest import (
     TruthSpear,
     lost_spears,
     on_mother_stalk,
+    parse_seeds,
     run,
+    run_many,
     score_target,
     spear_of_instances,
     summarise,
@@ -237,3 +239,38 @@ def test_a_false_target_picture_shows_the_target_its_detection_and_the_true_cut_
     item["box"] = None  # the detection is not in the frame any more: the picture still draws the rest
     false_target_png(path, item)
     assert not (cv2.imread(str(path))[:, :, 2] > 200)[100, 300:341].any()
+
+
+def test_several_seeds_sum_as_one_run_and_each_seed_keeps_its_own_figures(tmp_path):
+    """`--seeds` counts every target and every harvestable spear once, with the one-run definitions
+    (a false cut rate over all targets, duplicates within a sequence), and the report names each
+    sequence by its seed."""
+    cfg = Config()
+    single = [run(cfg, seed=s, sequences=1, frames=5, speed_mps=0.0, true_masks=True)[0] for s in (11, 12)]
+    res, detail = run_many(cfg, [(11, 1), (12, 1)], frames=5, speed_mps=0.0, true_masks=True)
+    for k in ("targets", "true_targets", "harvestable", "wrong_spear", "immature", "not_a_spear", "duplicates",
+              "verified", "not_verified"):
+        assert res[k] == sum(r[k] for r in single), k
+    assert res["sequences"] == 2 and res["frames"] == 10 and res["seeds"] == "11:1,12:1"
+    assert [p["seed"] for p in res["per_seed"]] == [11, 12]
+    assert [p["targets"] for p in res["per_seed"]] == [r["targets"] for r in single]
+    false = sum(round(r["false_cut_rate"] * r["targets"]) for r in single)
+    assert res["false_cut_rate"] == (round(false / res["targets"], 4) if res["targets"] else 0.0)
+    assert {t["sequence"] for t in detail["targets"]} <= {"11/0", "12/0"}
+    assert res["targets"] > 0
+    from ys3am_edge.eval.harvest import write_report
+    text = write_report(tmp_path / "R.md", res, detail, "cmd")[0].read_text()
+    assert "seeds 11:1,12:1" in text and "## Per seed" in text and "| 12/0 |" in text
+
+
+def test_a_seed_list_is_read_or_refused_in_one_line():
+    assert parse_seeds("78:4, 77 ,5050:12", 3) == [(78, 4), (77, 3), (5050, 12)]
+    for bad in ("78:x", "78:0", "-1", "78,78:2", ""):
+        with pytest.raises(ValueError):
+            parse_seeds(bad, 3)
+    r = subprocess.run([sys.executable, "-m", "ys3am_edge", "eval", "harvest", "--seeds", "78:x"],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "--seeds" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    r = subprocess.run([sys.executable, "-m", "ys3am_edge", "eval", "harvest", "--seeds", "78", "--seed", "1"],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "choose one" in r.stderr

@@ -238,8 +238,11 @@ def build_parser() -> argparse.ArgumentParser:
     eh = esub.add_parser("harvest", help="the whole harvest loop (models, geometry, tracking, selection, the "
                          "controller simulator on a virtual bus) over simulated driving sequences, scored "
                          "against the truth")
-    eh.add_argument("--seed", type=_int_in(0, 2**31 - 1), default=2026)
+    eh.add_argument("--seed", type=_int_in(0, 2**31 - 1), help="base seed (default 2026)")
     eh.add_argument("--sequences", type=_int_in(1, 1000), default=3, help="driving sequences (default 3)")
+    eh.add_argument("--seeds", metavar="SEED[:N],...", help="several seeds, N sequences each (default --sequences), "
+                    "summed as one run (every target and spear counted once; per_seed gives each), e.g. the "
+                    "tuning set 78:4,77:4,5050:12,8080:8,4040:6,6060:12,9090:8")
     eh.add_argument("--frames", type=_int_in(1, 1000), default=40, help="frames per sequence (default 40)")
     eh.add_argument("--speed", type=_float_in(0.0, 0.5), default=0.2, metavar="V", help="m/s (default 0.2)")
     eh.add_argument("--grade", choices=("processing", "domestic", "winter", "custom"),
@@ -695,10 +698,21 @@ def _cmd_eval(args) -> int:
             cfg = replace(cfg, harvest=replace(cfg.harvest, grade=args.grade))
         if args.true_masks and args.true_boxes:
             raise UserError("eval harvest: --true-masks and --true-boxes replace the same detector; choose one")
-        res, detail = harvest.run(cfg, args.seed, args.sequences, args.frames, args.speed, args.true_masks,
-                                  log=lambda m: sys.stderr.write(f"ys3am-edge: {m}\n"), true_boxes=args.true_boxes)
+        if args.seeds is not None and args.seed is not None:
+            raise UserError("eval harvest: --seed and --seeds both given; choose one")
+        if args.seeds is not None:
+            try:
+                seeds = harvest.parse_seeds(args.seeds, args.sequences)
+            except ValueError as err:
+                raise UserError(f"eval harvest --seeds: {err}") from None
+            which = [f"--seeds {','.join(f'{a}:{b}' for a, b in seeds)}"]
+        else:
+            seeds = [(2026 if args.seed is None else args.seed, args.sequences)]
+            which = [f"--seed {seeds[0][0]}", f"--sequences {args.sequences}"]
+        res, detail = harvest.run_many(cfg, seeds, args.frames, args.speed, args.true_masks,
+                                       log=lambda m: sys.stderr.write(f"ys3am-edge: {m}\n"), true_boxes=args.true_boxes)
         if args.out is not None:
-            cmd = " ".join(["ys3am-edge eval harvest", f"--seed {args.seed}", f"--sequences {args.sequences}",
+            cmd = " ".join(["ys3am-edge eval harvest", *which,
                             f"--frames {args.frames}", f"--speed {args.speed:g}"]
                            + ([f"--grade {args.grade}"] if args.grade else [])
                            + (["--true-masks"] if args.true_masks else [])

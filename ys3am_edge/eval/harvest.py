@@ -468,8 +468,73 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
                 "frame_errors": errors,
                 "per_sequence": per_seq})
     detail = {"errors_mm": [t["error_m"] * 1e3 for t in scored if t["error_m"] is not None],
-              "false_frames": false_frames, "targets": scored, "lost": lost_rows}
+              "false_frames": false_frames, "targets": scored, "lost": lost_rows, "harvestable": harvest_sets}
     return res, detail
+
+
+def parse_seeds(text: str, sequences: int) -> list[tuple[int, int]]:
+    """`--seeds 78:4,77:4,5050`: (seed, sequences) pairs; a seed without `:N` runs `sequences`."""
+    out = []
+    for item in text.split(","):
+        seed, _, n = item.strip().partition(":")
+        try:
+            pair = (int(seed), int(n) if n else sequences)
+        except ValueError:
+            raise ValueError(f"{item.strip()!r} is not SEED or SEED:SEQUENCES") from None
+        if not (0 <= pair[0] < 2**31 and 1 <= pair[1] <= 1000):
+            raise ValueError(f"{item.strip()!r}: a seed in [0, 2^31), 1-1000 sequences")
+        out.append(pair)
+    if len({s for s, _ in out}) != len(out):
+        raise ValueError("a seed is listed twice (its sequences would be counted twice)")
+    return out
+
+
+PER_SEED = ("harvestable", "targets", "true_targets", "wrong_spear", "immature", "not_a_spear", "duplicates",
+            "false_cut_rate", "harvest_recall", "cut_error_mm")
+
+
+def run_many(cfg, seeds: list[tuple[int, int]], frames: int = 40, speed_mps: float = 0.2, true_masks: bool = False,
+             keep_false: int = 6, log=None, true_boxes: bool = False) -> tuple[dict, dict]:
+    """`run` over several (seed, sequences), the figures summed the way one run sums its sequences
+    (`summarise` over every target and every harvestable spear: a false cut rate over all targets, not a
+    mean of the seeds' rates), with each seed's own figures in `per_seed`. Sequences are named
+    "SEED/Q" in the per-sequence, lost-spear and target tables."""
+    if len(seeds) == 1:
+        return run(cfg, seeds[0][0], seeds[0][1], frames, speed_mps, true_masks, keep_false=keep_false, log=log,
+                   true_boxes=true_boxes)
+    rows, labelled, sets, lost, false_frames, per_seq, per_seed = [], [], [], [], [], [], []
+    rejections, missed, by_truth = Counter(), Counter(), {}
+    counts = Counter()
+    first = None
+    for seed, n in seeds:
+        res, det = run(cfg, seed, n, frames, speed_mps, true_masks, keep_false=keep_false - len(false_frames), log=log,
+                       true_boxes=true_boxes)
+        first = first or res
+        per_seed.append({"seed": seed, "sequences": n, **{k: res[k] for k in PER_SEED}})
+        offset = len(sets)
+        rows += [{**t, "sequence": offset + t["sequence"]} for t in det["targets"]]
+        labelled += [{**t, "sequence": f"{seed}/{t['sequence']}"} for t in det["targets"]]
+        sets += det["harvestable"]
+        lost += [{**r, "sequence": f"{seed}/{r['sequence']}"} for r in det["lost"]]
+        false_frames += [{**f, "sequence": f"{seed}/{f['sequence']}"} for f in det["false_frames"]]
+        per_seq += [{**q, "sequence": f"{seed}/{q['sequence']}"} for q in res["per_sequence"]]
+        rejections.update(res["rejections"])
+        missed.update(res["missed"])
+        for k, v in res["rejections_by_truth"].items():
+            by_truth.setdefault(k, Counter()).update(v)
+        counts.update({k: res[k] for k in ("verified", "not_verified", "verify_pending", "frame_errors")})
+    total = len(sets)
+    out = summarise(rows, sets, total, total * frames, counts["verified"], counts["not_verified"])
+    out.update({"verify_pending": counts["verify_pending"], "seeds": ",".join(f"{s}:{n}" for s, n in seeds),
+                **{k: first[k] for k in ("frames_per_sequence", "speed_mps", "masks", "grade", "min_length_m",
+                                         "confirm_frames", "workspace_m")},
+                "rejections": dict(sorted(rejections.items())),
+                "rejections_by_truth": {k: {w: int(by_truth[k][w]) for w in BY_TRUTH} for k in sorted(by_truth)},
+                "missed": dict(sorted(missed.items())), "frame_errors": counts["frame_errors"],
+                "per_seed": per_seed, "per_sequence": per_seq})
+    detail = {"errors_mm": [t["error_m"] * 1e3 for t in rows if t["error_m"] is not None],
+              "false_frames": false_frames, "targets": labelled, "lost": lost, "harvestable": sets}
+    return out, detail
 
 
 # --- the report -------------------------------------------------------------------------------
@@ -569,8 +634,9 @@ def write_report(out: Path, res: dict, detail: dict, command: str) -> list[Path]
         return "n/a" if v is None else (f"{v:.2%}" if isinstance(v, float) and v <= 1.0 else str(v))
 
     lines = [f"# Harvest correctness ({res['masks']} masks)", "", f"Produced by `{command}`.", "",
-             f"{res['sequences']} sequences of {res['frames_per_sequence']} frames at {res['speed_mps']} m/s, seed "
-             f"{res['seed']}, grade {res['grade']} (at least {res['min_length_m'] * 100:.0f} cm), a spear becomes a "
+             f"{res['sequences']} sequences of {res['frames_per_sequence']} frames at {res['speed_mps']} m/s, "
+             + (f"seeds {res['seeds']} (seed:sequences)" if "seeds" in res else f"seed {res['seed']}")
+             + f", grade {res['grade']} (at least {res['min_length_m'] * 100:.0f} cm), a spear becomes a "
              f"target after {res['confirm_frames']} consistent frames.", "",
              "| figure | value |", "|---|---|"]
     for k in ("harvestable", "targets", "true_targets", "wrong_spear", "immature", "not_a_spear", "duplicates"):
@@ -605,6 +671,13 @@ def write_report(out: Path, res: dict, detail: dict, command: str) -> list[Path]
         lines += ["", "| sequence | spear | lost at | frames seen as |", "|---|---|---|---|"]
         lines += [f"| {r['sequence']} | {r['spear_id']} | {r['why']} | "
                   f"{', '.join(f'{k} {n}' for k, n in sorted(r['seen_as'].items())) or '–'} |" for r in detail["lost"]]
+    if res.get("per_seed"):
+        lines += ["", "## Per seed", "", "| seed | sequences | harvestable | targets | true | wrong_spear | immature | "
+                  "not_a_spear | duplicates | false_cut_rate | recall | cut p95 (mm) |", "|---" * 12 + "|"]
+        lines += [f"| {s['seed']} | {s['sequences']} | {s['harvestable']} | {s['targets']} | {s['true_targets']} | "
+                  f"{s['wrong_spear']} | {s['immature']} | {s['not_a_spear']} | {s['duplicates']} | "
+                  f"{fmt(s['false_cut_rate'])} | {fmt(s['harvest_recall'])} | {s['cut_error_mm']['p95']} |"
+                  for s in res["per_seed"]]
     lines += ["", "## Per sequence", "", "| sequence | spears | harvestable | targets | true | wrong_spear | "
               "immature | not_a_spear | duplicates | recall |", "|---|---|---|---|---|---|---|---|---|---|"]
     for s in res["per_sequence"]:
@@ -647,10 +720,17 @@ def _target_table(targets: list[dict]) -> list[str]:
 
 def text_summary(res: dict) -> str:
     ce = res["cut_error_mm"]
-    return (f"{res['sequences']} sequences, {res['frames']} frames ({res['masks']} masks, grade {res['grade']}): "
+    text = (f"{res['sequences']} sequences, {res['frames']} frames ({res['masks']} masks, grade {res['grade']}): "
             f"{res['harvestable']} harvestable spears, {res['targets']} targets: {res['true_targets']} true, "
             f"{res['wrong_spear']} wrong_spear, {res['immature']} immature, {res['not_a_spear']} not_a_spear, "
             f"{res['duplicates']} duplicates ({res.get('duplicates_after_missed_cut', 0)} after a missed cut); "
             f"false_cut_rate {res['false_cut_rate']:.2%}, harvest_recall "
             f"{'n/a' if res['harvest_recall'] is None else format(res['harvest_recall'], '.2%')}, cut error p50 "
             f"{ce['p50']} / p95 {ce['p95']} mm; cuts verified {res['verified']}, not verified {res['not_verified']}")
+    for p in res.get("per_seed", ()):
+        text += (f"\n  seed {p['seed']} ({p['sequences']} sequences): {p['targets']} targets, "
+                 f"{p['true_targets']} true, "
+                 f"false_cut_rate {p['false_cut_rate']:.2%}, harvest_recall "
+                 f"{'n/a' if p['harvest_recall'] is None else format(p['harvest_recall'], '.2%')}, "
+                 f"cut p95 {p['cut_error_mm']['p95']} mm")
+    return text
