@@ -505,11 +505,9 @@ def run_many(cfg, seeds: list[tuple[int, int]], frames: int = 40, speed_mps: flo
     rows, labelled, sets, lost, false_frames, per_seq, per_seed = [], [], [], [], [], [], []
     rejections, missed, by_truth = Counter(), Counter(), {}
     counts = Counter()
-    first = None
     for seed, n in seeds:
         res, det = run(cfg, seed, n, frames, speed_mps, true_masks, keep_false=keep_false - len(false_frames), log=log,
                        true_boxes=true_boxes)
-        first = first or res
         per_seed.append({"seed": seed, "sequences": n, **{k: res[k] for k in PER_SEED}})
         offset = len(sets)
         rows += [{**t, "sequence": offset + t["sequence"]} for t in det["targets"]]
@@ -525,8 +523,9 @@ def run_many(cfg, seeds: list[tuple[int, int]], frames: int = 40, speed_mps: flo
         counts.update({k: res[k] for k in ("verified", "not_verified", "verify_pending", "frame_errors")})
     total = len(sets)
     out = summarise(rows, sets, total, total * frames, counts["verified"], counts["not_verified"])
+    # the run settings are the same in every seed's run: the last one's
     out.update({"verify_pending": counts["verify_pending"], "seeds": ",".join(f"{s}:{n}" for s, n in seeds),
-                **{k: first[k] for k in ("frames_per_sequence", "speed_mps", "masks", "grade", "min_length_m",
+                **{k: res[k] for k in ("frames_per_sequence", "speed_mps", "masks", "grade", "min_length_m",
                                          "confirm_frames", "workspace_m")},
                 "rejections": dict(sorted(rejections.items())),
                 "rejections_by_truth": {k: {w: int(by_truth[k][w]) for w in BY_TRUTH} for k in sorted(by_truth)},
