@@ -108,12 +108,12 @@ def bench_geometry(frames: int = 20, seed: int = 2024, repeats: int = 3) -> dict
             "soil_reused_frames": reused}
 
 
-def bench_detect(model, runs: int = 50, threads: int = 2) -> dict:
-    """Detector time per frame (letterbox + ORT run + decode) on a simulated 640x480 frame."""
+def bench_detect(model, runs: int = 50, threads: int = 2, view_width: int | None = None) -> dict:
+    """Detector time per frame (letterbox or tiles + ORT runs + decode) on a simulated 640x480 frame."""
     from ys3am_edge.perception.detector import Detector
     from ys3am_edge.sim.render import render_frame
 
-    det = Detector.open(model, threads=threads, require_card=False)
+    det = Detector.open(model, threads=threads, require_card=False, view_width=view_width)
     rgb = render_frame(5, 0).color
     for _ in range(3):
         det(rgb)
@@ -123,7 +123,8 @@ def bench_detect(model, runs: int = 50, threads: int = 2) -> dict:
         det(rgb)
         t.append((time.perf_counter() - t0) * 1e3)
     return {"median_ms": float(np.median(t)), "p95_ms": float(np.percentile(t, 95)),
-            "input": list(det.input_shape_for(rgb.shape[:2]))}
+            "input": list(det.input_shape_for(rgb.shape[:2])),
+            "tiles": len(det.tiles_for(rgb.shape[:2]).origins) if det.view_width else 1}
 
 
 def bench_segment(model, boxes: int = 10, runs: int = 50, threads: int = 2) -> dict:

@@ -25,6 +25,8 @@ def register(sub) -> None:
     bdet.add_argument("--model", type=Path, action="append", required=True, help="repeat to compare models")
     bdet.add_argument("--runs", type=_int_in(1, 10000), default=50)
     bdet.add_argument("--ops", action="store_true", help="also print the share of time per operator type")
+    bdet.add_argument("--view-width", type=_int_in(32, 4096), help="the frame scaled to this width, on overlapping "
+                      "tiles of the model's input (config models.detector_view_width_px); default: one pass")
     bseg = bsub.add_parser("segment", help="segmenter time per spear, boxes batched (ORT, 2 threads)")
     bseg.add_argument("--model", type=Path, action="append", required=True)
     bseg.add_argument("--boxes", type=_int_in(1, 100), default=10)
@@ -61,9 +63,10 @@ def run(args) -> int:
         from ys3am_edge.bench import bench_detect
 
         for m in args.model:
-            r = bench_detect(m, args.runs)
+            r = bench_detect(m, args.runs, view_width=args.view_width)
+            tiles = f", {r['tiles']} tiles" if r["tiles"] > 1 else ""
             print(f"{m}: median {r['median_ms']:.2f} ms, p95 {r['p95_ms']:.2f} ms per frame "
-                  f"(input {r['input']}, 2 threads)")
+                  f"(input {r['input']}{tiles}, 2 threads)")
             if args.ops:
                 from ys3am_edge.bench import op_time_shares
 

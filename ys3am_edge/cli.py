@@ -221,6 +221,9 @@ def build_parser() -> argparse.ArgumentParser:
     ed.add_argument("--corrections", type=Path, help="reviewed false positives (JSON, see "
                     "docs/label-corrections/): adds the label-corrected precision")
     ed.add_argument("--worst", type=_int_in(1, 100), default=12, help="images per overlay sheet of --report")
+    ed.add_argument("--view-width", type=_int_in(32, 4096), help="scale each image to this width and run the "
+                    "detector on overlapping tiles of its input size (config models.detector_view_width_px); "
+                    "default: one letterboxed pass")
     es = esub.add_parser("segment", help="the segmenter alone: labelled boxes as prompts, mask IoU against "
                          "the polygons")
     es.add_argument("--data", required=True, help="DIR[,DIR...] or COCO JSON")
@@ -657,7 +660,7 @@ def _cmd_eval(args) -> int:
             from ys3am_edge.eval.report import check_writable, write_report
 
             check_writable(args.report)
-        run = run_detector(args.data, args.model, conf, segmenter=args.segmenter)
+        run = run_detector(args.data, args.model, conf, segmenter=args.segmenter, view_width=args.view_width)
         res = summarise(run, args.iou, conf)
         res["conf_source"] = conf_source
         if args.corrections is not None:

@@ -266,6 +266,10 @@ class ModelsConfig:
         None, "detections below this score are dropped", range=(0.01, 0.99),
         unset=f"the detector model card's operating_threshold.conf, else {CONFIDENCE_FALLBACK}")
     iou: float = _f(0.5, "non-maximum suppression IoU", range=(0.05, 0.95))
+    detector_view_width_px: int = _f(
+        320, "the frame is scaled to this width for the detector; above the model's input width (320) it is "
+        "covered by overlapping tiles of the model's size (480: two tiles, spears 1.5x larger on the input, "
+        "about 3x the detector time; docs/perception-field.md section 28)", range=(32, 4096))
     max_spears: int = _f(20, "at most this many detections (highest scores) go on to segmentation",
                          range=(1, 200))
 

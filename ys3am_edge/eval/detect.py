@@ -174,11 +174,12 @@ FLOOR = 0.01  # detections are kept down to this score so that every threshold a
 
 
 def run_detector(data: str, model: Path, conf: float = 0.5, threads: int = 2,
-                 segmenter: Path | None = None) -> DetectRun:
+                 segmenter: Path | None = None, view_width: int | None = None) -> DetectRun:
     """Run the detector over every image of `data`; with `segmenter`, also mask IoUs: each
     ground-truth spear matched (IoU 0.5) by a detection at `conf` is segmented from that detection's
     box, with all the image's detections at `conf` as its neighbours (as the loop does), and
-    compared with its polygon. No readable image at all is a UserError."""
+    compared with its polygon. `view_width`: the detector's tiled view (config
+    `models.detector_view_width_px`); None: one letterboxed pass. No readable image at all is a UserError."""
     from ys3am_edge.data import read_any
     from ys3am_edge.perception.detector import Detector
     from ys3am_edge.perception.segmenter import Segmenter
@@ -186,7 +187,7 @@ def run_detector(data: str, model: Path, conf: float = 0.5, threads: int = 2,
     ds = read_any(data)
     if not ds.samples:
         raise UserError(f"--data {data}: no images found")
-    det = Detector.open(model, threads=threads, conf=FLOOR, require_card=False)
+    det = Detector.open(model, threads=threads, conf=FLOOR, require_card=False, view_width=view_width)
     seg = Segmenter.open(segmenter, threads=threads, require_card=False) if segmenter else None
     run = DetectRun(ds, segmenter=seg)
     progress = Progress(len(ds.samples), "eval detect", "images")

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ys3am_edge.perception.postprocess import decode, fit_height, letterbox
+from ys3am_edge.perception.postprocess import Tiles, decode, fit_height, letterbox, nms
 from ys3am_edge.perception.session import Session, open_session
 from ys3am_edge.types import Detection
 
@@ -20,7 +20,7 @@ SPEAR_CLASS = "asparagus_spear"
 
 
 class Detector:
-    def __init__(self, session: Session, conf: float = 0.25, iou: float = 0.5):
+    def __init__(self, session: Session, conf: float = 0.25, iou: float = 0.5, view_width: int | None = None):
         self.session = session
         self.size = int(session.input_shape[-1])  # input width
         # Input height: the width for square models; None where the graph's height is a free axis, and
@@ -29,18 +29,27 @@ class Detector:
         self.height = None if free else int(session.input_shape[-2])
         self.conf = conf
         self.iou = iou
+        # The frame width the detector sees; at most the model's width: one letterboxed pass.
+        self.view_width = view_width if view_width and view_width > self.size else None
         self.classes = list((session.card or {}).get("classes") or [])  # names by class id, from the card
         self.spear_classes = ({i for i, c in enumerate(self.classes) if c == SPEAR_CLASS}
                               if SPEAR_CLASS in self.classes else None)  # None: every class is a spear
 
     @classmethod
     def open(cls, model: Path, provider: str = "cpu", threads: int = 2, require_card: bool = True,
-             conf: float = 0.25, iou: float = 0.5) -> Detector:
-        return cls(open_session(model, provider, threads, require_card), conf, iou)
+             conf: float = 0.25, iou: float = 0.5, view_width: int | None = None) -> Detector:
+        return cls(open_session(model, provider, threads, require_card), conf, iou, view_width)
 
     def input_shape_for(self, hw: tuple[int, int]) -> tuple[int, int, int, int]:
-        """The network input a frame of `hw` is letterboxed into."""
+        """The network input a frame of `hw` is letterboxed into (with tiles: one tile's)."""
+        if self.view_width:
+            t = self.tiles_for(hw)
+            return 1, 3, t.height, t.width
         return 1, 3, self.height or fit_height(hw, self.size), self.size
+
+    def tiles_for(self, hw: tuple[int, int]) -> Tiles:
+        """How a frame of `hw` is tiled (only meaningful with `view_width`)."""
+        return Tiles.plan(hw, self.view_width or self.size, self.size, self.height)
 
     def __call__(self, rgb: np.ndarray) -> list[Detection]:
         """The spears in an RGB frame, in image pixels."""
@@ -54,11 +63,24 @@ class Detector:
 
     def detect_all(self, rgb: np.ndarray) -> list[Detection]:
         """Every class the model knows (spears and, for a two-class model, mother stalks)."""
-        x, lb = letterbox(rgb, self.size, self.height or fit_height(rgb.shape[:2], self.size))
-        out = self.session.run(x)[0]
-        boxes, scores, classes = decode(out, self.conf, self.iou)
-        boxes = lb.to_image(boxes)
+        if self.view_width:
+            boxes, scores, classes = self._detect_tiles(rgb)
+        else:
+            x, lb = letterbox(rgb, self.size, self.height or fit_height(rgb.shape[:2], self.size))
+            boxes, scores, classes = decode(self.session.run(x)[0], self.conf, self.iou)
+            boxes = lb.to_image(boxes)
         h, w = rgb.shape[:2]
         boxes[:, [0, 2]] = boxes[:, [0, 2]].clip(0, w)
         boxes[:, [1, 3]] = boxes[:, [1, 3]].clip(0, h)
         return [Detection(tuple(map(float, b)), float(s), int(c)) for b, s, c in zip(boxes, scores, classes)]
+
+    def _detect_tiles(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Boxes (frame pixels), scores and classes over the overlapping tiles, one NMS over all."""
+        tiles = self.tiles_for(rgb.shape[:2])
+        got = []
+        for x, (x0, y0) in tiles.inputs(rgb):
+            b, s, c = decode(self.session.run(x)[0], self.conf, self.iou)
+            keep = tiles.whole(b, (x0, y0))
+            got.append(((b[keep] + [x0, y0, x0, y0]) / tiles.scale, s[keep], c[keep]))
+        boxes, scores, classes = (np.concatenate([g[i] for g in got]) for i in range(3))
+        return nms(boxes.astype(np.float64), scores, classes.astype(np.int64), self.conf, self.iou)

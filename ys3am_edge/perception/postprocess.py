@@ -81,10 +81,81 @@ def decode(out: np.ndarray, conf: float = 0.25, iou: float = 0.5, max_det: int =
     r, score, cls = rows[keep], score[keep], cls[keep]
     cx, cy, w, h = r[:, 0], r[:, 1], r[:, 2], r[:, 3]
     boxes = np.stack([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2], axis=1)
-    # Per-class NMS in one call: offset each class's boxes far apart.
-    off = (cls.astype(np.float64) * 1e4)[:, None]
-    shifted = boxes + off
+    return nms(boxes, score, cls, conf, iou, max_det)
+
+
+def nms(boxes: np.ndarray, scores: np.ndarray, classes: np.ndarray, conf: float, iou: float, max_det: int = 100
+        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-class non-maximum suppression in one call (each class's boxes offset far apart), most
+    confident first, at most `max_det`."""
+    if not len(boxes):
+        return np.zeros((0, 4)), np.zeros(0), np.zeros(0, np.int64)
+    shifted = boxes + (classes.astype(np.float64) * 1e4)[:, None]
     idx = cv2.dnn.NMSBoxes(np.column_stack([shifted[:, :2], shifted[:, 2:] - shifted[:, :2]]).tolist(),
-                           score.astype(float).tolist(), conf, iou, top_k=max_det)
+                           scores.astype(float).tolist(), conf, iou, top_k=max_det)
     idx = np.array(idx, np.int64).reshape(-1)
-    return boxes[idx], score[idx], cls[idx]
+    return boxes[idx], scores[idx], classes[idx]
+
+
+def tile_origins(length: int, tile: int) -> list[int]:
+    """Where tiles of `tile` pixels start to cover `length` pixels, each overlapping the next by at
+    least half a tile: an object at most half a tile long lies wholly inside one of them."""
+    if length <= tile:
+        return [0]
+    n = -(-2 * (length - tile) // tile) + 1
+    return [int(round(v)) for v in np.linspace(0, length - tile, n)]
+
+
+@dataclass(frozen=True)
+class Tiles:
+    """A frame scaled by `scale` and cut into overlapping `height` x `width` tiles at `origins` (x, y)."""
+
+    scale: float
+    width: int
+    height: int
+    scaled_hw: tuple[int, int]
+    origins: tuple[tuple[int, int], ...]
+
+    @classmethod
+    def plan(cls, hw: tuple[int, int], view_width: int, width: int, height: int | None,
+             multiple: int = 32) -> Tiles:
+        """Tiles of a frame of `hw` scaled to `view_width` pixels wide, for a model `width` wide and
+        `height` high (None: a free height axis, one row of tiles as high as the scaled frame)."""
+        h, w = hw
+        s = view_width / w
+        sh, sw = max(1, int(round(h * s))), max(1, int(round(w * s)))
+        th = height or -(-sh // multiple) * multiple
+        return cls(s, width, th, (sh, sw),
+                   tuple((x, y) for y in tile_origins(sh, th) for x in tile_origins(sw, width)))
+
+    def inputs(self, rgb: np.ndarray):
+        """Each tile as an NCHW float32 input in [0, 1] (grey 114 past the frame's edge), with its origin."""
+        sh, sw = self.scaled_hw
+        interp = cv2.INTER_AREA if self.scale < 1 else cv2.INTER_LINEAR
+        img = cv2.resize(rgb, (sw, sh), interpolation=interp)
+        for x0, y0 in self.origins:
+            canvas = np.full((self.height, self.width, 3), 114, np.uint8)
+            crop = img[y0:y0 + self.height, x0:x0 + self.width]
+            canvas[:crop.shape[0], :crop.shape[1]] = crop
+            x = canvas.astype(np.float32).transpose(2, 0, 1)[None] * np.float32(1 / 255)
+            yield np.ascontiguousarray(x), (x0, y0)
+
+    def whole(self, boxes: np.ndarray, origin: tuple[int, int], margin: float = 3.0) -> np.ndarray:
+        """Which boxes (tile pixels) are not cut by a tile edge inside the frame. A cut box smaller than
+        half a tile is dropped: the overlap shows that object whole in a neighbouring tile. A larger one
+        may be whole nowhere, so it stays (NMS picks between the pieces)."""
+        x0, y0 = origin
+        sh, sw = self.scaled_hw
+        bw, bh = boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]
+        cut = np.zeros(len(boxes), bool)
+        if x0 > 0:
+            cut |= boxes[:, 0] < margin
+        if x0 + self.width < sw:
+            cut |= boxes[:, 2] > self.width - margin
+        small_x = bw < self.width / 2
+        cut_y = np.zeros(len(boxes), bool)
+        if y0 > 0:
+            cut_y |= boxes[:, 1] < margin
+        if y0 + self.height < sh:
+            cut_y |= boxes[:, 3] > self.height - margin
+        return ~((cut & small_x) | (cut_y & (bh < self.height / 2)))

@@ -49,7 +49,8 @@ class Perception:
         from ys3am_edge.perception.operating import resolve
 
         path = resolve_model(m.detector)
-        det = Detector.open(path, m.provider, m.detector_threads, True, CONFIDENCE_FALLBACK, m.iou)
+        det = Detector.open(path, m.provider, m.detector_threads, True, CONFIDENCE_FALLBACK, m.iou,
+                            m.detector_view_width_px)
         det.conf, source = resolve(m.confidence, det.session.card, CONFIDENCE_FALLBACK,
                                    f"detector model card {path.with_suffix('.json').name}")
         seg = Segmenter.open(resolve_model(m.segmenter), m.provider, m.segmenter_threads, True)
