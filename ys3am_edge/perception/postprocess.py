@@ -50,8 +50,12 @@ def letterbox(rgb: np.ndarray, size: int, height: int | None = None) -> tuple[np
     canvas = np.full((ch, size, 3), 114, np.uint8)
     px, py = (size - nw) // 2, (ch - nh) // 2
     canvas[py:py + nh, px:px + nw] = cv2.resize(rgb, (nw, nh), interpolation=cv2.INTER_LINEAR)
-    x = canvas.astype(np.float32).transpose(2, 0, 1)[None] * np.float32(1 / 255)
-    return np.ascontiguousarray(x), Letterbox(s, px, py, size)
+    return to_input(canvas), Letterbox(s, px, py, size)
+
+
+def to_input(canvas: np.ndarray) -> np.ndarray:
+    """An HxWx3 uint8 canvas as the network's contiguous 1x3xHxW float32 input in [0, 1]."""
+    return np.ascontiguousarray(canvas.astype(np.float32).transpose(2, 0, 1)[None] * np.float32(1 / 255))
 
 
 def detect_layout(out: np.ndarray) -> str:
@@ -137,25 +141,19 @@ class Tiles:
             canvas = np.full((self.height, self.width, 3), 114, np.uint8)
             crop = img[y0:y0 + self.height, x0:x0 + self.width]
             canvas[:crop.shape[0], :crop.shape[1]] = crop
-            x = canvas.astype(np.float32).transpose(2, 0, 1)[None] * np.float32(1 / 255)
-            yield np.ascontiguousarray(x), (x0, y0)
+            yield to_input(canvas), (x0, y0)
 
     def whole(self, boxes: np.ndarray, origin: tuple[int, int], margin: float = 3.0) -> np.ndarray:
         """Which boxes (tile pixels) are not cut by a tile edge inside the frame. A cut box smaller than
         half a tile is dropped: the overlap shows that object whole in a neighbouring tile. A larger one
         may be whole nowhere, so it stays (NMS picks between the pieces)."""
-        x0, y0 = origin
-        sh, sw = self.scaled_hw
-        bw, bh = boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]
-        cut = np.zeros(len(boxes), bool)
-        if x0 > 0:
-            cut |= boxes[:, 0] < margin
-        if x0 + self.width < sw:
-            cut |= boxes[:, 2] > self.width - margin
-        small_x = bw < self.width / 2
-        cut_y = np.zeros(len(boxes), bool)
-        if y0 > 0:
-            cut_y |= boxes[:, 1] < margin
-        if y0 + self.height < sh:
-            cut_y |= boxes[:, 3] > self.height - margin
-        return ~((cut & small_x) | (cut_y & (bh < self.height / 2)))
+        keep = np.ones(len(boxes), bool)
+        for lo, start, size, full in ((0, origin[0], self.width, self.scaled_hw[1]),
+                                      (1, origin[1], self.height, self.scaled_hw[0])):
+            cut = np.zeros(len(boxes), bool)
+            if start > 0:  # an inner edge before the tile
+                cut |= boxes[:, lo] < margin
+            if start + size < full:  # an inner edge after it
+                cut |= boxes[:, lo + 2] > size - margin
+            keep &= ~(cut & (boxes[:, lo + 2] - boxes[:, lo] < size / 2))
+        return keep
