@@ -31,6 +31,8 @@ ROOT = Path(__file__).resolve().parents[1]
     ("[camera]\nsim_speed_mps = 0.9\n", "camera.sim_speed_mps"),
     ("[geometry]\ntip_out_of_view = 'yes'\n", "geometry.tip_out_of_view"),
     ("[bridge]\ndry_run = 1\n", "bridge.dry_run"),
+    ("[models]\ndetector_view_width_px = 10\n", "models.detector_view_width_px"),
+    ("[models]\ndetector_view_width_px = 480.5\n", "models.detector_view_width_px"),
     ("sim = 3\n", "sim"),
     ("[sim\n", "not valid TOML"),
 ])

@@ -3,6 +3,9 @@ model's input and covered by overlapping tiles, one NMS over all of them."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -87,3 +90,11 @@ def test_the_configured_view_width_reaches_the_loop_s_detector():
     p = Perception.from_config(ModelsConfig(detector_view_width_px=480))
     assert p.detector.view_width == 480 and len(p.detector.tiles_for((480, 640)).origins) == 2
     assert Perception.from_config(ModelsConfig()).detector.view_width is None
+
+
+@pytest.mark.parametrize("cmd", [["eval", "detect", "--data", "x", "--view-width", "0"],
+                                 ["bench", "detect", "--model", "m.onnx", "--view-width", "wide"]])
+def test_a_bad_view_width_on_the_command_line_is_one_line(cmd):
+    r = subprocess.run([sys.executable, "-m", "ys3am_edge", *cmd], capture_output=True, text=True)
+    last = r.stderr.strip().splitlines()[-1]  # argparse: the usage line, then the error naming the option
+    assert r.returncode == 2 and "argument --view-width" in last and "Traceback" not in r.stderr
