@@ -280,6 +280,11 @@ def build_parser() -> argparse.ArgumentParser:
     td.add_argument("--freeze-blocks", type=_int_in(0, 16), default=3,
                     help="lite0: keep the stem and this many first backbone blocks frozen (CPU time)")
     td.add_argument("--mosaic", type=_float_in(0.0, 1.0), default=0.3, help="probability of a 2x2 mosaic")
+    td.add_argument("--view-width", type=_int_in(0, 4096), default=0,
+                    help="train also for this `models.detector_view_width_px` (tiles): --view-prob of the "
+                    "samples are crops at that view's scale (default 0: the single pass only)")
+    td.add_argument("--view-prob", type=_float_in(0.0, 1.0), default=0.5,
+                    help="share of the non-mosaic samples at the --view-width scale (default 0.5)")
     td.add_argument("--ignore", type=Path, help="a teacher's labels (JSON from `train ignore-regions`): no "
                     "loss in its ignore regions, its pseudo labels trained as spears")
     td.add_argument("--negatives", type=Path, help="explicit negatives (JSON from `train negatives`): the "
@@ -583,7 +588,7 @@ def _cmd_train(args) -> int:
                       lr=args.lr, init=str(args.init) if args.init else "", act=args.act, arch=args.arch,
                       freeze_blocks=args.freeze_blocks, mosaic=args.mosaic, ignore=str(args.ignore or ""),
                       negatives=str(args.negatives or ""), negative_weight=args.negative_weight,
-                      stalk_class=args.stalk_class)
+                      stalk_class=args.stalk_class, view_width=args.view_width, view_prob=args.view_prob)
     if args.size % 32:
         raise UserError(f"train: --size {args.size} must be a multiple of 32")
     report = train_detector(args.data, args.out, cfg, resume=not args.no_resume)

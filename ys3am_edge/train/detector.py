@@ -48,6 +48,8 @@ class TrainConfig:
     backbone_lr: float = 0.3  # lite0: the backbone's learning rate as a fraction of --lr
     mosaic: float = 0.3  # probability of a 2x2 mosaic (four images at half scale: far, small spears)
     scale: tuple = (0.6, 1.4)  # random zoom range (with random shift)
+    view_width: int = 0  # train also for the runtime's `models.detector_view_width_px` (0: the single pass)
+    view_prob: float = 0.5  # share of the non-mosaic samples drawn at that view's scale
     ignore: str = ""  # JSON from `train ignore-regions`: "regions" get no loss, "pseudo" boxes are positives
     negatives: str = ""  # JSON from `train negatives`: the simulator's mother stalks, background weighted more
     negative_weight: float = 4.0  # the background loss on a negative's cells, times (with --negatives)
@@ -71,14 +73,19 @@ def _read(sample: Sample):
     return None if img is None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-def _one(sample: Sample, size: int, rng: random.Random, augment: bool, ignore: TeacherLabels):
+def _one(sample: Sample, size: int, rng: random.Random, augment: bool, ignore: TeacherLabels,
+         view_width: int = 0):
     """One letterboxed uint8 image (size x size x 3), its boxes (labels, then the teacher's pseudo
     labels), ignore boxes, negative boxes and, for an image with no negatives (a real photo: nobody
-    marked its stalks), the whole image as a box where a stalk is unknown, in its pixels."""
+    marked its stalks), the whole image as a box where a stalk is unknown, in its pixels.
+    With `view_width`, the canvas is as large as the runtime's tiled view scales the image
+    (`Tiles.plan`: its width to `view_width`), so that a crop of it is what one tile sees."""
     rgb = _read(sample)
     if rgb is None:
         return None
     h, w = rgb.shape[:2]
+    if view_width:
+        size = view_canvas(h, w, view_width)
     key = str(sample.image)
     boxes = np.array([i.box for i in sample.instances] + ignore.pseudo.get(key, []), np.float32).reshape(-1, 4)
     boxes = boxes * [w, h, w, h]
@@ -118,12 +125,15 @@ def _load(samples: list[Sample], j: int, cfg: TrainConfig, rng: random.Random, a
             neg.append(ng + off)
             unk.append(u + off)
         return (canvas.transpose(2, 0, 1).astype(np.float32) / 255.0, _cat(boxes), _cat(ign), _cat(neg), _cat(unk))
-    got = _one(samples[j], size, rng, augment, ignore)
+    view = augment and cfg.view_width > size and rng.random() < cfg.view_prob
+    got = _one(samples[j], size, rng, augment, ignore, cfg.view_width if view else 0)
     if got is None:
         return None
     img, b, g, ng, u = got
     if augment:
-        img, (b, g, ng, u), cut = _zoom(img, (b, g, ng, u), rng, *cfg.scale)
+        # at the tiled view's scale only a mild zoom: the tile sees the frame at one scale
+        lo, hi = (0.85, 1.15) if view else cfg.scale
+        img, (b, g, ng, u), cut = _zoom(img, (b, g, ng, u), rng, lo, hi, out=size)
         g = np.concatenate([g, cut])
     return img.transpose(2, 0, 1).astype(np.float32) / 255.0, b, g, ng, u
 
@@ -132,18 +142,25 @@ def _cat(parts: list[np.ndarray]) -> np.ndarray:
     return np.concatenate(parts) if parts else np.zeros((0, 4), np.float32)
 
 
-def _zoom(img, groups, rng, lo, hi):
-    """Random scale about a random point, grey 114 outside. `groups` holds the labelled boxes and
+def view_canvas(h: int, w: int, view_width: int) -> int:
+    """The square letterbox canvas at which an h x w image has the tiled view's scale (view_width / w)."""
+    return int(round(view_width * max(h, w) / w))
+
+
+def _zoom(img, groups, rng, lo, hi, out: int | None = None):
+    """Random scale about a random point into an `out`-pixel square (default: the image's size; a
+    smaller one is a random crop), grey 114 outside. `groups` holds the labelled boxes and
     then region boxes (ignore, negatives); returns the image, each group clipped to it (a region
     kept while 5 % of it is in view, a label while 60 %), and the labelled boxes mostly cut off,
     which become ignore boxes: a spear with only a sliver in view is neither a positive nor a
     negative."""
-    size = img.shape[0]
+    size = out or img.shape[0]
     s = rng.uniform(lo, hi)
-    tx = rng.uniform(min(0.0, size * (1 - s)), max(0.0, size * (1 - s)))
-    ty = rng.uniform(min(0.0, size * (1 - s)), max(0.0, size * (1 - s)))
+    d = size - img.shape[0] * s  # the shift range that keeps the view on the image
+    tx = rng.uniform(min(0.0, d), max(0.0, d))
+    ty = rng.uniform(min(0.0, d), max(0.0, d))
     m = np.array([[s, 0, tx], [0, s, ty]], np.float32)
-    out = cv2.warpAffine(img, m, (size, size), flags=cv2.INTER_LINEAR, borderValue=(114, 114, 114))
+    view = cv2.warpAffine(img, m, (size, size), flags=cv2.INTER_LINEAR, borderValue=(114, 114, 114))
     kept_groups, cut = [], np.zeros((0, 4), np.float32)
     for i, g in enumerate(groups):
         b = g.reshape(-1, 4) * s + [tx, ty, tx, ty]
@@ -156,7 +173,7 @@ def _zoom(img, groups, rng, lo, hi):
             cut = c[~ok & (kept > 0.05)]
         else:
             kept_groups.append(c[kept > 0.05])
-    return out, tuple(kept_groups), cut
+    return view, tuple(kept_groups), cut
 
 
 def build_targets(boxes: list[np.ndarray], size: int, stride: int = YS3AMLite.STRIDE,
