@@ -124,3 +124,31 @@ def test_the_sent_radius_is_15_mm_by_default_and_a_bad_one_is_refused(tmp_path):
     assert t.radius_m == t.sent_radius_m == 0.05
     with pytest.raises(UserError, match="track_sent_radius_m"):
         tracker("[harvest]\ntrack_sent_radius_m = 0.0\n")
+
+
+def test_a_second_track_grown_beside_a_sent_one_on_the_same_spear_is_never_sent():
+    """Two boxes on one spear in some frames grow two tracks side by side. When one is sent, the
+    other (nearer its own observations than the sent track) must not confirm into a second cut:
+    it is given to the sent track by the sent tracks' rule. A track begun after the sending is a
+    crown neighbour and is left alone, as is a parallel track that the rule does not take."""
+    t = FieldTracker(radius_m=0.03, k=3, sent_radius_m=0.015, length_tol_m=0.04, sent_axis_deg=5.0)
+    a_base, b_base = (0.0, 0.0, 0.0), (0.011, 0.0, 0.0)  # B: a partial box's base, 11 mm off
+    for frame in range(3):  # frame 0: the first box alone; then both boxes on the spear
+        seen = [obs(0.20, key=1, base=a_base)] + ([obs(0.17, key=2, base=b_base)] if frame else [])
+        states = t.update(seen)
+    a, state_a = states[1]
+    b, state_b = states[2]
+    assert a is not b and state_a == "confirmed" and state_b == "not_confirmed"
+    t.mark_sent(a.track_id)
+    got = t.update([obs(0.17, key=2, base=b_base)])[2]
+    assert got == (a, "already_sent")
+    assert b not in t.active
+    assert t.update([obs(0.17, key=2, base=b_base)])[2] == (a, "already_sent")  # and from now on
+    # control: the same story with B leaning 10 degrees away (a crown neighbour): B confirms
+    t = FieldTracker(radius_m=0.03, k=3, sent_radius_m=0.015, length_tol_m=0.04, sent_axis_deg=5.0)
+    for frame in range(3):
+        seen = [obs(0.20, key=1, base=a_base)] + ([obs(0.17, key=2, base=b_base, lean_deg=10)] if frame else [])
+        states = t.update(seen)
+    t.mark_sent(states[1][0].track_id)
+    b, state = t.update([obs(0.17, key=2, base=b_base, lean_deg=10)])[2]
+    assert state == "confirmed" and not b.sent

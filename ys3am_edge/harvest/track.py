@@ -31,6 +31,11 @@ dropped: it gave back the neighbours won on seed 78 and guarded against no dupli
 known only by lower bounds (tip never in view) is at least its longest one long. A radius alone
 (15 mm, no length check) also let a poorly placed target's object, seen again farther out with the
 same length, be sent twice (docs/harvest.md).
+Two tracks can grow side by side on one spear (two boxes on it in some frames). When one is sent,
+the other, nearer its own observations than the sent track, would confirm into a second cut; a track
+begun before a sending that the sent track's rule takes (its mean base, axis and length) is that
+spear, and is dropped into it (`_sent_twin`; thirteenth session: on the seven tuning seeds one
+immature target fewer, no true target lost, the three duplicates there are not of this kind).
 """
 
 from __future__ import annotations
@@ -77,6 +82,8 @@ class Track:
     sent: bool = False
     at_least: float = 0.0  # the longest lower bound seen (tip out of view): the spear is at least this long
     cut_point: np.ndarray | None = None  # field frame: where its (last chosen) target's cut point was
+    first_frame: int = 0
+    sent_frame: int = -1  # the tracker's frame count when it was sent
 
     def length_ok(self, length: float, tol: float, lower_bound: bool = False) -> bool:
         """A measured length agrees with the track's median; a lower bound (tip out of view) agrees
@@ -134,11 +141,10 @@ class FieldTracker:
         for i, o in enumerate(observations):
             for j, t in enumerate(tracks):
                 d = float(np.linalg.norm(o.base - t.base))
-                cos = float(o.axis @ t.axis)
-                if d <= self.radius_m and cos >= self.cos_axis and (not t.sent or (
-                        cos >= self.cos_sent_axis
-                        and t.length_ok(o.length, self.length_tol_m * (2 if d <= self.sent_radius_m else 1),
-                                        o.length_lower_bound))):
+                if t.sent:
+                    if self._sent_takes(t, o.base, o.axis, o.length, o.length_lower_bound):
+                        pairs.append((d, i, j))
+                elif d <= self.radius_m and float(o.axis @ t.axis) >= self.cos_axis:
                     pairs.append((d, i, j))
         pairs.sort()
         used_o, used_t, out = set(), set(), {}
@@ -155,16 +161,38 @@ class FieldTracker:
                 out[o.key] = (t, "inconsistent_length")
             else:
                 t.add(o.base, o.axis, o.length, f, o.length_lower_bound)
-                out[o.key] = (t, "confirmed" if t.hits >= self.k else "not_confirmed")
+                twin = self._sent_twin(t) if t.hits >= self.k else None
+                if twin is not None:  # a second track on a spear already sent: it is that spear
+                    self.active.remove(t)
+                    out[o.key] = (twin, "already_sent")
+                else:
+                    out[o.key] = (t, "confirmed" if t.hits >= self.k else "not_confirmed")
         for i, o in enumerate(observations):
             if i in used_o:
                 continue
-            t = Track(self._next_id, o.base.copy(), o.axis.copy())
+            t = Track(self._next_id, o.base.copy(), o.axis.copy(), first_frame=f)
             self._next_id += 1
             t.add(o.base, o.axis, o.length, f, o.length_lower_bound)
             self.active.append(t)
             out[o.key] = (t, "confirmed" if t.hits >= self.k else "not_confirmed")
         return out
+
+    def _sent_takes(self, t: Track, base: np.ndarray, axis: np.ndarray, length: float, lower_bound: bool) -> bool:
+        """The sent-track rule: within `sent_radius_m` unless the length is off by more than twice the
+        tolerance, up to `radius_m` only with a length within it, and always with the axis within
+        `sent_axis_deg`."""
+        d = float(np.linalg.norm(base - t.base))
+        return (d <= self.radius_m and float(axis @ t.axis) >= self.cos_sent_axis
+                and t.length_ok(length, self.length_tol_m * (2 if d <= self.sent_radius_m else 1), lower_bound))
+
+    def _sent_twin(self, t: Track) -> Track | None:
+        """A sent track that grew beside this one (this one began before it was sent) and takes this
+        one's spear by the sent-track rule: two tracks on one spear (two boxes on it in some frames),
+        one sent, the other must not be. A track begun after the sending is not checked again: each of
+        its observations already met the sent tracks' rule and was not theirs (a crown neighbour)."""
+        length, lower = (float(np.median(t.lengths)), False) if t.lengths else (t.at_least, True)
+        return next((s for s in self.sent
+                     if t.first_frame <= s.sent_frame and self._sent_takes(s, t.base, t.axis, length, lower)), None)
 
     def sent_track(self, track_id: int) -> Track | None:
         return next((t for t in reversed(self.sent) if t.track_id == track_id), None)
@@ -172,7 +200,7 @@ class FieldTracker:
     def mark_sent(self, track_id: int) -> None:
         for t in self.active:
             if t.track_id == track_id:
-                t.sent = True
+                t.sent, t.sent_frame = True, self.frame
                 self.active.remove(t)
                 self.sent.append(t)
                 del self.sent[: max(len(self.sent) - self.max_sent, 0)]
