@@ -86,6 +86,9 @@ def test_the_summary_counts_duplicates_and_false_cuts():
     assert s["false_cut_rate"] == 0.5 and s["harvestable"] == 3
     assert s["harvest_recall"] == pytest.approx(2 / 3, abs=1e-4)
     assert s["duplicates_after_missed_cut"] == 0  # the first cut on spear 1 was true: a second cut
+    # several seeds: sequences named "SEED/Q", harvestable sets keyed alike, the same figures
+    named = [{**r, "sequence": f"77/{r['sequence']}"} for r in rows]
+    assert summarise(named, {"77/0": {1, 3}, "77/1": {1}}, 2, 20) == s
     # a target 16 mm off (the cut missed), then a true one on the same spear: still a duplicate and a
     # false cut, counted as a second try
     retry = [{"sequence": 0, "spear_id": 2, "kind": "wrong_spear", "error_m": 0.016},

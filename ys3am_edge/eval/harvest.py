@@ -107,11 +107,12 @@ def score_target(p, spears: list[TruthSpear], min_length_m: float, true_tol_m: f
     return Verdict("immature" if s.length_m < min_length_m else "wrong_spear", s.spear_id, d_cut[s.spear_id])
 
 
-def summarise(targets: list[dict], harvestable: list[set], sequences: int, frames: int,
+def summarise(targets: list[dict], harvestable: list[set] | dict, sequences: int, frames: int,
               verified: int = 0, not_verified: int = 0) -> dict:
     """The figures from the scored targets of all sequences. `targets`: dicts with `sequence`,
     `kind`, `spear_id`, `error_m` (as `score_target` gives, in sending order); `harvestable`: per
-    sequence, the harvestable spear ids. A duplicate is a target on a spear (the one its verdict
+    sequence, the harvestable spear ids (a list indexed by sequence number, or a dict keyed by the
+    targets' sequence names, e.g. "SEED/Q"). A duplicate is a target on a spear (the one its verdict
     names) that already had one in that sequence; a false cut is a target that is not `true` or is a
     duplicate. `duplicates_after_missed_cut`: those of them whose spear had only targets off its cut
     point before (the earlier cut missed: a second try, not a second cut); still duplicates.
@@ -141,8 +142,11 @@ def summarise(targets: list[dict], harvestable: list[set], sequences: int, frame
             errors.append(t["error_m"] * 1e3)
             if t["kind"] == "true":
                 errors_true.append(t["error_m"] * 1e3)
-    n_harv = sum(len(h) for h in harvestable)
-    hit = sum(1 for q, h in enumerate(harvestable) for s in h if (q, s) in true_spears)
+    keyed = harvestable.items() if isinstance(harvestable, dict) else enumerate(harvestable)
+    n_harv, hit = 0, 0
+    for q, h in keyed:
+        n_harv += len(h)
+        hit += sum(1 for s in h if (q, s) in true_spears)
 
     def pct(v, q):
         return round(float(np.percentile(v, q)), 2) if v else None
@@ -502,17 +506,15 @@ def run_many(cfg, seeds: list[tuple[int, int]], frames: int = 40, speed_mps: flo
     if len(seeds) == 1:
         return run(cfg, seeds[0][0], seeds[0][1], frames, speed_mps, true_masks, keep_false=keep_false, log=log,
                    true_boxes=true_boxes)
-    rows, labelled, sets, lost, false_frames, per_seq, per_seed = [], [], [], [], [], [], []
+    rows, sets, lost, false_frames, per_seq, per_seed = [], {}, [], [], [], []
     rejections, missed, by_truth = Counter(), Counter(), {}
     counts = Counter()
     for seed, n in seeds:
         res, det = run(cfg, seed, n, frames, speed_mps, true_masks, keep_false=keep_false - len(false_frames), log=log,
                        true_boxes=true_boxes)
         per_seed.append({"seed": seed, "sequences": n, **{k: res[k] for k in PER_SEED}})
-        offset = len(sets)
-        rows += [{**t, "sequence": offset + t["sequence"]} for t in det["targets"]]
-        labelled += [{**t, "sequence": f"{seed}/{t['sequence']}"} for t in det["targets"]]
-        sets += det["harvestable"]
+        rows += [{**t, "sequence": f"{seed}/{t['sequence']}"} for t in det["targets"]]
+        sets.update({f"{seed}/{q}": h for q, h in enumerate(det["harvestable"])})
         lost += [{**r, "sequence": f"{seed}/{r['sequence']}"} for r in det["lost"]]
         false_frames += [{**f, "sequence": f"{seed}/{f['sequence']}"} for f in det["false_frames"]]
         per_seq += [{**q, "sequence": f"{seed}/{q['sequence']}"} for q in res["per_sequence"]]
@@ -532,7 +534,7 @@ def run_many(cfg, seeds: list[tuple[int, int]], frames: int = 40, speed_mps: flo
                 "missed": dict(sorted(missed.items())), "frame_errors": counts["frame_errors"],
                 "per_seed": per_seed, "per_sequence": per_seq})
     detail = {"errors_mm": [t["error_m"] * 1e3 for t in rows if t["error_m"] is not None],
-              "false_frames": false_frames, "targets": labelled, "lost": lost, "harvestable": sets}
+              "false_frames": false_frames, "targets": rows, "lost": lost, "harvestable": list(sets.values())}
     return out, detail
 
 
