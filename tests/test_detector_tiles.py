@@ -86,10 +86,45 @@ def test_the_tiled_view_gives_one_box_per_spear_inside_the_frame_and_keeps_the_s
     assert len(sure) == 3 and (iou_matrix(sure, boxes).max(axis=1) >= 0.3).all()
 
 
-def test_the_configured_view_width_reaches_the_loop_s_detector():
+def _card_variant(tmp_path, **changes):
+    """The shipped detector beside a copy of its card with `changes` (None: the key removed)."""
+    import json
+    import shutil
+
+    onnx = tmp_path / "det.onnx"
+    shutil.copy(SHIPPED, onnx)
+    card = json.loads(open(SHIPPED.replace(".onnx", ".json")).read())
+    for k, v in changes.items():
+        card.pop(k, None) if v is None else card.__setitem__(k, v)
+    (tmp_path / "det.json").write_text(json.dumps(card))
+    return str(onnx)
+
+
+def test_the_view_width_comes_from_the_config_else_the_card_else_one_pass(tmp_path):
+    """`models.detector_view_width_px` set: it wins. Not set: the card's `view_width_px`, the view the
+    detector was trained for. A card without one: the model's width, one letterboxed pass."""
+    from ys3am_edge.config import HarvestConfig
+    from ys3am_edge.errors import UserError
+    from ys3am_edge.perception.operating import effective_thresholds
+
     p = Perception.from_config(ModelsConfig(detector_view_width_px=480))
     assert p.detector.view_width == 480 and len(p.detector.tiles_for((480, 640)).origins) == 2
-    assert Perception.from_config(ModelsConfig()).detector.view_width is None
+    trained = _card_variant(tmp_path, view_width_px=560)
+    assert Perception.from_config(ModelsConfig(detector=trained)).detector.view_width == 560
+    single = ModelsConfig(detector=trained, detector_view_width_px=320)
+    assert Perception.from_config(single).detector.view_width is None
+    (tmp_path / "b").mkdir()
+    plain = _card_variant(tmp_path / "b", view_width_px=None)
+    assert Perception.from_config(ModelsConfig(detector=plain)).detector.view_width is None
+    import json
+
+    card = json.loads((tmp_path / "det.json").read_text())
+    eff = effective_thresholds(ModelsConfig(), HarvestConfig(), card)["models.detector_view_width_px"]
+    assert eff["value"] == 560 and "view_width_px" in eff["source"]
+    (tmp_path / "c").mkdir()
+    bad = _card_variant(tmp_path / "c", view_width_px="wide")
+    with pytest.raises(UserError, match="view_width_px"):
+        Perception.from_config(ModelsConfig(detector=bad))
 
 
 @pytest.mark.parametrize("cmd", [["eval", "detect", "--data", "x", "--view-width", "0"],

@@ -111,9 +111,11 @@ def bench_geometry(frames: int = 20, seed: int = 2024, repeats: int = 3) -> dict
 def bench_detect(model, runs: int = 50, threads: int = 2, view_width: int | None = None) -> dict:
     """Detector time per frame (letterbox or tiles + ORT runs + decode) on a simulated 640x480 frame."""
     from ys3am_edge.perception.detector import Detector
+    from ys3am_edge.perception.operating import resolve_view_width
     from ys3am_edge.sim.render import render_frame
 
-    det = Detector.open(model, threads=threads, require_card=False, view_width=view_width)
+    det = Detector.open(model, threads=threads, require_card=False)
+    det.use_view_width(resolve_view_width(view_width, det.session.card, det.size)[0])  # as the runtime
     rgb = render_frame(5, 0).color
     for _ in range(3):
         det(rgb)
@@ -124,7 +126,8 @@ def bench_detect(model, runs: int = 50, threads: int = 2, view_width: int | None
         t.append((time.perf_counter() - t0) * 1e3)
     return {"median_ms": float(np.median(t)), "p95_ms": float(np.percentile(t, 95)),
             "input": list(det.input_shape_for(rgb.shape[:2])),
-            "tiles": len(det.tiles_for(rgb.shape[:2]).origins) if det.view_width else 1}
+            "tiles": len(det.tiles_for(rgb.shape[:2]).origins) if det.view_width else 1,
+            "view_width": det.view_width or det.size}
 
 
 def bench_segment(model, boxes: int = 10, runs: int = 50, threads: int = 2) -> dict:

@@ -26,7 +26,8 @@ def register(sub) -> None:
     bdet.add_argument("--runs", type=_int_in(1, 10000), default=50)
     bdet.add_argument("--ops", action="store_true", help="also print the share of time per operator type")
     bdet.add_argument("--view-width", type=_int_in(32, 4096), help="the frame scaled to this width, on overlapping "
-                      "tiles of the model's input (config models.detector_view_width_px); default: one pass")
+                      "tiles of the model's input (config models.detector_view_width_px); default: the model card's "
+                      "view_width_px, as the runtime, else one pass (320: one pass)")
     bseg = bsub.add_parser("segment", help="segmenter time per spear, boxes batched (ORT, 2 threads)")
     bseg.add_argument("--model", type=Path, action="append", required=True)
     bseg.add_argument("--boxes", type=_int_in(1, 100), default=10)

@@ -223,7 +223,8 @@ def build_parser() -> argparse.ArgumentParser:
     ed.add_argument("--worst", type=_int_in(1, 100), default=12, help="images per overlay sheet of --report")
     ed.add_argument("--view-width", type=_int_in(32, 4096), help="scale each image to this width and run the "
                     "detector on overlapping tiles of its input size (config models.detector_view_width_px); "
-                    "default: one letterboxed pass")
+                    "default: the model card's view_width_px, as the runtime, else one letterboxed pass "
+                    "(320: one pass)")
     es = esub.add_parser("segment", help="the segmenter alone: labelled boxes as prompts, mask IoU against "
                          "the polygons")
     es.add_argument("--data", required=True, help="DIR[,DIR...] or COCO JSON")

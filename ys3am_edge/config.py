@@ -266,10 +266,12 @@ class ModelsConfig:
         None, "detections below this score are dropped", range=(0.01, 0.99),
         unset=f"the detector model card's operating_threshold.conf, else {CONFIDENCE_FALLBACK}")
     iou: float = _f(0.5, "non-maximum suppression IoU", range=(0.05, 0.95))
-    detector_view_width_px: int = _f(
-        320, "the frame is scaled to this width for the detector; above the model's input width (320) it is "
+    detector_view_width_px: int | None = _f(
+        None, "the frame is scaled to this width for the detector; above the model's input width (320) it is "
         "covered by overlapping tiles of the model's size (480: two tiles, spears 1.5x larger on the input, "
-        "about 3x the detector time; docs/perception-field.md section 28)", range=(32, 4096))
+        "about 3x the detector time; docs/perception-field.md sections 28 and 30)", range=(32, 4096),
+        unset="the detector model card's view_width_px (the view it was trained for), else the model's input "
+        "width (one letterboxed pass)")
     max_spears: int = _f(20, "at most this many detections (highest scores) go on to segmentation",
                          range=(1, 200))
 
@@ -497,7 +499,7 @@ def _render_table(cfg: Any, comments: bool, _prefix: str, effective: dict | None
             continue
         scalars.append(f"{f.name} = {_toml_value(value)}")
         if comments and eff and unset:
-            scalars.append("# (set here: the model card's operating threshold is not used)")
+            scalars.append("# (set here: the model card's value is not used)")
     out = []
     if scalars:
         if _prefix:

@@ -165,6 +165,7 @@ class DetectRun:
     unreadable: list[Path] = field(default_factory=list)
     mask_ious: list[float] = field(default_factory=list)
     segmenter: object | None = None  # the open Segmenter, when one was given
+    view_width: int = 0  # the frame width the detector saw (its input width: one letterboxed pass)
 
     def per_image(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         return [(r.boxes, r.scores, r.gt) for r in self.images]
@@ -179,7 +180,8 @@ def run_detector(data: str, model: Path, conf: float = 0.5, threads: int = 2,
     ground-truth spear matched (IoU 0.5) by a detection at `conf` is segmented from that detection's
     box, with all the image's detections at `conf` as its neighbours (as the loop does), and
     compared with its polygon. `view_width`: the detector's tiled view (config
-    `models.detector_view_width_px`); None: one letterboxed pass. No readable image at all is a UserError."""
+    `models.detector_view_width_px`); None: the model card's `view_width_px` (the view it was trained
+    for) as the runtime takes it, else one letterboxed pass. No readable image at all is a UserError."""
     from ys3am_edge.data import read_any
     from ys3am_edge.perception.detector import Detector
     from ys3am_edge.perception.segmenter import Segmenter
@@ -187,9 +189,12 @@ def run_detector(data: str, model: Path, conf: float = 0.5, threads: int = 2,
     ds = read_any(data)
     if not ds.samples:
         raise UserError(f"--data {data}: no images found")
-    det = Detector.open(model, threads=threads, conf=FLOOR, require_card=False, view_width=view_width)
+    from ys3am_edge.perception.operating import resolve_view_width
+
+    det = Detector.open(model, threads=threads, conf=FLOOR, require_card=False)
+    det.use_view_width(resolve_view_width(view_width, det.session.card, det.size)[0])
     seg = Segmenter.open(segmenter, threads=threads, require_card=False) if segmenter else None
-    run = DetectRun(ds, segmenter=seg)
+    run = DetectRun(ds, segmenter=seg, view_width=det.view_width or det.size)
     progress = Progress(len(ds.samples), "eval detect", "images")
     for k, s in enumerate(ds.samples):
         img = cv2.imread(str(s.image), cv2.IMREAD_COLOR)
@@ -240,6 +245,7 @@ def summarise(run: DetectRun, iou_thr: float = 0.5, conf: float = 0.5) -> dict:
     res["mask_instances"] = len(run.mask_ious)
     res["skipped_label_lines"] = len(run.dataset.problems)
     res["unreadable_images"] = len(run.unreadable)
+    res["view_width"] = run.view_width
     return res
 
 

@@ -29,11 +29,15 @@ class Detector:
         self.height = None if free else int(session.input_shape[-2])
         self.conf = conf
         self.iou = iou
-        # The frame width the detector sees; at most the model's width: one letterboxed pass.
-        self.view_width = view_width if view_width and view_width > self.size else None
+        self.view_width: int | None = None
+        self.use_view_width(view_width)
         self.classes = list((session.card or {}).get("classes") or [])  # names by class id, from the card
         self.spear_classes = ({i for i, c in enumerate(self.classes) if c == SPEAR_CLASS}
                               if SPEAR_CLASS in self.classes else None)  # None: every class is a spear
+
+    def use_view_width(self, view_width: int | None) -> None:
+        """The frame width the detector sees; at most the model's width: one letterboxed pass (None)."""
+        self.view_width = view_width if view_width and view_width > self.size else None
 
     @classmethod
     def open(cls, model: Path, provider: str = "cpu", threads: int = 2, require_card: bool = True,
