@@ -72,6 +72,13 @@ def test_train_detector_view_width_option_runs_and_refuses_bad_values(tmp_path):
     assert main(["train", "detector", "--data", str(sim / "yolo"), "--epochs", "1", "--out", str(out), "--size", "64",
                  "--batch", "2", "--max-steps", "2", "--view-width", "96", "--view-prob", "1"]) == 0
     assert (out / "last.pt").exists()
+    # the export writes the view it was trained for into the card, where the runtime takes it from
+    import json
+
+    assert main(["export", "detector", "--checkpoint", str(out / "last.pt"), "--out", str(tmp_path / "m"),
+                 "--calib", str(sim / "yolo"), "--calib-images", "2"]) == 0
+    card = json.loads((tmp_path / "m-int8.json").read_text())
+    assert card["view_width_px"] == 96 and card["input_size"] == 64
     with pytest.raises(SystemExit):
         main(["train", "detector", "--data", str(sim / "yolo"), "--epochs", "1", "--out", str(out),
               "--view-prob", "2"])
