@@ -200,9 +200,12 @@ def test_the_shipped_detector_fits_a_4_3_frame_into_256_rows_and_finds_the_same_
 
 def test_the_detector_benchmarks_run_the_shipped_free_height_model_at_its_frame_canvas():
     """`bench detect` (and its `--ops` profile) feed the shipped detector what the runtime feeds it:
-    a 640x480 frame in a 320 x 256 canvas (the profile once read the free height as a number)."""
+    at the card's view (480) a 640x480 frame is two 320 x 384 tiles; the single pass puts it in a
+    320 x 256 canvas (the profile once read the free height as a number)."""
     from ys3am_edge.bench import bench_detect, op_time_shares
 
-    assert bench_detect(DET, runs=2)["input"] == [1, 3, 256, 320]
+    tiled = bench_detect(DET, runs=2)
+    assert tiled["input"] == [1, 3, 384, 320] and tiled["tiles"] == 2 and tiled["view_width"] == 480
+    assert bench_detect(DET, runs=2, view_width=320)["input"] == [1, 3, 256, 320]
     shares = op_time_shares(DET, runs=2)
     assert shares and abs(sum(shares.values()) - 100.0) < 1.0
