@@ -79,11 +79,14 @@ class Track:
     lengths: list = field(default_factory=list)
     hits: int = 0  # consistent observations
     last_frame: int = 0
-    sent: bool = False
     at_least: float = 0.0  # the longest lower bound seen (tip out of view): the spear is at least this long
     cut_point: np.ndarray | None = None  # field frame: where its (last chosen) target's cut point was
     first_frame: int = 0
-    sent_frame: int = -1  # the tracker's frame count when it was sent
+    sent_frame: int = -1  # the tracker's frame count when it was sent (-1: not sent)
+
+    @property
+    def sent(self) -> bool:
+        return self.sent_frame >= 0
 
     def length_ok(self, length: float, tol: float, lower_bound: bool = False) -> bool:
         """A measured length agrees with the track's median; a lower bound (tip out of view) agrees
@@ -200,7 +203,7 @@ class FieldTracker:
     def mark_sent(self, track_id: int) -> None:
         for t in self.active:
             if t.track_id == track_id:
-                t.sent, t.sent_frame = True, self.frame
+                t.sent_frame = self.frame
                 self.active.remove(t)
                 self.sent.append(t)
                 del self.sent[: max(len(self.sent) - self.max_sent, 0)]
