@@ -111,11 +111,10 @@ def bench_geometry(frames: int = 20, seed: int = 2024, repeats: int = 3) -> dict
 def bench_detect(model, runs: int = 50, threads: int = 2, view_width: int | None = None) -> dict:
     """Detector time per frame (letterbox or tiles + ORT runs + decode) on a simulated 640x480 frame."""
     from ys3am_edge.perception.detector import Detector
-    from ys3am_edge.perception.operating import resolve_view_width
     from ys3am_edge.sim.render import render_frame
 
     det = Detector.open(model, threads=threads, require_card=False)
-    det.use_view_width(resolve_view_width(view_width, det.session.card, det.size)[0])  # as the runtime
+    det.use_configured_view(view_width)  # as the runtime
     rgb = render_frame(5, 0).color
     for _ in range(3):
         det(rgb)

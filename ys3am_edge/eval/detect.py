@@ -189,10 +189,8 @@ def run_detector(data: str, model: Path, conf: float = 0.5, threads: int = 2,
     ds = read_any(data)
     if not ds.samples:
         raise UserError(f"--data {data}: no images found")
-    from ys3am_edge.perception.operating import resolve_view_width
-
     det = Detector.open(model, threads=threads, conf=FLOOR, require_card=False)
-    det.use_view_width(resolve_view_width(view_width, det.session.card, det.size)[0])
+    det.use_configured_view(view_width)
     seg = Segmenter.open(segmenter, threads=threads, require_card=False) if segmenter else None
     run = DetectRun(ds, segmenter=seg, view_width=det.view_width or det.size)
     progress = Progress(len(ds.samples), "eval detect", "images")

@@ -39,6 +39,15 @@ class Detector:
         """The frame width the detector sees; at most the model's width: one letterboxed pass (None)."""
         self.view_width = view_width if view_width and view_width > self.size else None
 
+    def use_configured_view(self, value: int | None, where: str = "detector model card") -> str:
+        """The view as the runtime takes it: `value` (config or command line), else the card's
+        `view_width_px`, else one pass (perception/operating.py); returns where it came from."""
+        from ys3am_edge.perception.operating import resolve_view_width
+
+        width, source = resolve_view_width(value, self.session.card, self.size, where)
+        self.use_view_width(width)
+        return source
+
     @classmethod
     def open(cls, model: Path, provider: str = "cpu", threads: int = 2, require_card: bool = True,
              conf: float = 0.25, iou: float = 0.5, view_width: int | None = None) -> Detector:

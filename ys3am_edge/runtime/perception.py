@@ -47,13 +47,13 @@ class Perception:
         """Models from `[models]`; the detector's confidence is `m.confidence` when set, else the
         card's operating threshold, else CONFIDENCE_FALLBACK; its view width likewise
         `m.detector_view_width_px`, else the card's `view_width_px`, else one pass."""
-        from ys3am_edge.perception.operating import resolve, resolve_view_width
+        from ys3am_edge.perception.operating import resolve
 
         path = resolve_model(m.detector)
         det = Detector.open(path, m.provider, m.detector_threads, True, CONFIDENCE_FALLBACK, m.iou)
         where = f"detector model card {path.with_suffix('.json').name}"
         det.conf, source = resolve(m.confidence, det.session.card, CONFIDENCE_FALLBACK, where)
-        det.use_view_width(resolve_view_width(m.detector_view_width_px, det.session.card, det.size, where)[0])
+        det.use_configured_view(m.detector_view_width_px, where)
         seg = Segmenter.open(resolve_model(m.segmenter), m.provider, m.segmenter_threads, True)
         _check_roles(det, seg)
         p = cls(det, seg, m.max_spears)
