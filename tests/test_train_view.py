@@ -23,6 +23,7 @@ def _one_stalk(tmp_path):
 
 
 def test_view_canvas_gives_the_tiles_scale():
+    pytest.importorskip("torch", reason="torch (the `train` extra) is not installed")
     from ys3am_edge.perception.postprocess import Tiles
     from ys3am_edge.train.detector import view_canvas
 
