@@ -74,6 +74,23 @@ def test_an_accepted_spear_is_never_chosen_again_however_long_the_run():
         assert again.targets == [] and again.skipped == {"already_sent": 1}
 
 
+def test_a_spear_seen_too_short_does_not_become_ripe_when_its_mask_runs_into_something_taller():
+    from tests.spears import instance, spear
+
+    def run(short_frames):
+        sel = TargetSelector(SelectionRules(grade=Grade("processing", 0.14, 0.21, 0.008), confirm_frames=2),
+                             HandEye.from_config(HandEyeConfig()), Workspace())
+        for k in range(short_frames):  # an immature spear, its tip in view
+            assert sel.choose([instance(1, spear(length=0.11))], time.monotonic(), k).skipped == {
+                "too_short_to_harvest": 1}
+        # then its mask joins a taller stalk behind it: 28 cm, on the same base
+        return [sel.choose([instance(1, spear(length=0.28))], time.monotonic(), 10 + k) for k in range(3)]
+
+    assert run(0)[-1].targets  # without the earlier frames the joined mask would be cut
+    later = run(3)
+    assert all(c.targets == [] and c.skipped == {"inconsistent_length": 1} for c in later)
+
+
 def test_grades_are_the_papers_windows_and_a_set_value_wins():
     from ys3am_edge.config import HarvestConfig
 

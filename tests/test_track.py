@@ -152,3 +152,18 @@ def test_a_second_track_grown_beside_a_sent_one_on_the_same_spear_is_never_sent(
     t.mark_sent(states[1][0].track_id)
     b, state = t.update([obs(0.17, key=2, base=b_base, lean_deg=10)])[2]
     assert state == "confirmed" and not b.sent
+
+
+def test_a_neighbour_of_another_length_beyond_the_same_base_radius_starts_its_own_track():
+    """A short spear's track must not swallow a taller neighbour 22 mm away: beyond `sent_radius_m`
+    a disagreeing length is another spear; within it, the same spear measured wrong."""
+    t = FieldTracker(radius_m=0.03, k=2, length_tol_m=0.04, sent_radius_m=0.015)
+    t.update([obs(0.11)])
+    t.update([obs(0.11)])
+    tall = [t.update([obs(0.11, key=1), obs(0.28, key=2, base=(0.022, 0.0, 0.0))]) for _ in range(2)]
+    assert tall[0][2][1] == "not_confirmed" and tall[1][2][1] == "confirmed"
+    assert tall[1][2][0] is not tall[1][1][0]
+    assert t.update([obs(0.28, key=3, base=(0.008, 0.0, 0.0))])[3][1] == "inconsistent_length"
+    old = FieldTracker(radius_m=0.03, k=2, length_tol_m=0.04)  # no same-base radius: the old rule
+    old.update([obs(0.11)])
+    assert old.update([obs(0.28, key=2, base=(0.022, 0.0, 0.0))])[2][1] == "inconsistent_length"

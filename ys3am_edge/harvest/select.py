@@ -6,7 +6,10 @@ quality, the base on the soil, upright), the harvest grade (long enough; longer 
 window is still cut and marked over-ripe; thick enough at the base), a certain enough cut point,
 the arm's workspace, then the field-frame tracker (track.py): only a spear seen consistently in
 `confirm_frames` frames is a target, and a spear once sent is never sent again. Each stop is a
-`Reason`, counted in `Choice.skipped` by its value.
+`Reason`, counted in `Choice.skipped` by its value. A stem stopped only by the grade's length (a
+spear's shape, too short) still goes to the tracker, as length evidence: an immature spear's track
+then remembers its length, and a later frame whose mask runs into something taller behind it
+disagrees (`inconsistent_length`) instead of confirming a cut (docs/harvest.md, fourteenth session).
 
 A confirmed spear whose base the current view hides (its cut point stands on a base extrapolated
 to the soil) waits for a view that shows the base, or for `inferred_base_extra_frames` more
@@ -175,6 +178,10 @@ class TargetSelector:
         candidates, observations = {}, []
         for inst in instances:
             why = single_frame_reason(inst, soil_plane, gravity, r, frame_reason)
+            if why is Reason.TOO_SHORT_TO_HARVEST:
+                # a spear's shape, too short: what its track must remember, so that a later mask that
+                # runs into something taller does not make it ripe (inconsistent_length)
+                observations.append(self._observation(inst, rot_f, t_f))
             if why is not None:
                 skip(inst, why)
                 continue
@@ -183,10 +190,9 @@ class TargetSelector:
             if not self.workspace.contains(p):
                 skip(inst, Reason.OUT_OF_REACH)
                 continue
-            base_f = rot_f @ np.asarray(s.bottom_m) + t_f
-            axis_f = field_axis(s, rot_f)
-            candidates[inst.label] = (inst, p, axis_f)
-            observations.append(Observation(inst.label, base_f, axis_f, float(s.length_m), not s.tip_seen))
+            o = self._observation(inst, rot_f, t_f)
+            candidates[inst.label] = (inst, p, o.axis)
+            observations.append(o)
         states = self.tracker.update(observations)
         confirmed = []
         for label, (inst, p, axis_f) in candidates.items():
@@ -234,6 +240,12 @@ class TargetSelector:
             out.sort(key=lambda t: t.position_m[0])
         choice.targets = out
         return choice
+
+    @staticmethod
+    def _observation(inst: Instance, rot_f, t_f) -> Observation:
+        s = inst.stem
+        return Observation(inst.label, rot_f @ np.asarray(s.bottom_m) + t_f, field_axis(s, rot_f), float(s.length_m),
+                           not s.tip_seen)
 
     def _same_spear(self, confirmed) -> dict[int, int]:
         """Two instances of one spear in a frame (two boxes, two masks on it: both tracks confirmed

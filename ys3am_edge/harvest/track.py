@@ -4,8 +4,9 @@ The robot frame moves with the harvester; the spears do not. Each frame's stems 
 plausibility gates are placed in the field frame (`field_from_robot` from the harvester's
 odometry; without odometry the robot is taken as standing still) and associated with the tracks
 by base position (within `radius_m`; a sent track within `sent_radius_m`) and axis direction
-(within `axis_deg`), nearest first. A track is confirmed after `k` frames whose lengths agree
-(within `length_tol_m` of the track's median); a sent track is kept for the whole run (bounded at
+(within `axis_deg`), nearest first; beyond `sent_radius_m` only with a length that agrees (below).
+A track is confirmed after `k` frames whose lengths agree (within `length_tol_m` of the track's
+median); a sent track is kept for the whole run (bounded at
 `max_sent` tracks, far more than one run passes), so the same spear is never sent again, however
 long the run and whatever the time.
 
@@ -31,6 +32,11 @@ dropped: it gave back the neighbours won on seed 78 and guarded against no dupli
 known only by lower bounds (tip never in view) is at least its longest one long. A radius alone
 (15 mm, no length check) also let a poorly placed target's object, seen again farther out with the
 same length, be sent twice (docs/harvest.md).
+An active track takes an observation whose length disagrees only within `sent_radius_m` (the same
+base, measured wrong: `inconsistent_length`); farther out it is a neighbour and starts its own track.
+Before, a taller spear 15-30 mm from a short neighbour's track was swallowed by it, every frame
+inconsistent, and never confirmed (fourteenth session, once the too-short stems reached the tracker:
+4 true targets lost on the tuning seeds without this rule, none with it).
 Two tracks can grow side by side on one spear (two boxes on it in some frames). When one is sent,
 the other, nearer its own observations than the sent track, would confirm into a second cut; a track
 begun before a sending that the sent track's rule takes (its mean base, axis and length) is that
@@ -147,7 +153,7 @@ class FieldTracker:
                 if t.sent:
                     if self._sent_takes(t, o.base, o.axis, o.length, o.length_lower_bound):
                         pairs.append((d, i, j))
-                elif d <= self.radius_m and float(o.axis @ t.axis) >= self.cos_axis:
+                elif self._active_takes(t, d, o):
                     pairs.append((d, i, j))
         pairs.sort()
         used_o, used_t, out = set(), set(), {}
@@ -179,6 +185,16 @@ class FieldTracker:
             self.active.append(t)
             out[o.key] = (t, "confirmed" if t.hits >= self.k else "not_confirmed")
         return out
+
+    def _active_takes(self, t: Track, d: float, o: Observation) -> bool:
+        """An active track's rule: base within `radius_m` and axis within `axis_deg`, and beyond
+        `sent_radius_m` (a spear's own observations lie within 9-12 mm of its track) only with a
+        length that agrees. Nearer, a disagreeing length is the same spear measured wrong
+        (`inconsistent_length`); farther, it is a neighbour, and it starts its own track instead of
+        being lost to this one."""
+        if d > self.radius_m or float(o.axis @ t.axis) < self.cos_axis:
+            return False
+        return d <= self.sent_radius_m or t.length_ok(o.length, self.length_tol_m, o.length_lower_bound)
 
     def _sent_takes(self, t: Track, base: np.ndarray, axis: np.ndarray, length: float, lower_bound: bool) -> bool:
         """The sent-track rule: within `sent_radius_m` unless the length is off by more than twice the
