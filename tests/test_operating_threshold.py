@@ -97,6 +97,10 @@ def test_models_threshold_writes_the_card_and_eval_uses_it(tmp_path, capsys):
     ot = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     # per image: 0.875 TP, 0.625 TP, 0.375 FP -> best F1 (1.0) keeping the two hits
     assert ot["conf"] == 0.62 and ot["precision"] == 1.0 and ot["recall"] == 1.0 and ot["tp"] == 4
+    assert ot["view_width"] == 64  # no view_width_px in the card: one pass at the model's width
+    assert main(["models", "threshold", "--model", str(model), "--data", str(data), "--view-width", "128",
+                 "--json"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["view_width"] == 128
     assert "operating_threshold" not in json.loads(model.with_suffix(".json").read_text())  # no --write
 
     assert main(["models", "threshold", "--model", str(model), "--data", str(data), "--rule", "recall>=0.5",

@@ -128,6 +128,9 @@ def build_parser() -> argparse.ArgumentParser:
     mthr.add_argument("--iou", type=_float_in(0.05, 0.95), default=0.5, help="IoU for a match")
     mthr.add_argument("--write", action="store_true", help="write operating_threshold into the model card")
     mthr.add_argument("--json", action="store_true", help="print the operating_threshold object as JSON")
+    mthr.add_argument("--view-width", type=_int_in(32, 4096), help="the detector's view, as `eval detect`'s "
+                      "(default: the card's view_width_px, the view the runtime runs; 320: one pass); the "
+                      "card records it as operating_threshold.view_width")
 
     mreq = msub.add_parser("requantize", help="an int8 model with its weights narrowed to 7 bits (same calibration): "
                            "exact on CPUs without VNNI, where 8-bit weights saturate (needs the onnx package)")
@@ -765,14 +768,15 @@ def _cmd_models_threshold(args) -> int:
     parse_rule(args.rule)  # a bad rule fails before the detector runs
     if args.write:
         load_card(args.model, require=True)  # the card must exist and match the model before minutes of work
-    run = run_detector(args.data, args.model, conf=0.5)
+    run = run_detector(args.data, args.model, conf=0.5, view_width=args.view_width)
     scores, hits, n_gt = pooled(run.per_image(), args.iou)
-    ot = operating_threshold(scores, hits, n_gt, args.rule, args.iou, args.data, len(run.images))
+    ot = operating_threshold(scores, hits, n_gt, args.rule, args.iou, args.data, len(run.images), run.view_width)
     if args.json:
         print(json.dumps(ot))
     else:
         print(f"operating threshold conf {ot['conf']:g}: P {ot['precision']:.4f} R {ot['recall']:.4f} "
-              f"F1 {ot['f1']:.4f} (TP {ot['tp']} FP {ot['fp']} FN {ot['fn']}; {ot['rule']}; {ot['chosen_on']})")
+              f"F1 {ot['f1']:.4f} (TP {ot['tp']} FP {ot['fp']} FN {ot['fn']}; {ot['rule']}; {ot['chosen_on']}; "
+              f"view {run.view_width})")
     if args.write:
         write_into_card(args.model, ot)
         print(f"wrote operating_threshold into {card_path(args.model)}", file=sys.stderr if args.json else sys.stdout)
