@@ -89,7 +89,7 @@ def _short_value(score: float, below: float) -> float:
 
 
 def operating_threshold(scores: np.ndarray, hits: np.ndarray, n_gt: int, rule: str, iou: float,
-                        chosen_on: str, images: int, view_width: int | None = None) -> dict:
+                        chosen_on: str, images: int, view_width: int) -> dict:
     """The card's `operating_threshold` object for `rule` on the pooled detections of a dataset.
     `view_width`: the frame width the detector saw (the tiled view, or its input width for one
     pass): scores differ between views, so the card says which one the threshold was chosen at."""
@@ -100,7 +100,7 @@ def operating_threshold(scores: np.ndarray, hits: np.ndarray, n_gt: int, rule: s
             "chosen_on": f"{chosen_on} ({images} images, {n_gt} labelled instances)",
             "precision": round(at["precision"], 4), "recall": round(at["recall"], 4), "f1": round(at["f1"], 4),
             "tp": at["tp"], "fp": at["fp"], "fn": at["fn"], "date": dt.date.today().isoformat(),
-            **({"view_width": int(view_width)} if view_width else {})}
+            "view_width": int(view_width)}
 
 
 def write_into_card(model: Path, threshold: dict) -> Path:

@@ -6,9 +6,8 @@ odometry; without odometry the robot is taken as standing still) and associated 
 by base position (within `radius_m`; a sent track within `sent_radius_m`) and axis direction
 (within `axis_deg`), nearest first; beyond `sent_radius_m` only with a length that agrees (below).
 A track is confirmed after `k` frames whose lengths agree (within `length_tol_m` of the track's
-median); a sent track is kept for the whole run (bounded at
-`max_sent` tracks, far more than one run passes), so the same spear is never sent again, however
-long the run and whatever the time.
+median); a sent track is kept for the whole run (bounded at `max_sent` tracks, far more than one
+run passes), so the same spear is never sent again, however long the run and whatever the time.
 
 Why a sent track has its own, smaller radius (`sent_radius_m`) and a length check beyond it: a spear
 that was cut is gone, so what shows up near its track later can be a neighbour from the same crown.
