@@ -128,7 +128,8 @@ def test_the_view_width_comes_from_the_config_else_the_card_else_one_pass(tmp_pa
 
 
 @pytest.mark.parametrize("cmd", [["eval", "detect", "--data", "x", "--view-width", "0"],
-                                 ["bench", "detect", "--model", "m.onnx", "--view-width", "wide"]])
+                                 ["bench", "detect", "--model", "m.onnx", "--view-width", "wide"],
+                                 ["models", "threshold", "--model", "m.onnx", "--data", "x", "--view-width", "5"]])
 def test_a_bad_view_width_on_the_command_line_is_one_line(cmd):
     r = subprocess.run([sys.executable, "-m", "ys3am_edge", *cmd], capture_output=True, text=True)
     last = r.stderr.strip().splitlines()[-1]  # argparse: the usage line, then the error naming the option
