@@ -229,9 +229,15 @@ def build_parser() -> argparse.ArgumentParser:
                     "default: the model card's view_width_px, as the runtime, else one letterboxed pass "
                     "(320: one pass)")
     es = esub.add_parser("segment", help="the segmenter alone: labelled boxes as prompts, mask IoU against "
-                         "the polygons")
-    es.add_argument("--data", required=True, help="DIR[,DIR...] or COCO JSON")
+                         "the polygons (--data), or on the harvester's simulated drives what the loop reads "
+                         "from each mask, base, tip and width, and how much it jumps between frames (--sequences)")
+    which_set = es.add_mutually_exclusive_group(required=True)
+    which_set.add_argument("--data", help="DIR[,DIR...] or COCO JSON")
+    which_set.add_argument("--sequences", metavar="SEED[:N],...", help="simulated drives (N sequences of each "
+                           "seed, default 1), each spear's true box as the prompt, e.g. 5050:4,6060:4")
+    es.add_argument("--frames", type=_int_in(1, 1000), default=40, help="frames per sequence (default 40)")
     es.add_argument("--model", type=Path, default=Path("models/ys3am-seg5-lite0-64-int8.onnx"))
+    es.add_argument("--config", help="config TOML (the simulator's settings for --sequences)")
     es.add_argument("--json", action="store_true")
     erv = esub.add_parser("review", help="contact sheets of the false positives in a false-positives.json, "
                           "numbered, to set their verdicts by eye")
@@ -361,6 +367,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "'fit': a free axis, each frame letterboxed into the least multiple of 32 that holds it "
                     "(320 x 256 holds a 4:3 frame at the scale of 320 x 320 with a fifth fewer pixels; a square "
                     "photo still gets 320 x 320)")
+    xd.add_argument("--free-width", action="store_true", help="with --height fit: the input width a free axis "
+                    "too, so the runtime runs the whole view (the card's view_width_px, e.g. 480) in one pass "
+                    "instead of overlapping tiles of --size (fewer pixels, no box cut by a tile edge)")
     xs = xsub.add_parser("segmenter")
     xs.add_argument("--checkpoint", type=Path, required=True)
     xs.add_argument("--out", type=Path, required=True, help="file stem, e.g. models/ys3am-seg5-lite0-64")
@@ -611,7 +620,7 @@ def _cmd_export(args) -> int:
         fp32, int8 = export_segmenter_models(args.checkpoint, args.out, args.calib, args.calib_crops, args.data_note)
     else:
         fp32, int8 = export_detector_models(args.checkpoint, args.out, args.calib, args.calib_images, args.size,
-                                            args.data_note, height=args.height)
+                                            args.data_note, height=args.height, free_width=args.free_width)
     print(f"wrote {fp32} and {int8} with their model cards")
     return 0
 
@@ -652,6 +661,30 @@ def _cmd_eval(args) -> int:
 
         for p in review_sheets(args.fps, args.data, args.out):
             print(p)
+        return 0
+    if args.eval_command == "segment" and args.sequences is not None:
+        from ys3am_edge.eval.harvest import parse_seeds
+        from ys3am_edge.eval.segment_sequence import eval_segment_sequences
+
+        try:
+            seeds = parse_seeds(args.sequences, 1)
+        except ValueError as err:
+            raise UserError(f"eval segment --sequences: {err}") from None
+        if not args.model.is_file():
+            raise UserError(f"eval segment --model {args.model}: no such file")
+        res = eval_segment_sequences(args.model, seeds, args.frames, cfg=load_config(args.config))
+        if args.json:
+            print(json.dumps(res))
+        else:
+            j = res["jumps"]
+            print(f"{res['spear_frames']} spear-frames of {res['spears']} spears: mask mIoU {res['mask_miou']:.4f}; "
+                  f"base short p50/p90 {res['base_short_px']['p50']}/{res['base_short_px']['p90']} px "
+                  f"({100 * res['base_short_over_5px']:.1f} % over 5 px), tip short p50/p90 "
+                  f"{res['tip_short_px']['p50']}/{res['tip_short_px']['p90']} px, width ratio p10/p50/p90 "
+                  f"{res['width_ratio']['p10']}/{res['width_ratio']['p50']}/{res['width_ratio']['p90']}; "
+                  f"frame-to-frame jumps p50/p90: base {j['base_short_px']['p50']}/{j['base_short_px']['p90']} px, "
+                  f"tip {j['tip_short_px']['p50']}/{j['tip_short_px']['p90']} px, width ratio "
+                  f"{j['width_ratio']['p50']}/{j['width_ratio']['p90']}")
         return 0
     if args.eval_command == "segment":
         from ys3am_edge.eval.segment import eval_segment
