@@ -67,6 +67,24 @@ def test_train_export_quantize_run_eval(tmp_path, capsys):
     assert fit.input_shape_for((480, 640)) == (1, 3, 96, 128) and fit.input_shape_for((500, 500)) == (1, 3, 128, 128)
     assert isinstance(fit(np.zeros((480, 640, 3), np.uint8)), list) and isinstance(fit(np.zeros((64, 64, 3),
                                                                                               np.uint8)), list)
+    # a free width too: a view wider than the training size runs in one pass, not on tiles
+    assert main(["export", "detector", "--checkpoint", str(out / "best.pt"), "--out", str(tmp_path / "models" / "fw"),
+                 "--calib", str(sim / "yolo"), "--calib-images", "4", "--height", "fit", "--free-width"]) == 0
+    open_session(tmp_path / "models" / "fw-int8.onnx", role="detector")
+    assert json.loads((tmp_path / "models" / "fw-int8.json").read_text())["input_hw"] == ["fit", "fit"]
+    fw = Detector.open(tmp_path / "models" / "fw-fp32.onnx", view_width=128)
+    assert fw.free_width and fw.size == 64 and fw.view_width == 128
+    assert fw.input_shape_for((480, 640)) == (1, 3, 96, 128) and fw.tiles_for((480, 640)).origins == ((0, 0),)
+    rgb = (np.random.default_rng(1).random((480, 640, 3)) * 255).astype(np.uint8)
+    fw_one = Detector.open(tmp_path / "models" / "fw-fp32.onnx")  # no view: the training width, one pass
+    fit_fp32 = Detector.open(tmp_path / "models" / "tiny-fp32.onnx")
+    assert fw_one.input_shape_for((480, 640)) == (1, 3, 64, 64) == fit_fp32.input_shape_for((480, 640))
+    a, b = fw_one.detect_all(rgb), fit_fp32.detect_all(rgb)
+    assert [round(d.score, 4) for d in a] == [round(d.score, 4) for d in b]
+    assert isinstance(fw(rgb), list) and isinstance(Detector.open(tmp_path / "models" / "fw-int8.onnx",
+                                                                  view_width=128)(rgb), list)
+    assert main(["export", "detector", "--checkpoint", str(out / "best.pt"), "--out", str(tmp_path / "models" / "bad"),
+                 "--calib", str(sim / "yolo"), "--free-width"]) == 2
     assert main(["export", "detector", "--checkpoint", str(out / "best.pt"), "--out", str(tmp_path / "models" / "bad"),
                  "--calib", str(sim / "yolo"), "--height", "100"]) == 2
     with pytest.raises(SystemExit) as bad:  # neither a number nor "fit": argparse's own error, status 2

@@ -269,7 +269,8 @@ class ModelsConfig:
     detector_view_width_px: int | None = _f(
         None, "the frame is scaled to this width for the detector; above the model's input width (320) it is "
         "covered by overlapping tiles of the model's size (480: two tiles, spears 1.5x larger on the input, "
-        "about 3x the detector time; docs/perception-field.md sections 28 and 30)", range=(32, 4096),
+        "about 3x the detector time; docs/perception-field.md sections 28 and 30); a free-width model "
+        "(export detector --free-width) runs it in one pass (section 33)", range=(32, 4096),
         unset="the detector model card's view_width_px (the view it was trained for), else the model's input "
         "width (one letterboxed pass)")
     max_spears: int = _f(20, "at most this many detections (highest scores) go on to segmentation",

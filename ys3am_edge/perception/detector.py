@@ -22,10 +22,15 @@ SPEAR_CLASS = "asparagus_spear"
 class Detector:
     def __init__(self, session: Session, conf: float = 0.25, iou: float = 0.5, view_width: int | None = None):
         self.session = session
-        self.size = int(session.input_shape[-1])  # input width
+        graph_hw = session.sess.get_inputs()[0].shape[-2:]
+        # A free width (`export detector --free-width`): the whole view runs in one pass, its width the
+        # view's; `size` is then the width the model was trained at (the card's input_size).
+        self.free_width = not isinstance(graph_hw[1], int)
+        card_size = (session.card or {}).get("input_size")
+        self.size = (int(card_size) if isinstance(card_size, int) else 320) if self.free_width else int(graph_hw[1])
         # Input height: the width for square models; None where the graph's height is a free axis, and
         # each frame is letterboxed into the least multiple of 32 that holds it (`fit_height`).
-        free = not isinstance(session.sess.get_inputs()[0].shape[-2], int)
+        free = not isinstance(graph_hw[0], int)
         self.height = None if free else int(session.input_shape[-2])
         self.conf = conf
         self.iou = iou
@@ -61,8 +66,10 @@ class Detector:
         return 1, 3, self.height or fit_height(hw, self.size), self.size
 
     def tiles_for(self, hw: tuple[int, int]) -> Tiles:
-        """How a frame of `hw` is tiled (only meaningful with `view_width`)."""
-        return Tiles.plan(hw, self.view_width or self.size, self.size, self.height)
+        """How a frame of `hw` is tiled (only meaningful with `view_width`): tiles of the model's
+        width, or for a free-width model one tile as wide as the view (one pass, no tile edges)."""
+        view = self.view_width or self.size
+        return Tiles.plan(hw, view, view if self.free_width else self.size, self.height)
 
     def __call__(self, rgb: np.ndarray) -> list[Detection]:
         """The spears in an RGB frame, in image pixels."""

@@ -73,12 +73,16 @@ def write_card(model_path: Path, **fields) -> dict:
 
 
 def export_onnx(model: torch.nn.Module, size: int, out: Path, int8_friendly: bool = True,
-                height: int | str | None = None) -> Path:
+                height: int | str | None = None, free_width: bool = False) -> Path:
     """ONNX of the re-parameterized model; with `int8_friendly` HardSwish is written as
     x * clip(x + 3, 0, 6) / 6 (same function) so its int8 copy has no float island. `height`
     "fit": the input height is a free axis (the runtime letterboxes each frame into the least
-    multiple of 32 that holds it: 256 for a 4:3 camera at 320 wide, 320 for a square photo)."""
+    multiple of 32 that holds it: 256 for a 4:3 camera at 320 wide, 320 for a square photo).
+    `free_width` (with height "fit"): the width is free too, so a view wider than the training size
+    runs in one pass instead of overlapping tiles (the anchor grid is built from the input's shape)."""
     fit = height == FIT
+    if free_width and not fit:
+        raise ValueError("export_onnx: free_width needs height 'fit'")
     if fit:
         height = None
     import copy
@@ -93,7 +97,8 @@ def export_onnx(model: torch.nn.Module, size: int, out: Path, int8_friendly: boo
     out.parent.mkdir(parents=True, exist_ok=True)
     torch.onnx.export(head, (x,), str(out), input_names=["images"], output_names=["output0"], opset_version=17,
                       dynamo=False,
-                      dynamic_axes={"images": {2: "height"}, "output0": {2: "anchors"}} if fit else None)
+                      dynamic_axes=({"images": {2: "height", **({3: "width"} if free_width else {})},
+                                     "output0": {2: "anchors"}} if fit else None))
     return out
 
 
@@ -222,28 +227,36 @@ def _training_report(checkpoint: Path) -> dict:
 
 
 def export_detector_models(checkpoint: Path, out: str, calib: str, calib_images: int, size: int | None = None,
-                           data_note: str | None = None, height: int | str | None = None) -> tuple[Path, Path]:
+                           data_note: str | None = None, height: int | str | None = None,
+                           free_width: bool = False) -> tuple[Path, Path]:
     """`OUT-fp32.onnx` and `OUT-int8.onnx` of a detector checkpoint, each with its model card.
     `size` is the input width (default: the training size), `height` its height (default: square;
     "fit": each frame's own, see `export_onnx`); the network is fully convolutional, so a 4:3
-    camera needs no square canvas."""
+    camera needs no square canvas. `free_width` (with height "fit"): the width is free as well and
+    the runtime runs the card's view in one pass; int8 is then calibrated at that view's width."""
     from ys3am_edge.errors import UserError
 
     model, cfg = load_checkpoint(checkpoint)
     size = size or cfg["size"]
     if size % 32 or (isinstance(height, int) and height % 32):
         raise UserError(f"export: --size {size} and --height {height} must be multiples of 32")
+    if free_width and height != FIT:
+        raise UserError("export: --free-width needs --height fit (a free width with a fixed height would "
+                        "letterbox a 4:3 frame into the wrong shape)")
+    view = int(cfg.get("view_width") or 0)
     fp32, int8 = Path(f"{out}-fp32.onnx"), Path(f"{out}-int8.onnx")
     # fp32 keeps HardSwish as one op (ORT fuses it into the convolution); the int8 copy is quantized
     # from the same weights written as x * clip(x + 3, 0, 6) / 6, which stays int8 end to end.
-    export_onnx(model, size, fp32, int8_friendly=False, height=height)
+    export_onnx(model, size, fp32, int8_friendly=False, height=height, free_width=free_width)
     imgs = calibration_images(calib, calib_images)
-    _int8_from_decomposed(out, lambda p: export_onnx(model, size, p, int8_friendly=True, height=height),
-                          lambda p: quantize_int8(p, int8, imgs, size, height))
+    calib_width = max(size, view) if free_width else size
+    _int8_from_decomposed(out, lambda p: export_onnx(model, size, p, int8_friendly=True, height=height,
+                                                     free_width=free_width),
+                          lambda p: quantize_int8(p, int8, imgs, calib_width, height))
     arch = cfg.get("arch", "lite")
     common = {"model": (f"YS3AM-Lite0 detector (EfficientNet-Lite0 backbone, {cfg.get('act', 'hardswish')} neck)"
                         if arch == "lite0" else f"YS3AM-lite detector ({cfg.get('act', 'hardswish')})"),
-              "input_size": size, **({"input_hw": [height, size]} if height else {}),
+              "input_size": size, **({"input_hw": [height, FIT if free_width else size]} if height else {}),
               # trained for a tiled view (`train detector --view-width`): the runtime's default view
               **({"view_width_px": int(cfg["view_width"])} if int(cfg.get("view_width") or 0) > size else {}),
               "classes": list(CLASSES[:num_classes(cfg)]), "contract": CONTRACT,
