@@ -103,6 +103,21 @@ def test_the_summary_counts_duplicates_and_false_cuts():
         "verified_cut": 1, "verified_nothing_cut": 1, "not_verified_cut": 1, "not_verified_nothing_cut": 2}
 
 
+def test_the_rates_carry_their_95_percent_sampling_interval():
+    from ys3am_edge.eval.harvest import wilson_interval
+
+    lo, hi = wilson_interval(205, 243)  # the tuning set's recall: 84.4 %, about +-4.5 points
+    assert lo < 205 / 243 < hi and 0.08 < hi - lo < 0.10
+    assert wilson_interval(0, 50)[0] == 0.0 and wilson_interval(50, 50)[1] == 1.0
+    assert wilson_interval(0, 0) is None
+    wide, narrow = wilson_interval(8, 10), wilson_interval(800, 1000)
+    assert wide[1] - wide[0] > 5 * (narrow[1] - narrow[0])  # ten targets say little
+    rows = [{"sequence": 0, "spear_id": 1, "kind": "true", "error_m": 0.002},
+            {"sequence": 0, "spear_id": None, "kind": "not_a_spear", "error_m": None}]
+    s = summarise(rows, [{1, 2}], 1, 20)
+    assert s["false_cut_rate_ci95"] == wilson_interval(1, 2) and s["harvest_recall_ci95"] == wilson_interval(1, 2)
+
+
 def test_each_missed_spear_is_put_on_the_stage_that_lost_it():
     seen = {1: {"target": 2}, 2: {"radius_out_of_range": 3, "too_few_depth": 1}, 3: {"not_confirmed": 2,
             "low_score": 5}, 5: {"target": 1}, 7: {"target": 2, "not_confirmed": 1}}

@@ -68,3 +68,25 @@ def test_the_cli_wants_one_of_data_or_sequences():
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 2
     assert len(out.stderr.strip().splitlines()) == 1
+
+
+def test_detections_are_matched_to_spears_by_score_each_spear_once():
+    from ys3am_edge.eval.segment_sequence import match_boxes
+
+    truth = np.array([[0, 0, 10, 40], [30, 0, 40, 40]], float)
+    dets = np.array([[0, 0, 10, 38], [1, 0, 11, 40], [30, 10, 40, 40], [60, 0, 70, 40]], float)
+    # the surer of the two boxes on the first spear takes it; the other finds no free spear
+    assert match_boxes(dets, np.array([0.6, 0.9, 0.8, 0.7]), truth) == {1: 0, 2: 1}
+    assert match_boxes(dets[:0], np.zeros(0), truth) == {}
+
+
+def test_with_detected_boxes_the_cli_says_what_share_of_the_spears_had_one():
+    out = subprocess.run([sys.executable, "-m", "ys3am_edge", "eval", "segment", "--model", str(SEG),
+                          "--sequences", "5050:1", "--frames", "3", "--detected-boxes", "--json"],
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    res = json.loads(out.stdout)
+    assert res["boxes"] == "detected" and 0.0 < res["boxes_matched"] <= 1.0 and res["spear_frames"] > 0
+    bad = subprocess.run([sys.executable, "-m", "ys3am_edge", "eval", "segment", "--model", str(SEG), "--data",
+                          "x", "--detected-boxes"], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1

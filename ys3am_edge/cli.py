@@ -236,6 +236,9 @@ def build_parser() -> argparse.ArgumentParser:
     which_set.add_argument("--sequences", metavar="SEED[:N],...", help="simulated drives (N sequences of each "
                            "seed, default 1), each spear's true box as the prompt, e.g. 5050:4,6060:4")
     es.add_argument("--frames", type=_int_in(1, 1000), default=40, help="frames per sequence (default 40)")
+    es.add_argument("--detected-boxes", action="store_true", help="with --sequences: the configured detector's "
+                    "boxes (its card's threshold and view) as the prompts, each read against the spear it matches "
+                    "at IoU 0.5, instead of the true boxes")
     es.add_argument("--model", type=Path, default=Path("models/ys3am-seg5-lite0-64-int8.onnx"))
     es.add_argument("--config", help="config TOML (the simulator's settings for --sequences)")
     es.add_argument("--json", action="store_true")
@@ -662,6 +665,8 @@ def _cmd_eval(args) -> int:
         for p in review_sheets(args.fps, args.data, args.out):
             print(p)
         return 0
+    if args.eval_command == "segment" and args.detected_boxes and args.sequences is None:
+        raise UserError("eval segment: --detected-boxes needs --sequences (the simulator's truth)")
     if args.eval_command == "segment" and args.sequences is not None:
         from ys3am_edge.eval.harvest import parse_seeds
         from ys3am_edge.eval.segment_sequence import eval_segment_sequences
@@ -672,12 +677,16 @@ def _cmd_eval(args) -> int:
             raise UserError(f"eval segment --sequences: {err}") from None
         if not args.model.is_file():
             raise UserError(f"eval segment --model {args.model}: no such file")
-        res = eval_segment_sequences(args.model, seeds, args.frames, cfg=load_config(args.config))
+        res = eval_segment_sequences(args.model, seeds, args.frames, cfg=load_config(args.config),
+                                     detected_boxes=args.detected_boxes)
         if args.json:
             print(json.dumps(res))
         else:
             j = res["jumps"]
-            print(f"{res['spear_frames']} spear-frames of {res['spears']} spears: mask mIoU {res['mask_miou']:.4f}; "
+            boxes = (f"detected boxes ({100 * res['boxes_matched']:.1f} % of the visible spears matched)"
+                     if args.detected_boxes else "true boxes")
+            print(f"{boxes}: {res['spear_frames']} spear-frames of {res['spears']} spears: mask mIoU "
+                  f"{res['mask_miou']:.4f}; "
                   f"base short p50/p90 {res['base_short_px']['p50']}/{res['base_short_px']['p90']} px "
                   f"({100 * res['base_short_over_5px']:.1f} % over 5 px), tip short p50/p90 "
                   f"{res['tip_short_px']['p50']}/{res['tip_short_px']['p90']} px, width ratio p10/p50/p90 "

@@ -107,6 +107,19 @@ def score_target(p, spears: list[TruthSpear], min_length_m: float, true_tol_m: f
     return Verdict("immature" if s.length_m < min_length_m else "wrong_spear", s.spear_id, d_cut[s.spear_id])
 
 
+def wilson_interval(k: int, n: int, z: float = 1.96) -> list[float] | None:
+    """95 % Wilson score interval of a share k / n (None for n = 0): how far the rate could move
+    from sampling alone. On 243 spears a recall near 84 % spans about +-4.5 points, so smaller
+    differences between two configurations say little (docs/perception-field.md §33)."""
+    if n <= 0:
+        return None
+    p = k / n
+    d = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / d
+    half = z * math.sqrt(p * (1.0 - p) / n + z * z / (4 * n * n)) / d
+    return [round(max(0.0, centre - half), 4), round(min(1.0, centre + half), 4)]
+
+
 def summarise(targets: list[dict], harvestable: list[set] | dict, sequences: int, frames: int,
               verified: int = 0, not_verified: int = 0) -> dict:
     """The figures from the scored targets of all sequences. `targets`: dicts with `sequence`,
@@ -161,6 +174,7 @@ def summarise(targets: list[dict], harvestable: list[set] | dict, sequences: int
             "duplicates_after_missed_cut": retries, "false_on_mother_stalks": on_stalks,
             "false_cut_rate": round(false_cuts / n, 4) if n else 0.0,
             "harvest_recall": round(hit / n_harv, 4) if n_harv else None,
+            "false_cut_rate_ci95": wilson_interval(false_cuts, n), "harvest_recall_ci95": wilson_interval(hit, n_harv),
             "cut_error_mm": {"p50": pct(errors, 50), "p95": pct(errors, 95)},
             "cut_error_true_mm": {"p50": pct(errors_true, 50), "p95": pct(errors_true, 95)},
             "true_targets_not_harvestable": len(true_spears) - hit,
@@ -645,8 +659,8 @@ def write_report(out: Path, res: dict, detail: dict, command: str) -> list[Path]
     lines.append(f"| duplicates after a missed cut (of the duplicates: the earlier targets on that spear were all off "
                  f"its cut point) | {res.get('duplicates_after_missed_cut', 0)} |")
     lines.append(f"| false targets on a mother stalk (of any kind above) | {res.get('false_on_mother_stalks', 0)} |")
-    lines += [f"| false_cut_rate | {fmt(res['false_cut_rate'])} |",
-              f"| harvest_recall | {fmt(res['harvest_recall'])} |",
+    lines += [f"| false_cut_rate | {fmt(res['false_cut_rate'])}{_ci(res.get('false_cut_rate_ci95'))} |",
+              f"| harvest_recall | {fmt(res['harvest_recall'])}{_ci(res.get('harvest_recall_ci95'))} |",
               f"| cut error p50 / p95 (mm), targets on a spear | {res['cut_error_mm']['p50']} / "
               f"{res['cut_error_mm']['p95']} |",
               f"| cut error p50 / p95 (mm), true targets | {res['cut_error_true_mm']['p50']} / "
@@ -719,14 +733,19 @@ def _target_table(targets: list[dict]) -> list[str]:
     return lines if targets else lines[:3] + ["None."]
 
 
+def _ci(ci) -> str:
+    return "" if not ci else f" (95 % {ci[0]:.1%}-{ci[1]:.1%})"
+
+
 def text_summary(res: dict) -> str:
     ce = res["cut_error_mm"]
     text = (f"{res['sequences']} sequences, {res['frames']} frames ({res['masks']} masks, grade {res['grade']}): "
             f"{res['harvestable']} harvestable spears, {res['targets']} targets: {res['true_targets']} true, "
             f"{res['wrong_spear']} wrong_spear, {res['immature']} immature, {res['not_a_spear']} not_a_spear, "
             f"{res['duplicates']} duplicates ({res.get('duplicates_after_missed_cut', 0)} after a missed cut); "
-            f"false_cut_rate {res['false_cut_rate']:.2%}, harvest_recall "
-            f"{'n/a' if res['harvest_recall'] is None else format(res['harvest_recall'], '.2%')}, cut error p50 "
+            f"false_cut_rate {res['false_cut_rate']:.2%}{_ci(res.get('false_cut_rate_ci95'))}, harvest_recall "
+            f"{'n/a' if res['harvest_recall'] is None else format(res['harvest_recall'], '.2%')}"
+            f"{_ci(res.get('harvest_recall_ci95'))}, cut error p50 "
             f"{ce['p50']} / p95 {ce['p95']} mm; cuts verified {res['verified']}, not verified {res['not_verified']}")
     for p in res.get("per_seed", ()):
         text += (f"\n  seed {p['seed']} ({p['sequences']} sequences): {p['targets']} targets, "

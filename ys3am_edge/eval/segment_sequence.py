@@ -5,7 +5,9 @@ better by IoU made more false cuts and duplicates. The loop does not read a mask
 its lowest rows (where the base is modelled, then checked against the soil), its top rows (the
 length, then the grade) and its width (the section radii, then the radius gates), frame after
 frame for each spear's track. This figure measures those three against the simulator's truth mask,
-on sequence frames with each spear's true box as the prompt (the detector stays out of it):
+on sequence frames with each spear's true box as the prompt (the detector stays out of it), or
+with the configured detector's boxes matched to the spears (`--detected-boxes`: how the segmenter
+answers the boxes the loop gives it):
 
 - `base_short_px`: true lowest row minus the mask's lowest row (> 0: the mask stops above the base);
 - `tip_short_px`: the mask's top row minus the true top row (> 0: the mask starts below the tip);
@@ -89,11 +91,36 @@ def summarise_readings(per_spear: dict[tuple, list[tuple[int, MaskReading]]]) ->
     }
 
 
+def match_boxes(det_boxes: np.ndarray, scores: np.ndarray, true_boxes: np.ndarray, min_iou: float = 0.5
+                ) -> dict[int, int]:
+    """Detection index -> truth index, greedily by score, each truth at most once, box IoU at least
+    `min_iou` (as `eval detect` counts a true positive)."""
+    from ys3am_edge.eval.detect import iou_matrix
+
+    if len(det_boxes) == 0 or len(true_boxes) == 0:
+        return {}
+    iou = iou_matrix(np.asarray(det_boxes, float), np.asarray(true_boxes, float))
+    out: dict[int, int] = {}
+    taken: set[int] = set()
+    for i in np.argsort(-np.asarray(scores, float), kind="stable"):
+        for j in np.argsort(-iou[i], kind="stable"):
+            if iou[i, j] < min_iou:
+                break
+            if int(j) not in taken:
+                out[int(i)] = int(j)
+                taken.add(int(j))
+                break
+    return out
+
+
 def eval_segment_sequences(model, seeds: list[tuple[int, int]], frames: int = 40, speed_mps: float = 0.2,
-                           cfg=None, threads: int = 2) -> dict:
+                           cfg=None, threads: int = 2, detected_boxes: bool = False) -> dict:
     """Render each drive (`seeds`: (seed, sequences)), segment every spear the labelling policy
     counts as visible from its true box (the frame's other true boxes its neighbours), read each
-    mask against the truth. The harvest loop's frames: `eval harvest` renders the same ones."""
+    mask against the truth. The harvest loop's frames: `eval harvest` renders the same ones.
+    `detected_boxes`: the configured detector's boxes instead, at its operating threshold and view,
+    all of them each other's neighbours as in the loop; each read against the spear it matches
+    (IoU >= 0.5), and `boxes_matched` says what share of the visible spears had one."""
     from ys3am_edge.config import Config
     from ys3am_edge.perception.segmenter import Segmenter
     from ys3am_edge.sim.render import RenderSettings
@@ -101,6 +128,12 @@ def eval_segment_sequences(model, seeds: list[tuple[int, int]], frames: int = 40
 
     cfg = cfg or Config()
     seg = Segmenter.open(model, threads=threads, require_card=False)
+    perception = None
+    if detected_boxes:
+        from ys3am_edge.runtime.perception import Perception
+
+        perception = Perception.from_config(cfg.models)
+    visible = matched = 0
     seq = SequenceSettings(count=frames, speed_mps=speed_mps, fps=cfg.camera.fps)
     settings = RenderSettings(weather=cfg.sim.weather, resolution=cfg.camera.resolution,
                               cut_height_m=cfg.harvest.cut_height_m, augment=tuple(cfg.sim.augment),
@@ -125,10 +158,22 @@ def eval_segment_sequences(model, seeds: list[tuple[int, int]], frames: int = 40
                     boxes.append((us.min(), vs.min(), us.max() + 1, vs.max() + 1))
                 if not boxes:
                     continue
-                masks = seg(f.color, np.array(boxes, np.float32))
-                for (i, t), m in zip(truths, masks):
+                visible += len(boxes)
+                if perception is None:
+                    pairs = list(zip(truths, seg(f.color, np.array(boxes, np.float32))))
+                else:
+                    dets = perception.detect(f.color)
+                    det_boxes = np.array([d.box_xyxy for d in dets], np.float32).reshape(-1, 4)
+                    hit = match_boxes(det_boxes, np.array([d.score for d in dets]), np.array(boxes, float))
+                    masks = seg(f.color, det_boxes) if len(dets) else []
+                    pairs = [(truths[j], masks[i]) for i, j in sorted(hit.items())]
+                    matched += len(hit)
+                for (i, t), m in pairs:
                     r = read_mask(m, t)
                     if r is not None:
                         per_spear.setdefault((seed, q, i), []).append((k, r))
     return {"model": str(model), "seeds": ",".join(f"{s}:{n}" for s, n in seeds), "frames_per_sequence": frames,
+            "boxes": "detected" if detected_boxes else "true",
+            **({"detector": str(cfg.models.detector), "boxes_matched": round(matched / max(visible, 1), 4)}
+               if detected_boxes else {}),
             **summarise_readings(per_spear)}
