@@ -247,3 +247,38 @@ def test_segmenter_refuses_a_crop_the_unet_cannot_halve_twice(tmp_path, capsys):
                  str(tmp_path / "r"), "--crop", "50"]) == 2
     assert "--crop 50 must be a multiple of 4" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()  # refused before anything is written
+
+
+def test_base_cut_raises_the_training_box_bottom_but_the_target_keeps_the_whole_spear(tmp_path):
+    """`train segmenter --base-cut`: the prompt box stops above the base, as the detector's boxes
+    often do, and the target mask still reaches the base inside the crop."""
+    import random
+    from types import SimpleNamespace
+
+    import cv2
+
+    from ys3am_edge.train.segmenter import _instances
+
+    img = np.zeros((200, 200, 3), np.uint8)
+    img[40:160, 95:105] = 200
+    path = tmp_path / "spear.png"
+    cv2.imwrite(str(path), img)
+    inst = SimpleNamespace(box=np.array([95, 40, 105, 160]) / 200.0,
+                           polygon=np.array([[95, 40], [105, 40], [105, 160], [95, 160]], float) / 200.0)
+    sample = SimpleNamespace(image=path, instances=[inst])
+
+    def bottoms(base_cut):
+        rows = []
+        for seed in range(20):
+            x, y = next(_instances([sample], random.Random(seed), 0.0, {}, 32, False, 0.15, base_cut))
+            box_rows = np.nonzero(x[3].any(axis=1))[0]
+            mask_rows = np.nonzero(y[0].any(axis=1))[0]
+            rows.append((box_rows[-1], mask_rows[-1]))
+        return rows
+
+    plain = bottoms(0.0)
+    assert all(b == m for b, m in plain)  # no jitter, no cut: the box ends where the spear does
+    cut = bottoms(0.3)
+    # the box ends above the spear's last row in the crop: the target goes on past it (to the base,
+    # or to the crop's edge where the cut is larger than the crop margin)
+    assert all(b <= m for b, m in cut) and sum(b < m - 1 for b, m in cut) >= 10

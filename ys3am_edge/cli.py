@@ -351,6 +351,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="each box edge moved by up to this fraction of its side (a detector's box error)")
     ts.add_argument("--margin", dest="crop_margin", type=_float_in(0.0, 1.0), default=0.15,
                     help="grow each box by this fraction of its side before cropping (written to the card)")
+    ts.add_argument("--base-cut", type=_float_in(0.0, 0.5), default=0.0,
+                    help="also raise each box's bottom edge by up to this fraction of its height, so the mask "
+                    "learns to follow the spear past a box that stops above the base (the detector's boxes do)")
     ts.add_argument("--color-jitter", type=_float_in(0.0, 0.5), default=0.0,
                     help="RGB gain and brightness jitter of each crop, +- this fraction")
     ts.add_argument("--init", dest="seg_init", type=Path, help="start from this checkpoint's weights (fine-tune)")
@@ -597,7 +600,7 @@ def _cmd_train(args) -> int:
         scfg = SegConfig(epochs=args.epochs, batch=args.batch, seed=args.seed, max_steps=args.max_steps,
                          crop=args.crop, channels=args.channels, context=args.context, lr=args.seg_lr,
                          init=str(args.seg_init or ""), arch=args.seg_arch, color_jitter=args.color_jitter,
-                         jitter=args.box_jitter, margin=args.crop_margin)
+                         jitter=args.box_jitter, margin=args.crop_margin, base_cut=args.base_cut)
         print(json.dumps(train_segmenter(args.data, args.out, scfg, resume=not args.no_resume)))
         return 0
     cfg = TrainConfig(size=args.size, epochs=args.epochs, batch=args.batch, seed=args.seed, max_steps=args.max_steps,

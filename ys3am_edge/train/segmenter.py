@@ -129,12 +129,17 @@ class SegConfig:
     arch: str = "unet"  # "unet" (from scratch) or "lite0" (ImageNet-pretrained encoder; crop a multiple of 8)
     color_jitter: float = 0.0  # per-channel gain and brightness shift of the RGB crop, +- this fraction
     margin: float = MARGIN  # the box grown by this fraction of its side on each edge before cropping
+    # the box's bottom edge raised by up to this fraction of its height (uniform, after the jitter): the
+    # detector's boxes often stop above the base (docs/perception-field.md §34), and the mask should
+    # follow the spear down to the crop's edge instead of ending with the box
+    base_cut: float = 0.0
 
 
 def _instances(samples, rng: random.Random, jitter: float, cache: dict, crop: int = CROP, context: bool = False,
-               margin: float = MARGIN):
-    """(crop input, crop mask) pairs for every instance of the samples, boxes jittered; with
-    `context` the other labelled boxes of the image, jittered too, fill the fifth channel."""
+               margin: float = MARGIN, base_cut: float = 0.0):
+    """(crop input, crop mask) pairs for every instance of the samples, boxes jittered (the bottom edge
+    raised by up to `base_cut` of the height besides); with `context` the other labelled boxes of
+    the image, jittered too, fill the fifth channel. The target is the whole polygon in the crop."""
     for s in samples:
         if not s.instances:
             continue
@@ -153,6 +158,8 @@ def _instances(samples, rng: random.Random, jitter: float, cache: dict, crop: in
             x0, y0, x1, y1 = np.array(inst.box) * [w, h, w, h]
             bw, bh = x1 - x0, y1 - y0
             j = [rng.uniform(-jitter, jitter) for _ in range(4)]
+            if base_cut > 0:
+                j[3] -= rng.uniform(0.0, base_cut)
             box = np.array([[x0 + j[0] * bw, y0 + j[1] * bh, x1 + j[2] * bw, y1 + j[3] * bh]])
             others = np.delete(allboxes, k, axis=0)
             if len(others):
@@ -179,7 +186,8 @@ def _batches(samples, cfg: SegConfig, rng, augment: bool):
     if augment:
         rng.shuffle(order)
     xs, ys = [], []
-    for x, y in _instances(order, rng, cfg.jitter if augment else 0.05, {}, cfg.crop, cfg.context, cfg.margin):
+    for x, y in _instances(order, rng, cfg.jitter if augment else 0.05, {}, cfg.crop, cfg.context, cfg.margin,
+                           cfg.base_cut if augment else 0.0):
         if augment and rng.random() < 0.5:
             x, y = x[:, :, ::-1].copy(), y[:, :, ::-1].copy()
         if augment and cfg.color_jitter:
