@@ -91,6 +91,22 @@ def test_a_spear_seen_too_short_does_not_become_ripe_when_its_mask_runs_into_som
     assert all(c.targets == [] and c.skipped == {"inconsistent_length": 1} for c in later)
 
 
+def test_a_spear_near_the_minimum_is_cut_on_its_tracks_median_length_not_one_frames():
+    from tests.spears import instance, spear
+
+    def run(lengths):
+        sel = TargetSelector(SelectionRules(grade=Grade("processing", 0.14, 0.21, 0.008), confirm_frames=2),
+                             HandEye.from_config(HandEyeConfig()), Workspace())
+        return [sel.choose([instance(1, spear(length=v))], time.monotonic(), k) for k, v in enumerate(lengths)]
+
+    # a 13.7 cm spear measured 13.5, 13.8, then once 14.3: its track says too short
+    noisy = run([0.135, 0.138, 0.143])
+    assert noisy[-1].targets == [] and noisy[-1].skipped == {"track_too_short": 1}
+    # a 14.4 cm spear measured 13.9, then 14.6: the median (14.25) is long enough
+    ripe = run([0.139, 0.146])
+    assert len(ripe[-1].targets) == 1
+
+
 def test_grades_are_the_papers_windows_and_a_set_value_wins():
     from ys3am_edge.config import HarvestConfig
 

@@ -42,7 +42,7 @@ GATE_CASES = {
 # (same_spear: test_two_instances_of_one_spear_in_a_frame_make_one_target_and_both_are_remembered)
 LATER = {Reason.SOIL_NOT_LEVEL, Reason.TOO_SHORT_TO_HARVEST, Reason.THIN_BASE, Reason.UNCERTAIN_CUT_POINT,
          Reason.OUT_OF_REACH, Reason.NOT_CONFIRMED, Reason.AWAITING_BASE, Reason.INCONSISTENT_LENGTH,
-         Reason.ALREADY_SENT, Reason.IN_FLIGHT, Reason.SAME_SPEAR}
+         Reason.ALREADY_SENT, Reason.IN_FLIGHT, Reason.SAME_SPEAR, Reason.TRACK_TOO_SHORT}
 
 
 def test_a_plausible_spear_passes_every_gate():

@@ -289,7 +289,7 @@ def lost_spears(seen: dict, targeted: set, true_hit: set, harvestable: set) -> d
     nearer), `off_target` (a target went to it, not within the true tolerance). `seen`: spear id ->
     {reason or "target": frames}."""
     passed_gates = {"not_confirmed", "awaiting_base", "already_sent", "in_flight", "inconsistent_length",
-                    "same_spear", "target"}
+                    "track_too_short", "same_spear", "target"}
     out: dict[int, str] = {}
     for sid in sorted(harvestable - true_hit):
         reasons = seen.get(sid, {})

@@ -54,6 +54,7 @@ class Reason(str, Enum):
     NOT_CONFIRMED = "not_confirmed"  # tracked, not yet seen consistently in k frames
     AWAITING_BASE = "awaiting_base"  # confirmed, its base hidden in this view: waiting for a better one
     INCONSISTENT_LENGTH = "inconsistent_length"
+    TRACK_TOO_SHORT = "track_too_short"  # this frame long enough, its track's median length is not
     ALREADY_SENT = "already_sent"
     IN_FLIGHT = "in_flight"  # handed to the sender, its outcome not yet back
     SAME_SPEAR = "same_spear"  # another instance of a spear targeted in this frame (two boxes on one spear)

@@ -209,6 +209,12 @@ class TargetSelector:
             if state == "not_confirmed":
                 skip(inst, Reason.NOT_CONFIRMED)
                 continue
+            if track.lengths and float(np.median(track.lengths)) < r.grade.min_length_m:
+                # one frame long enough, its track not: a spear near the grade's minimum is judged on
+                # all its measured lengths (too-short frames included), not on its longest frame
+                # (fifteenth session: 7 immature cuts fewer on 100 sequences, docs/harvest.md)
+                skip(inst, Reason.TRACK_TOO_SHORT)
+                continue
             if not inst.stem.base_seen and track.hits < r.confirm_frames + r.inferred_base_extra_frames:
                 skip(inst, Reason.AWAITING_BASE)
                 continue
