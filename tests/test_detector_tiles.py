@@ -134,3 +134,15 @@ def test_a_bad_view_width_on_the_command_line_is_one_line(cmd):
     r = subprocess.run([sys.executable, "-m", "ys3am_edge", *cmd], capture_output=True, text=True)
     last = r.stderr.strip().splitlines()[-1]  # argparse: the usage line, then the error naming the option
     assert r.returncode == 2 and "argument --view-width" in last and "Traceback" not in r.stderr
+
+
+def test_a_free_width_model_runs_the_view_in_one_pass_at_its_cards_width_else_640(tmp_path):
+    model = _constant_model(tmp_path / "fw.onnx", _boxes_v8(), size=64, shape=[1, 3, "height", "width"])
+    det = Detector.open(model, conf=0.25, view_width=96)
+    assert det.free_width and det.size == 64 and det.view_width == 96
+    assert det.tiles_for((48, 96)).origins == ((0, 0),) and det.input_shape_for((48, 96)) == (1, 3, 64, 96)
+    got = sorted(tuple(round(v, 3) for v in d.box_xyxy) for d in det(np.zeros((48, 96, 3), np.uint8)))
+    assert got == [(16, 10, 24, 48), (47, 10, 53, 30)]  # one pass: each box once, no tile origin added
+    model.with_suffix(".json").unlink()  # an external export without a card: 640, as before
+    bare = Detector.open(model, conf=0.25, require_card=False)
+    assert bare.free_width and bare.size == 640 and bare.input_shape_for((480, 640)) == (1, 3, 480, 640)

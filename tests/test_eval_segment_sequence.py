@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ys3am_edge.eval.segment_sequence import MaskReading, read_mask, summarise_readings
+from ys3am_edge.eval.segment_sequence import MaskReading, read_mask, summarise_readings, text_summary
 
 SEG = Path(__file__).resolve().parents[1] / "models" / "ys3am-seg5-lite0-64-int8.onnx"
 
@@ -58,16 +58,30 @@ def test_the_cli_reads_the_shipped_segmenter_on_a_short_drive():
     assert out.returncode == 0, out.stderr
     res = json.loads(out.stdout)
     assert res["spear_frames"] > 0 and res["jump_pairs"] > 0
+    text = subprocess.run([sys.executable, "-m", "ys3am_edge", "eval", "segment", "--model", str(SEG),
+                           "--sequences", "5050:1", "--frames", "1"], capture_output=True, text=True, timeout=600)
+    assert text.returncode == 0 and "true boxes:" in text.stdout and "(0 pairs)" in text.stdout
     # the shipped segmenter on true boxes: most of each spear, about its width
     assert res["mask_miou"] > 0.5
     assert 0.5 < res["width_ratio"]["p50"] < 1.5
 
 
-def test_the_cli_wants_one_of_data_or_sequences():
-    out = subprocess.run([sys.executable, "-m", "ys3am_edge", "eval", "segment", "--model", str(SEG)],
-                         capture_output=True, text=True, timeout=120)
-    assert out.returncode == 2
-    assert len(out.stderr.strip().splitlines()) == 1
+def test_the_cli_wants_exactly_one_of_data_or_sequences():
+    for extra in ([], ["--data", "x", "--sequences", "5050:1"]):
+        out = subprocess.run([sys.executable, "-m", "ys3am_edge", "eval", "segment", "--model", str(SEG), *extra],
+                             capture_output=True, text=True, timeout=120)
+        assert out.returncode == 2
+        assert "--data" in out.stderr and "--sequences" in out.stderr
+
+
+def test_the_text_line_says_n_a_where_a_figure_could_not_be_taken():
+    one = summarise_readings({(1, 0, 1): [(0, MaskReading(0.9, 1.0, 0.0, float("nan")))]})
+    assert one["jumps"]["base_short_px"] is None and one["width_ratio"] is None
+    line = text_summary({**one, "boxes": "true"})
+    assert "1 spear-frames of 1 spears" in line and "width ratio p10/p50/p90 n/a/n/a/n/a" in line
+    assert "(0 pairs): base n/a/n/a px" in line
+    none = text_summary({**summarise_readings({}), "boxes": "detected", "boxes_matched": 0.0})
+    assert none.startswith("detected boxes (0.0 %") and "no spear-frames" in none
 
 
 def test_detections_are_matched_to_spears_by_score_each_spear_once():

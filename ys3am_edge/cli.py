@@ -682,21 +682,9 @@ def _cmd_eval(args) -> int:
             raise UserError(f"eval segment --model {args.model}: no such file")
         res = eval_segment_sequences(args.model, seeds, args.frames, cfg=load_config(args.config),
                                      detected_boxes=args.detected_boxes)
-        if args.json:
-            print(json.dumps(res))
-        else:
-            j = res["jumps"]
-            boxes = (f"detected boxes ({100 * res['boxes_matched']:.1f} % of the visible spears matched)"
-                     if args.detected_boxes else "true boxes")
-            print(f"{boxes}: {res['spear_frames']} spear-frames of {res['spears']} spears: mask mIoU "
-                  f"{res['mask_miou']:.4f}; "
-                  f"base short p50/p90 {res['base_short_px']['p50']}/{res['base_short_px']['p90']} px "
-                  f"({100 * res['base_short_over_5px']:.1f} % over 5 px), tip short p50/p90 "
-                  f"{res['tip_short_px']['p50']}/{res['tip_short_px']['p90']} px, width ratio p10/p50/p90 "
-                  f"{res['width_ratio']['p10']}/{res['width_ratio']['p50']}/{res['width_ratio']['p90']}; "
-                  f"frame-to-frame jumps p50/p90: base {j['base_short_px']['p50']}/{j['base_short_px']['p90']} px, "
-                  f"tip {j['tip_short_px']['p50']}/{j['tip_short_px']['p90']} px, width ratio "
-                  f"{j['width_ratio']['p50']}/{j['width_ratio']['p90']}")
+        from ys3am_edge.eval.segment_sequence import text_summary as segment_text
+
+        print(json.dumps(res) if args.json else segment_text(res))
         return 0
     if args.eval_command == "segment":
         from ys3am_edge.eval.segment import eval_segment

@@ -63,7 +63,7 @@ def summarise_readings(per_spear: dict[tuple, list[tuple[int, MaskReading]]]) ->
     spear-frames, and of its jump between consecutive frames of one spear."""
     rows = [r for track in per_spear.values() for _, r in track]
     if not rows:
-        return {"spear_frames": 0}
+        return {"spear_frames": 0, "spears": 0}
     jumps: dict[str, list[float]] = {"base_short_px": [], "tip_short_px": [], "width_ratio": []}
     for track in per_spear.values():
         track = sorted(track, key=lambda t: t[0])
@@ -111,6 +111,26 @@ def match_boxes(det_boxes: np.ndarray, scores: np.ndarray, true_boxes: np.ndarra
                 taken.add(int(j))
                 break
     return out
+
+
+def text_summary(res: dict) -> str:
+    """One line for a person; a figure that could not be taken (no spear-frame, no consecutive pair,
+    no width both masks cover) reads n/a."""
+    boxes = (f"detected boxes ({100 * res['boxes_matched']:.1f} % of the visible spear-frames matched)"
+             if res.get("boxes") == "detected" else "true boxes")
+    if not res.get("spear_frames"):
+        return f"{boxes}: no spear-frames to read (no visible spear{' matched' if 'boxes_matched' in res else ''})"
+
+    def q(fig, *keys):
+        return "/".join("n/a" if fig is None else str(fig[f"p{k}"]) for k in keys)
+
+    j = res["jumps"]
+    return (f"{boxes}: {res['spear_frames']} spear-frames of {res['spears']} spears: mask mIoU "
+            f"{res['mask_miou']:.4f}; base short p50/p90 {q(res['base_short_px'], 50, 90)} px "
+            f"({100 * res['base_short_over_5px']:.1f} % over 5 px), tip short p50/p90 "
+            f"{q(res['tip_short_px'], 50, 90)} px, width ratio p10/p50/p90 {q(res['width_ratio'], 10, 50, 90)}; "
+            f"frame-to-frame jumps p50/p90 ({res['jump_pairs']} pairs): base {q(j['base_short_px'], 50, 90)} px, "
+            f"tip {q(j['tip_short_px'], 50, 90)} px, width ratio {q(j['width_ratio'], 50, 90)}")
 
 
 def eval_segment_sequences(model, seeds: list[tuple[int, int]], frames: int = 40, speed_mps: float = 0.2,

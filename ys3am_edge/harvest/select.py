@@ -10,6 +10,9 @@ the arm's workspace, then the field-frame tracker (track.py): only a spear seen 
 spear's shape, too short) still goes to the tracker, as length evidence: an immature spear's track
 then remembers its length, and a later frame whose mask runs into something taller behind it
 disagrees (`inconsistent_length`) instead of confirming a cut (docs/harvest.md, fourteenth session).
+A confirmed spear is cut only when its track's median measured length also meets the grade's
+minimum (`track_too_short`): one frame read a little long does not make a spear near the minimum
+ripe (fifteenth session).
 
 A confirmed spear whose base the current view hides (its cut point stands on a base extrapolated
 to the soil) waits for a view that shows the base, or for `inferred_base_extra_frames` more
@@ -211,7 +214,8 @@ class TargetSelector:
                 continue
             if track.lengths and float(np.median(track.lengths)) < r.grade.min_length_m:
                 # one frame long enough, its track not: a spear near the grade's minimum is judged on
-                # all its measured lengths (too-short frames included), not on its longest frame
+                # the track's measured lengths (its last 15 that agreed, too-short frames included),
+                # not on its longest frame
                 # (fifteenth session: 7 immature cuts fewer on 100 sequences, docs/harvest.md)
                 skip(inst, Reason.TRACK_TOO_SHORT)
                 continue

@@ -24,10 +24,10 @@ class Detector:
         self.session = session
         graph_hw = session.sess.get_inputs()[0].shape[-2:]
         # A free width (`export detector --free-width`): the whole view runs in one pass, its width the
-        # view's; `size` is then the width the model was trained at (the card's input_size).
+        # view's; `size` is then the width the model was trained at: the session's stand-in for the
+        # free axis (the card's input_size, else 640 as for an external YOLO export; session.py).
         self.free_width = not isinstance(graph_hw[1], int)
-        card_size = (session.card or {}).get("input_size")
-        self.size = (int(card_size) if isinstance(card_size, int) else 320) if self.free_width else int(graph_hw[1])
+        self.size = int(session.input_shape[-1])
         # Input height: the width for square models; None where the graph's height is a free axis, and
         # each frame is letterboxed into the least multiple of 32 that holds it (`fit_height`).
         free = not isinstance(graph_hw[0], int)

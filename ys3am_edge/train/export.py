@@ -50,7 +50,9 @@ FIT = "fit"  # the detector's input height follows each frame's aspect (a free O
 
 CONTRACT = {"input": "RGB, letterboxed to input_hw (height x width; input_size x input_size where the card "
                      "has no input_hw; a height of \"fit\": input_size wide and the least multiple of 32 that "
-                     "holds the image's aspect high, at most input_size), aspect kept, centred, grey 114 padding, "
+                     "holds the image's aspect high, at most input_size; a width of \"fit\" too: with a view "
+                     "(view_width_px) the frame scaled to that width in one pass, at the canvas's top left), "
+                     "aspect kept, centred, grey 114 padding, "
                      "NCHW float32 in [0, 1]",
             "output": "[1, 4 + C, N]: cx, cy, w, h in letterboxed input pixels, then per-class sigmoid "
                       "scores (the YOLOv8 layout); decode with a confidence threshold and per-class NMS"}
