@@ -673,6 +673,7 @@ def _cmd_eval(args) -> int:
     if args.eval_command == "segment" and args.sequences is not None:
         from ys3am_edge.eval.harvest import parse_seeds
         from ys3am_edge.eval.segment_sequence import eval_segment_sequences
+        from ys3am_edge.eval.segment_sequence import text_summary as segment_text
 
         try:
             seeds = parse_seeds(args.sequences, 1)
@@ -682,8 +683,6 @@ def _cmd_eval(args) -> int:
             raise UserError(f"eval segment --model {args.model}: no such file")
         res = eval_segment_sequences(args.model, seeds, args.frames, cfg=load_config(args.config),
                                      detected_boxes=args.detected_boxes)
-        from ys3am_edge.eval.segment_sequence import text_summary as segment_text
-
         print(json.dumps(res) if args.json else segment_text(res))
         return 0
     if args.eval_command == "segment":

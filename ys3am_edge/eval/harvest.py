@@ -252,6 +252,26 @@ def _truth_spears(truth: dict, rot: np.ndarray) -> list[TruthSpear]:
                        float(s["length_m"])) for s in truth["spears"]]
 
 
+def labelled(spear: dict, sim_cfg) -> bool:
+    """A spear of a frame's truth the labelling policy counts as visible (`sim.min_visible_pixels`,
+    `sim.min_visible_fraction`): one a detector is asked to find."""
+    return (spear["visible_pixels"] >= sim_cfg.min_visible_pixels
+            and spear["visible_fraction"] >= sim_cfg.min_visible_fraction)
+
+
+def drive_settings(cfg, frames: int, speed_mps: float):
+    """(SequenceSettings, RenderSettings) of the drives `eval harvest` renders: the camera's rate and
+    resolution, the simulator's weather, augmentations and depth model. `eval segment --sequences`
+    takes the same, so both read the very same frames."""
+    from ys3am_edge.sim.render import RenderSettings
+    from ys3am_edge.sim.sequence import SequenceSettings
+
+    return (SequenceSettings(count=frames, speed_mps=speed_mps, fps=cfg.camera.fps),
+            RenderSettings(weather=cfg.sim.weather, resolution=cfg.camera.resolution,
+                           cut_height_m=cfg.harvest.cut_height_m, augment=tuple(cfg.sim.augment),
+                           augment_prob=cfg.sim.augment_prob, depth=cfg.sim.depth))
+
+
 def harvestable_ids(truths: list[dict], rot: np.ndarray, ws, min_length_m: float, k: int,
                     min_fraction: float, min_pixels: int) -> set:
     """Spears at least `min_length_m` long seen (the labelling policy's visibility) in at least `k`
@@ -327,14 +347,10 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
     from ys3am_edge.harvest.select import Grade, SelectionRules, TargetSelector
     from ys3am_edge.progress import Progress
     from ys3am_edge.runtime.loop import HarvestLoop
-    from ys3am_edge.sim.render import RenderSettings
-    from ys3am_edge.sim.sequence import SequenceSettings, mount_rotation, render_sequence_frame
+    from ys3am_edge.sim.sequence import mount_rotation, render_sequence_frame
 
     log = log or (lambda m: None)
-    seq = SequenceSettings(count=frames, speed_mps=speed_mps, fps=cfg.camera.fps)
-    settings = RenderSettings(weather=cfg.sim.weather, resolution=cfg.camera.resolution,
-                              cut_height_m=cfg.harvest.cut_height_m, augment=tuple(cfg.sim.augment),
-                              augment_prob=cfg.sim.augment_prob, depth=cfg.sim.depth)
+    seq, settings = drive_settings(cfg, frames, speed_mps)
     if true_masks:
         perception = TruthPerception()
     else:
@@ -388,9 +404,7 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
                 if true_masks or true_boxes:
                     perception.labels = f.labels
                 if true_boxes:
-                    perception.keep = {s["id"] for s in truth["spears"] if s["id"] not in cut
-                                       and s["visible_pixels"] >= cfg.sim.min_visible_pixels
-                                       and s["visible_fraction"] >= cfg.sim.min_visible_fraction}
+                    perception.keep = {s["id"] for s in truth["spears"] if s["id"] not in cut and labelled(s, cfg.sim)}
                 frame = Frame(f.color, f.depth, f.intrinsics, time.monotonic(), number,
                               tuple(float(x) for x in truth["gravity"]), odo)
                 number += 1

@@ -142,9 +142,9 @@ def eval_segment_sequences(model, seeds: list[tuple[int, int]], frames: int = 40
     all of them each other's neighbours as in the loop; each read against the spear it matches
     (IoU >= 0.5), and `boxes_matched` says what share of the visible spears had one."""
     from ys3am_edge.config import Config
+    from ys3am_edge.eval.harvest import drive_settings, labelled
     from ys3am_edge.perception.segmenter import Segmenter
-    from ys3am_edge.sim.render import RenderSettings
-    from ys3am_edge.sim.sequence import SequenceSettings, render_sequence_frame
+    from ys3am_edge.sim.sequence import render_sequence_frame
 
     cfg = cfg or Config()
     seg = Segmenter.open(model, threads=threads, require_card=False)
@@ -154,10 +154,7 @@ def eval_segment_sequences(model, seeds: list[tuple[int, int]], frames: int = 40
 
         perception = Perception.from_config(cfg.models)
     visible = matched = 0
-    seq = SequenceSettings(count=frames, speed_mps=speed_mps, fps=cfg.camera.fps)
-    settings = RenderSettings(weather=cfg.sim.weather, resolution=cfg.camera.resolution,
-                              cut_height_m=cfg.harvest.cut_height_m, augment=tuple(cfg.sim.augment),
-                              augment_prob=cfg.sim.augment_prob, depth=cfg.sim.depth)
+    seq, settings = drive_settings(cfg, frames, speed_mps)
     per_spear: dict[tuple, list[tuple[int, MaskReading]]] = {}
     progress = Progress(sum(n for _, n in seeds) * frames, "eval segment", "frames")
     for seed, n in seeds:
@@ -165,9 +162,7 @@ def eval_segment_sequences(model, seeds: list[tuple[int, int]], frames: int = 40
             for k in range(frames):
                 f = render_sequence_frame(seed, q, k, settings, seq)
                 progress.update()
-                ids = [s["id"] for s in f.truth["spears"]
-                       if s["visible_pixels"] >= cfg.sim.min_visible_pixels
-                       and s["visible_fraction"] >= cfg.sim.min_visible_fraction]
+                ids = [s["id"] for s in f.truth["spears"] if labelled(s, cfg.sim)]
                 truths, boxes = [], []
                 for i in ids:
                     t = f.labels == i

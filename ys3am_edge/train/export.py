@@ -260,7 +260,7 @@ def export_detector_models(checkpoint: Path, out: str, calib: str, calib_images:
                         if arch == "lite0" else f"YS3AM-lite detector ({cfg.get('act', 'hardswish')})"),
               "input_size": size, **({"input_hw": [height, FIT if free_width else size]} if height else {}),
               # trained for a tiled view (`train detector --view-width`): the runtime's default view
-              **({"view_width_px": int(cfg["view_width"])} if int(cfg.get("view_width") or 0) > size else {}),
+              **({"view_width_px": view} if view > size else {}),
               "classes": list(CLASSES[:num_classes(cfg)]), "contract": CONTRACT,
               "training": {"config": cfg, "data": data_note or "see train.log", "attribution": ATTRIBUTION},
               "metrics": {"validation_at_training": _training_report(checkpoint)}}
