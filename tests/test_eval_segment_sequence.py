@@ -104,3 +104,12 @@ def test_with_detected_boxes_the_cli_says_what_share_of_the_spears_had_one():
     bad = subprocess.run([sys.executable, "-m", "ys3am_edge", "eval", "segment", "--model", str(SEG), "--data",
                           "x", "--detected-boxes"], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_a_bad_seed_list_or_a_missing_model_is_one_line_and_status_2(tmp_path):
+    for args, said in ((["--model", str(SEG), "--sequences", "5050:x"], "--sequences"),
+                       (["--model", str(SEG), "--sequences", "5050:1,5050:2"], "twice"),
+                       (["--model", str(tmp_path / "none.onnx"), "--sequences", "5050:1"], "no such file")):
+        out = subprocess.run([sys.executable, "-m", "ys3am_edge", "eval", "segment", *args],
+                             capture_output=True, text=True, timeout=120)
+        assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1 and said in out.stderr
