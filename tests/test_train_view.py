@@ -65,6 +65,28 @@ def test_view_samples_are_crops_at_the_views_scale(tmp_path):
     assert n[0][3] - n[0][1] == pytest.approx(25.6, abs=0.1)
 
 
+def test_a_view_as_wide_as_the_input_draws_the_single_pass_scale_mildly_zoomed(tmp_path):
+    """A single-pass model trained for its own scale (`--size 448 --view-width 448`): the view's
+    samples keep the letterbox scale (25.6 rows) within the view's mild zoom, not the 0.6-1.4 range."""
+    pytest.importorskip("torch", reason="torch (the `train` extra) is not installed")
+    from ys3am_edge.train.detector import TeacherLabels, TrainConfig, _load
+
+    samples, neg = _one_stalk(tmp_path)
+    labels = TeacherLabels(negatives=neg)
+    for view, lo, hi in ((64, 0.85, 1.15), (0, 0.6, 1.4)):
+        cfg = TrainConfig(size=64, mosaic=0.0, view_width=view, view_prob=1.0)
+        heights = []
+        for seed in range(60):
+            _, _, _, n, _ = _load(samples, 0, cfg, random.Random(seed), True, labels)
+            heights += [y1 - y0 for _, y0, _, y1 in n if 0.5 < y0 and y1 < 63.5]
+        assert heights
+        assert 25.6 * lo - 0.5 <= min(heights) and max(heights) <= 25.6 * hi + 0.5
+        if view:
+            assert max(heights) - min(heights) < 25.6 * 0.3 + 1.0
+        else:  # the wide zoom is drawn: some samples leave the mild range
+            assert min(heights) < 25.6 * 0.85 - 0.5 or max(heights) > 25.6 * 1.15 + 0.5
+
+
 def test_train_detector_view_width_option_runs_and_refuses_bad_values(tmp_path):
     pytest.importorskip("torch", reason="torch (the `train` extra) is not installed")
     sim = tmp_path / "sim"

@@ -295,7 +295,8 @@ def build_parser() -> argparse.ArgumentParser:
     td.add_argument("--mosaic", type=_float_in(0.0, 1.0), default=0.3, help="probability of a 2x2 mosaic")
     td.add_argument("--view-width", type=_int_in(0, 4096), default=0,
                     help="train also for this `models.detector_view_width_px` (tiles): --view-prob of the "
-                    "samples are crops at that view's scale (default 0: the single pass only)")
+                    "samples are crops at that view's scale, only mildly zoomed; equal to --size: the single pass at "
+                    "its own scale (default 0: the single pass, zoomed 0.6-1.4)")
     td.add_argument("--view-prob", type=_float_in(0.0, 1.0), default=0.5,
                     help="share of the non-mosaic samples at the --view-width scale (default 0.5)")
     td.add_argument("--ignore", type=Path, help="a teacher's labels (JSON from `train ignore-regions`): no "

@@ -48,7 +48,8 @@ class TrainConfig:
     backbone_lr: float = 0.3  # lite0: the backbone's learning rate as a fraction of --lr
     mosaic: float = 0.3  # probability of a 2x2 mosaic (four images at half scale: far, small spears)
     scale: tuple = (0.6, 1.4)  # random zoom range (with random shift)
-    view_width: int = 0  # train also for the runtime's `models.detector_view_width_px` (0: the single pass)
+    view_width: int = 0  # train also for the runtime's `models.detector_view_width_px` (0: the single pass;
+    #                      the input size: the single pass at its own scale, mildly zoomed, for view_prob)
     view_prob: float = 0.5  # share of the non-mosaic samples drawn at that view's scale
     ignore: str = ""  # JSON from `train ignore-regions`: "regions" get no loss, "pseudo" boxes are positives
     negatives: str = ""  # JSON from `train negatives`: the simulator's mother stalks, background weighted more
@@ -125,7 +126,9 @@ def _load(samples: list[Sample], j: int, cfg: TrainConfig, rng: random.Random, a
             neg.append(ng + off)
             unk.append(u + off)
         return (canvas.transpose(2, 0, 1).astype(np.float32) / 255.0, _cat(boxes), _cat(ign), _cat(neg), _cat(unk))
-    view = augment and cfg.view_width > size and rng.random() < cfg.view_prob
+    # a view as wide as the input (a single-pass model trained for its own scale) still draws the
+    # view's samples: the frame at the runtime's one scale, only mildly zoomed
+    view = augment and cfg.view_width >= size and rng.random() < cfg.view_prob
     got = _one(samples[j], size, rng, augment, ignore, cfg.view_width if view else 0)
     if got is None:
         return None
