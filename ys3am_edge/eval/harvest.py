@@ -272,15 +272,13 @@ def drive_settings(cfg, frames: int, speed_mps: float):
                            augment_prob=cfg.sim.augment_prob, depth=cfg.sim.depth))
 
 
-def harvestable_ids(truths: list[dict], rot: np.ndarray, ws, min_length_m: float, k: int,
-                    min_fraction: float, min_pixels: int) -> set:
-    """Spears at least `min_length_m` long seen (the labelling policy's visibility) in at least `k`
-    frames with their true cut point in the workspace."""
+def harvestable_ids(truths: list[dict], rot: np.ndarray, ws, min_length_m: float, k: int, sim_cfg) -> set:
+    """Spears at least `min_length_m` long seen (the labelling policy's visibility, `labelled`) in at
+    least `k` frames with their true cut point in the workspace."""
     frames: dict[int, int] = {}
     for truth in truths:
         for s in truth["spears"]:
-            seen = s["visible_pixels"] >= min_pixels and s["visible_fraction"] >= min_fraction
-            if seen and ws.contains(tuple(float(x) for x in rot @ np.asarray(s["cut_point_m"]))):
+            if labelled(s, sim_cfg) and ws.contains(tuple(float(x) for x in rot @ np.asarray(s["cut_point_m"]))):
                 frames[s["id"]] = frames.get(s["id"], 0) + 1
     lengths = {s["id"]: s["length_m"] for s in truths[0]["spears"]} if truths else {}
     return {i for i, n in frames.items() if n >= k and lengths[i] >= min_length_m}
@@ -474,8 +472,7 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
         finally:
             client.close()
             sim.close()
-        harv = harvestable_ids(truths, rot, ws, grade.min_length_m, rules.confirm_frames,
-                               cfg.sim.min_visible_fraction, cfg.sim.min_visible_pixels)
+        harv = harvestable_ids(truths, rot, ws, grade.min_length_m, rules.confirm_frames, cfg.sim)
         harvest_sets.append(harv)
         for why, sid in rejected_on:
             by_truth.setdefault(why, Counter())["no_spear" if sid is None else "cut" if sid == -1 else
