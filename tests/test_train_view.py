@@ -105,3 +105,8 @@ def test_train_detector_view_width_option_runs_and_refuses_bad_values(tmp_path):
     with pytest.raises(SystemExit):
         main(["train", "detector", "--data", str(sim / "yolo"), "--epochs", "1", "--out", str(out),
               "--view-prob", "2"])
+    # a view narrower than the input was once silently ignored: now one clear line, before any work
+    narrow = out.parent / "narrow"
+    assert main(["train", "detector", "--data", str(sim / "yolo"), "--epochs", "1", "--out", str(narrow),
+                 "--size", "64", "--view-width", "32", "--max-steps", "1"]) == 2
+    assert not (narrow / "last.pt").exists()

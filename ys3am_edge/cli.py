@@ -611,6 +611,9 @@ def _cmd_train(args) -> int:
                       stalk_class=args.stalk_class, view_width=args.view_width, view_prob=args.view_prob)
     if args.size % 32:
         raise UserError(f"train: --size {args.size} must be a multiple of 32")
+    if 0 < args.view_width < args.size:
+        raise UserError(f"train: --view-width {args.view_width} is narrower than --size {args.size}: the runtime "
+                        "would letterbox such a view, never tile it (use 0, --size, or a wider view)")
     report = train_detector(args.data, args.out, cfg, resume=not args.no_resume)
     print(json.dumps(report))
     return 0
