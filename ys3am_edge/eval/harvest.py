@@ -63,6 +63,11 @@ class Verdict:
     kind: str  # one of KINDS
     spear_id: int | None  # the spear it is on (true), or nearest to (wrong_spear, immature)
     error_m: float | None  # distance to that spear's true cut point
+    # that distance split along the spear's axis at its cut point (signed, + toward the tip: cut too
+    # high) and across it (beside the spear: a neighbour, or between two): a cut at the wrong height
+    # and a cut on the wrong spear are different faults
+    along_m: float | None = None
+    across_m: float | None = None
 
 
 def distance_to_polyline(p, poly) -> float:
@@ -73,6 +78,21 @@ def distance_to_polyline(p, poly) -> float:
     ab = b - a
     t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-18), 0.0, 1.0)
     return float(np.min(np.linalg.norm(a + t[:, None] * ab - p, axis=1)))
+
+
+def split_along_axis(p, cut_point, axis) -> tuple[float, float]:
+    """(signed distance along the axis, distance across it) of `p` from `cut_point`, with the axis
+    direction that of the polyline's segment nearest the cut point (base to tip)."""
+    p, c, poly = np.asarray(p, float), np.asarray(cut_point, float), np.atleast_2d(np.asarray(axis, float))
+    if len(poly) < 2:
+        return 0.0, float(np.linalg.norm(p - c))
+    mid = 0.5 * (poly[:-1] + poly[1:])
+    i = int(np.argmin(np.linalg.norm(mid - c, axis=1)))
+    u = poly[i + 1] - poly[i]
+    u = u / max(float(np.linalg.norm(u)), 1e-12)
+    d = p - c
+    along = float(d @ u)
+    return along, float(np.linalg.norm(d - along * u))
 
 
 def on_mother_stalk(p, stalks: list[np.ndarray], spears: list[TruthSpear],
@@ -98,13 +118,14 @@ def score_target(p, spears: list[TruthSpear], min_length_m: float, true_tol_m: f
     ripe = [s for s in spears if s.length_m >= min_length_m and d_cut[s.spear_id] <= true_tol_m]
     if ripe:
         s = min(ripe, key=lambda s: d_cut[s.spear_id])
-        return Verdict("true", s.spear_id, d_cut[s.spear_id])
+        return Verdict("true", s.spear_id, d_cut[s.spear_id], *split_along_axis(p, s.cut_point, s.axis))
     # the cut point itself lies on the axis line below the seen part: the axis runs from the base
     near = [s for s in spears if min(distance_to_polyline(p, s.axis), d_cut[s.spear_id]) <= spear_tol_m]
     if not near:
         return Verdict("not_a_spear", None, None)
     s = min(near, key=lambda s: d_cut[s.spear_id])
-    return Verdict("immature" if s.length_m < min_length_m else "wrong_spear", s.spear_id, d_cut[s.spear_id])
+    return Verdict("immature" if s.length_m < min_length_m else "wrong_spear", s.spear_id, d_cut[s.spear_id],
+                   *split_along_axis(p, s.cut_point, s.axis))
 
 
 def wilson_interval(k: int, n: int, z: float = 1.96) -> list[float] | None:
@@ -137,8 +158,11 @@ def summarise(targets: list[dict], harvestable: list[set] | dict, sequences: int
     duplicates = false_cuts = on_stalks = retries = 0
     true_spears: set = set()
     errors, errors_true = [], []
+    wrong_split = []  # (along, across) of the wrong_spear targets
     for t in targets:
         counts[t["kind"]] += 1
+        if t["kind"] == "wrong_spear" and t.get("along_m") is not None:
+            wrong_split.append((t["along_m"] * 1e3, t["across_m"] * 1e3))
         key = (t["sequence"], t["spear_id"])
         dup = t["spear_id"] is not None and key in seen
         retries += dup and key not in hit_before
@@ -178,9 +202,22 @@ def summarise(targets: list[dict], harvestable: list[set] | dict, sequences: int
             "cut_error_mm": {"p50": pct(errors, 50), "p95": pct(errors, 95)},
             "cut_error_true_mm": {"p50": pct(errors_true, 50), "p95": pct(errors_true, 95)},
             "true_targets_not_harvestable": len(true_spears) - hit,
+            "wrong_spear_split": _wrong_split(wrong_split),
             "verified": verified, "not_verified": not_verified,
             "verification_vs_truth": {k: vt[k] for k in ("verified_cut", "verified_nothing_cut", "not_verified_cut",
                                                          "not_verified_nothing_cut")}}
+
+
+def _wrong_split(split: list[tuple[float, float]]) -> dict:
+    """The wrong_spear targets by their larger error component: `wrong_height` (more along the
+    spear's axis than across it: the right spear cut too high or too low; `too_high` of them above
+    the true cut point) or `beside` (more across: a neighbour's cut point, or between two spears);
+    with the median of each component in mm."""
+    height = [a for a, c in split if abs(a) >= c]
+    return {"wrong_height": len(height), "too_high": sum(a > 0 for a in height),
+            "beside": len(split) - len(height),
+            "along_abs_p50_mm": round(float(np.median([abs(a) for a, _ in split])), 2) if split else None,
+            "across_p50_mm": round(float(np.median([c for _, c in split])), 2) if split else None}
 
 
 # --- the loop over simulated drives -----------------------------------------------------------
@@ -435,6 +472,8 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
                     v = score_target(target.position_m, spears, grade.min_length_m)
                     true_len = next((s.length_m for s in spears if s.spear_id == v.spear_id), None)
                     row = {"sequence": q, "frame": k, "kind": v.kind, "spear_id": v.spear_id, "error_m": v.error_m,
+                           "along_m": None if v.along_m is None else round(v.along_m, 4),
+                           "across_m": None if v.across_m is None else round(v.across_m, 4),
                            "true_length_m": None if true_len is None else round(float(true_len), 4),
                            "on_mother_stalk": v.kind != "true" and on_mother_stalk(target.position_m, stalks, spears),
                            "status": outcome.status, "position_m": [round(x, 4) for x in target.position_m],
@@ -670,6 +709,10 @@ def write_report(out: Path, res: dict, detail: dict, command: str) -> list[Path]
     lines.append(f"| duplicates after a missed cut (of the duplicates: the earlier targets on that spear were all off "
                  f"its cut point) | {res.get('duplicates_after_missed_cut', 0)} |")
     lines.append(f"| false targets on a mother stalk (of any kind above) | {res.get('false_on_mother_stalks', 0)} |")
+    ws = res.get("wrong_spear_split") or {}
+    lines.append(f"| wrong_spear: at the wrong height (too high) / beside the spear; median along / across (mm) | "
+                 f"{ws.get('wrong_height', 0)} ({ws.get('too_high', 0)}) / {ws.get('beside', 0)}; "
+                 f"{ws.get('along_abs_p50_mm', '–')} / {ws.get('across_p50_mm', '–')} |")
     lines += [f"| false_cut_rate | {fmt(res['false_cut_rate'])}{_ci(res.get('false_cut_rate_ci95'))} |",
               f"| harvest_recall | {fmt(res['harvest_recall'])}{_ci(res.get('harvest_recall_ci95'))} |",
               f"| cut error p50 / p95 (mm), targets on a spear | {res['cut_error_mm']['p50']} / "
@@ -724,19 +767,22 @@ def write_report(out: Path, res: dict, detail: dict, command: str) -> list[Path]
 
 def _target_table(targets: list[dict]) -> list[str]:
     """Every target sent, with what made it and how it scored: the table to read a false one from.
-    spear: the truth id it was scored on (the lost-spear table uses the same ids); base gap: how far
+    spear: the truth id it was scored on (the lost-spear table uses the same ids); along / across: the
+    error along that spear's axis (+ above its true cut point) and across it; base gap: how far
     the modelled base lies below the lowest seen point (0 when the base is seen); widening: the
     lowest section's radius over the body's (a joined neighbour widens it)."""
     def num(v, scale=1.0, digits=1):
         return "–" if v is None else f"{v * scale:.{digits}f}"
 
-    lines = ["", "## Every target", "", "| sequence | frame | kind | spear | error (mm) | score | length (cm) | "
+    lines = ["", "## Every target", "",
+             "| sequence | frame | kind | spear | error (mm) | along / across (mm) | score | length (cm) | "
              "true length (cm) | uncertainty (mm) | tip seen | base seen | base gap (mm) | widening | on a stalk | "
              "verified |",
-             "|---" * 15 + "|"]
+             "|---" * 16 + "|"]
     for t in targets:
         lines.append(f"| {t['sequence']} | {t['frame']} | {t['kind']} | {t['spear_id'] or '–'} | "
-                     f"{num(t['error_m'], 1e3)} | {t['score']} | "
+                     f"{num(t['error_m'], 1e3)} | {num(t.get('along_m'), 1e3)} / {num(t.get('across_m'), 1e3)} | "
+                     f"{t['score']} | "
                      f"{num(t['length_m'], 100)} | {num(t.get('true_length_m'), 100)} | "
                      f"{num(t.get('uncertainty_m'), 1e3)} | {t.get('tip_seen')} | {t.get('base_seen')} | "
                      f"{num(t.get('base_gap_m'), 1e3)} | {num(t.get('base_widening'), 1.0, 2)} | "
