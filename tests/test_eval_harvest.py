@@ -63,20 +63,29 @@ def test_a_wrong_spear_target_is_put_at_the_wrong_height_or_beside_the_spear():
     # 60 mm above spear 1's cut point, on its axis: the right spear, too high
     v = score_target([0.30, 0.0, -0.52], SPEARS, 0.14)
     assert v.kind == "wrong_spear" and v.along_m == pytest.approx(0.06, abs=1e-6) and v.across_m == pytest.approx(0.0)
-    # 14 mm beside it at its cut height (86 mm from spear 3's axis): beside the spear
-    v = score_target([0.30, 0.014, -0.58], SPEARS, 0.14)
+    assert v.across_depth_m is None  # no camera given
+    # 14 mm beside it at its cut height (86 mm from spear 3's axis): beside the spear; a camera 1 m
+    # along +y sees that 14 mm along its line of sight (nearer), one along +x sees it sideways
+    p = [0.30, 0.014, -0.58]
+    v = score_target(p, SPEARS, 0.14, camera=[0.30, 1.0, -0.58])
     assert v.kind == "wrong_spear" and v.spear_id == 1
     assert v.along_m == pytest.approx(0.0, abs=1e-6) and v.across_m == pytest.approx(0.014, abs=1e-6)
+    assert v.across_depth_m == pytest.approx(-0.014, abs=1e-6)
+    assert score_target(p, SPEARS, 0.14, camera=[1.3, 0.0, -0.58]).across_depth_m == pytest.approx(0.0, abs=1e-6)
     assert score_target([0.30, 0.05, -0.55], SPEARS, 0.14).along_m is None  # on no spear: nothing to split
-    rows = [{"sequence": 0, "spear_id": 1, "kind": "wrong_spear", "error_m": 0.06, "along_m": 0.06, "across_m": 0.0},
-            {"sequence": 0, "spear_id": 3, "kind": "wrong_spear", "error_m": 0.013, "along_m": -0.012,
-             "across_m": 0.005},
-            {"sequence": 0, "spear_id": 2, "kind": "wrong_spear", "error_m": 0.014, "along_m": 0.002,
-             "across_m": 0.014},
-            {"sequence": 0, "spear_id": 4, "kind": "true", "error_m": 0.002, "along_m": 0.002, "across_m": 0.0}]
+
+    def row(sid, kind, along, across, depth):
+        return {"sequence": 0, "spear_id": sid, "kind": kind, "error_m": 0.0, "along_m": along, "across_m": across,
+                "across_depth_m": depth}
+    rows = [row(1, "wrong_spear", 0.06, 0.0, 0.0),  # too high
+            row(3, "wrong_spear", -0.012, 0.005, 0.005),  # too low
+            row(2, "wrong_spear", 0.002, 0.014, 0.013),  # beside, behind the axis: in depth, farther
+            row(5, "wrong_spear", 0.001, 0.020, 0.004),  # beside, sideways in the image
+            row(4, "true", 0.002, 0.0, 0.0)]
     split = summarise(rows, [{1, 3, 4}], 1, 10)["wrong_spear_split"]
-    assert split == {"wrong_height": 2, "too_high": 1, "beside": 1, "along_abs_p50_mm": 12.0, "across_p50_mm": 5.0}
-    assert summarise(rows[3:], [{4}], 1, 10)["wrong_spear_split"]["along_abs_p50_mm"] is None
+    assert split == {"wrong_height": 2, "too_high": 1, "beside": 2, "beside_in_depth": 1, "beside_farther": 1,
+                     "along_abs_p50_mm": 7.0, "across_p50_mm": 9.5}
+    assert summarise(rows[4:], [{4}], 1, 10)["wrong_spear_split"]["along_abs_p50_mm"] is None
 
 
 def test_a_false_target_on_a_mother_stalk_is_counted_apart_from_its_kind():

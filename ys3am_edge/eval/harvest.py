@@ -68,6 +68,9 @@ class Verdict:
     # and a cut on the wrong spear are different faults
     along_m: float | None = None
     across_m: float | None = None
+    # of `across`, the part along the camera's line of sight (signed, + farther than the axis): a
+    # depth or radius error of the stem model, where the rest (sideways in the image) is the mask's
+    across_depth_m: float | None = None
 
 
 def distance_to_polyline(p, poly) -> float:
@@ -80,19 +83,27 @@ def distance_to_polyline(p, poly) -> float:
     return float(np.min(np.linalg.norm(a + t[:, None] * ab - p, axis=1)))
 
 
-def split_along_axis(p, cut_point, axis) -> tuple[float, float]:
-    """(signed distance along the axis, distance across it) of `p` from `cut_point`, with the axis
-    direction that of the polyline's segment nearest the cut point (base to tip)."""
+def split_error(p, cut_point, axis, camera=None) -> tuple[float, float, float | None]:
+    """(signed distance along the axis, distance across it, the across part along the line of sight
+    from `camera`, signed: + farther) of `p` from `cut_point`, with the axis direction that of the
+    polyline's segment nearest the cut point (base to tip). Without `camera` the last is None."""
     p, c, poly = np.asarray(p, float), np.asarray(cut_point, float), np.atleast_2d(np.asarray(axis, float))
+    d = p - c
     if len(poly) < 2:
-        return 0.0, float(np.linalg.norm(p - c))
+        return 0.0, float(np.linalg.norm(d)), None
     mid = 0.5 * (poly[:-1] + poly[1:])
     i = int(np.argmin(np.linalg.norm(mid - c, axis=1)))
     u = poly[i + 1] - poly[i]
     u = u / max(float(np.linalg.norm(u)), 1e-12)
-    d = p - c
     along = float(d @ u)
-    return along, float(np.linalg.norm(d - along * u))
+    perp = d - along * u
+    depth = None
+    if camera is not None:
+        ray = c - np.asarray(camera, float)
+        w = ray - float(ray @ u) * u  # the line of sight, square to the axis
+        n = float(np.linalg.norm(w))
+        depth = float(perp @ (w / n)) if n > 1e-9 else None
+    return along, float(np.linalg.norm(perp)), depth
 
 
 def on_mother_stalk(p, stalks: list[np.ndarray], spears: list[TruthSpear],
@@ -107,25 +118,27 @@ def on_mother_stalk(p, stalks: list[np.ndarray], spears: list[TruthSpear],
 
 
 def score_target(p, spears: list[TruthSpear], min_length_m: float, true_tol_m: float = TRUE_TOLERANCE_M,
-                 spear_tol_m: float = SPEAR_TOLERANCE_M) -> Verdict:
+                 spear_tol_m: float = SPEAR_TOLERANCE_M, camera=None) -> Verdict:
     """`true`: within `true_tol_m` of the true cut point of a spear at least `min_length_m` long
     (the nearest such); else, among the spears whose axis passes within `spear_tol_m`, the one
     whose cut point is nearest makes it `immature` (shorter than the grade's minimum) or
     `wrong_spear` (a ripe spear, but not at its cut point: another spear, or the right one cut in the
-    wrong place); `not_a_spear` when no spear axis is within `spear_tol_m`."""
+    wrong place); `not_a_spear` when no spear axis is within `spear_tol_m`. The error is split along
+    and across that spear's axis, and with `camera` (its position, same frame) the across part along
+    the line of sight (`split_error`)."""
     p = np.asarray(p, float)
     d_cut = {s.spear_id: float(np.linalg.norm(p - s.cut_point)) for s in spears}
     ripe = [s for s in spears if s.length_m >= min_length_m and d_cut[s.spear_id] <= true_tol_m]
     if ripe:
         s = min(ripe, key=lambda s: d_cut[s.spear_id])
-        return Verdict("true", s.spear_id, d_cut[s.spear_id], *split_along_axis(p, s.cut_point, s.axis))
+        return Verdict("true", s.spear_id, d_cut[s.spear_id], *split_error(p, s.cut_point, s.axis, camera))
     # the cut point itself lies on the axis line below the seen part: the axis runs from the base
     near = [s for s in spears if min(distance_to_polyline(p, s.axis), d_cut[s.spear_id]) <= spear_tol_m]
     if not near:
         return Verdict("not_a_spear", None, None)
     s = min(near, key=lambda s: d_cut[s.spear_id])
     return Verdict("immature" if s.length_m < min_length_m else "wrong_spear", s.spear_id, d_cut[s.spear_id],
-                   *split_along_axis(p, s.cut_point, s.axis))
+                   *split_error(p, s.cut_point, s.axis, camera))
 
 
 def wilson_interval(k: int, n: int, z: float = 1.96) -> list[float] | None:
@@ -158,11 +171,12 @@ def summarise(targets: list[dict], harvestable: list[set] | dict, sequences: int
     duplicates = false_cuts = on_stalks = retries = 0
     true_spears: set = set()
     errors, errors_true = [], []
-    wrong_split = []  # (along, across) of the wrong_spear targets
+    wrong_split = []  # (along, across, its line-of-sight part or None) of the wrong_spear targets
     for t in targets:
         counts[t["kind"]] += 1
         if t["kind"] == "wrong_spear" and t.get("along_m") is not None:
-            wrong_split.append((t["along_m"] * 1e3, t["across_m"] * 1e3))
+            depth = t.get("across_depth_m")
+            wrong_split.append((t["along_m"] * 1e3, t["across_m"] * 1e3, None if depth is None else depth * 1e3))
         key = (t["sequence"], t["spear_id"])
         dup = t["spear_id"] is not None and key in seen
         retries += dup and key not in hit_before
@@ -208,16 +222,21 @@ def summarise(targets: list[dict], harvestable: list[set] | dict, sequences: int
                                                          "not_verified_nothing_cut")}}
 
 
-def _wrong_split(split: list[tuple[float, float]]) -> dict:
+def _wrong_split(split: list[tuple[float, float, float | None]]) -> dict:
     """The wrong_spear targets by their larger error component: `wrong_height` (more along the
     spear's axis than across it: the right spear cut too high or too low; `too_high` of them above
     the true cut point) or `beside` (more across: a neighbour's cut point, or between two spears);
-    with the median of each component in mm."""
-    height = [a for a, c in split if abs(a) >= c]
+    of those beside, `beside_in_depth` with more of it along the camera's line of sight than
+    sideways in the image (the stem model's depth or radius; `beside_farther` of them placed behind
+    the axis), the rest sideways (the mask's place); with the median of each component in mm."""
+    height = [a for a, c, _ in split if abs(a) >= c]
+    beside = [(c, z) for a, c, z in split if abs(a) < c and z is not None]
+    in_depth = [z for c, z in beside if abs(z) >= math.sqrt(max(c * c - z * z, 0.0))]
     return {"wrong_height": len(height), "too_high": sum(a > 0 for a in height),
-            "beside": len(split) - len(height),
-            "along_abs_p50_mm": round(float(np.median([abs(a) for a, _ in split])), 2) if split else None,
-            "across_p50_mm": round(float(np.median([c for _, c in split])), 2) if split else None}
+            "beside": len(split) - len(height), "beside_in_depth": len(in_depth),
+            "beside_farther": sum(z > 0 for z in in_depth),
+            "along_abs_p50_mm": round(float(np.median([abs(a) for a, _, _ in split])), 2) if split else None,
+            "across_p50_mm": round(float(np.median([c for _, c, _ in split])), 2) if split else None}
 
 
 # --- the loop over simulated drives -----------------------------------------------------------
@@ -469,11 +488,13 @@ def run(cfg, seed: int, sequences: int, frames: int = 40, speed_mps: float = 0.2
                 for target, outcome in ((a.target, a.outcome) for a in arrived):
                     if outcome.attempts == 0:
                         continue
-                    v = score_target(target.position_m, spears, grade.min_length_m)
+                    # the sequences' robot frame has its origin at the camera (module docstring)
+                    v = score_target(target.position_m, spears, grade.min_length_m, camera=np.zeros(3))
                     true_len = next((s.length_m for s in spears if s.spear_id == v.spear_id), None)
                     row = {"sequence": q, "frame": k, "kind": v.kind, "spear_id": v.spear_id, "error_m": v.error_m,
                            "along_m": None if v.along_m is None else round(v.along_m, 4),
                            "across_m": None if v.across_m is None else round(v.across_m, 4),
+                           "across_depth_m": None if v.across_depth_m is None else round(v.across_depth_m, 4),
                            "true_length_m": None if true_len is None else round(float(true_len), 4),
                            "on_mother_stalk": v.kind != "true" and on_mother_stalk(target.position_m, stalks, spears),
                            "status": outcome.status, "position_m": [round(x, 4) for x in target.position_m],
@@ -710,8 +731,9 @@ def write_report(out: Path, res: dict, detail: dict, command: str) -> list[Path]
                  f"its cut point) | {res.get('duplicates_after_missed_cut', 0)} |")
     lines.append(f"| false targets on a mother stalk (of any kind above) | {res.get('false_on_mother_stalks', 0)} |")
     ws = res.get("wrong_spear_split") or {}
-    lines.append(f"| wrong_spear: at the wrong height (too high) / beside the spear; median along / across (mm) | "
-                 f"{ws.get('wrong_height', 0)} ({ws.get('too_high', 0)}) / {ws.get('beside', 0)}; "
+    lines.append(f"| wrong_spear: at the wrong height (too high) / beside the spear (in depth, farther); median "
+                 f"along / across (mm) | {ws.get('wrong_height', 0)} ({ws.get('too_high', 0)}) / {ws.get('beside', 0)} "
+                 f"({ws.get('beside_in_depth', 0)}, {ws.get('beside_farther', 0)}); "
                  f"{ws.get('along_abs_p50_mm', '–')} / {ws.get('across_p50_mm', '–')} |")
     lines += [f"| false_cut_rate | {fmt(res['false_cut_rate'])}{_ci(res.get('false_cut_rate_ci95'))} |",
               f"| harvest_recall | {fmt(res['harvest_recall'])}{_ci(res.get('harvest_recall_ci95'))} |",
@@ -768,20 +790,22 @@ def write_report(out: Path, res: dict, detail: dict, command: str) -> list[Path]
 def _target_table(targets: list[dict]) -> list[str]:
     """Every target sent, with what made it and how it scored: the table to read a false one from.
     spear: the truth id it was scored on (the lost-spear table uses the same ids); along / across: the
-    error along that spear's axis (+ above its true cut point) and across it; base gap: how far
+    error along that spear's axis (+ above its true cut point) and across it, (in depth) the part of
+    that along the camera's line of sight (+ farther); base gap: how far
     the modelled base lies below the lowest seen point (0 when the base is seen); widening: the
     lowest section's radius over the body's (a joined neighbour widens it)."""
     def num(v, scale=1.0, digits=1):
         return "–" if v is None else f"{v * scale:.{digits}f}"
 
     lines = ["", "## Every target", "",
-             "| sequence | frame | kind | spear | error (mm) | along / across (mm) | score | length (cm) | "
+             "| sequence | frame | kind | spear | error (mm) | along / across (in depth) (mm) | score | length (cm) | "
              "true length (cm) | uncertainty (mm) | tip seen | base seen | base gap (mm) | widening | on a stalk | "
              "verified |",
              "|---" * 16 + "|"]
     for t in targets:
         lines.append(f"| {t['sequence']} | {t['frame']} | {t['kind']} | {t['spear_id'] or '–'} | "
-                     f"{num(t['error_m'], 1e3)} | {num(t.get('along_m'), 1e3)} / {num(t.get('across_m'), 1e3)} | "
+                     f"{num(t['error_m'], 1e3)} | {num(t.get('along_m'), 1e3)} / {num(t.get('across_m'), 1e3)} "
+                     f"({num(t.get('across_depth_m'), 1e3)}) | "
                      f"{t['score']} | "
                      f"{num(t['length_m'], 100)} | {num(t.get('true_length_m'), 100)} | "
                      f"{num(t.get('uncertainty_m'), 1e3)} | {t.get('tip_seen')} | {t.get('base_seen')} | "
