@@ -233,3 +233,23 @@ def test_a_mask_that_stops_just_short_of_a_side_edge_counts_as_on_it():
     assert model_stem(2, near_top, depth, INTR, plane).status != "touches_border"
     near_top[470:475, 300:310] = True  # ... unless its other end is near the bottom edge too
     assert model_stem(2, near_top, depth, INTR, plane).status == "touches_border"
+
+
+def test_a_seen_base_comes_from_the_soil_ray_only_where_it_agrees_with_the_axis_line(frames):
+    """`base_ray_agreement_m` 0: the soil-ray base is never taken, so seen bases move and others stay."""
+    moved = seen = 0
+    for f in frames:
+        depth = f.depth.astype(np.float32) * 1e-3
+        by_default = {s.stem_id: s for s in model_frame(f.labels, depth, f.intrinsics, GeometryParams()).stems}
+        line_only = model_frame(f.labels, depth, f.intrinsics, GeometryParams(base_ray_agreement_m=0.0)).stems
+        for s in line_only:
+            d = by_default[s.stem_id]
+            if not (s.ok and d.ok):
+                continue
+            gap = float(np.linalg.norm(np.subtract(s.bottom_m, d.bottom_m)))
+            if d.base_seen:
+                seen += 1
+                moved += gap > 1e-6
+            else:
+                assert gap < 1e-9  # an unseen base never took the ray's
+    assert seen >= 5 and moved >= 1

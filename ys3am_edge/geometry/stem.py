@@ -58,6 +58,9 @@ class GeometryParams:
     min_length_m: float = 0.02
     base_gap_m: float = 0.015  # the visible spear reaches within this of the soil: base seen
     max_base_gap_m: float = 0.10  # a base further than this below the visible part is not guessed
+    # A seen base is taken from the ray through the mask's bottom end and the soil (laterally better)
+    # only when it lies within this of the base the 3D axis line gives; else the line's is kept.
+    base_ray_agreement_m: float = 0.03
     local_soil_radius_m: float = 0.05
     # A spear whose tip runs out of the top of the image (a tall, ripe spear under a low camera) is
     # modelled from its visible part, its length a lower bound (`StemModel.tip_seen` False); a mask
@@ -929,7 +932,7 @@ def _finish_batch(items: list, P: np.ndarray, r: np.ndarray, s_c: np.ndarray, gr
                 r0 = 0.5 * (r3[(len(r3) - 1) // 2] + r3[len(r3) // 2])
                 hl = max(math.sqrt(_dot3(horiz, horiz)), 1e-9)
                 cand = [hit[j] + r0 * horiz[j] / hl for j in range(3)]
-                if math.dist(cand, bottom) < 0.03:  # agrees with the 3D line: take it
+                if math.dist(cand, bottom) < params.base_ray_agreement_m:  # agrees with the 3D line: take it
                     bottom = cand
                     s_bot = _dot3([bottom[j] - cl[j] for j in range(3)], dl)
         top = [cl[j] + s_top * dl[j] for j in range(3)]
