@@ -157,7 +157,8 @@ def wilson_interval(k: int, n: int, z: float = 1.96) -> list[float] | None:
 def summarise(targets: list[dict], harvestable: list[set] | dict, sequences: int, frames: int,
               verified: int = 0, not_verified: int = 0) -> dict:
     """The figures from the scored targets of all sequences. `targets`: dicts with `sequence`,
-    `kind`, `spear_id`, `error_m` (as `score_target` gives, in sending order); `harvestable`: per
+    `kind`, `spear_id`, `error_m` and, optionally, `along_m`, `across_m`, `across_depth_m` (as
+    `score_target` gives, in sending order; the last three make `wrong_spear_split`); `harvestable`: per
     sequence, the harvestable spear ids (a list indexed by sequence number, or a dict keyed by the
     targets' sequence names, e.g. "SEED/Q"). A duplicate is a target on a spear (the one its verdict
     names) that already had one in that sequence; a false cut is a target that is not `true` or is a
