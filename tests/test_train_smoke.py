@@ -282,3 +282,42 @@ def test_base_cut_raises_the_training_box_bottom_but_the_target_keeps_the_whole_
     # the box ends above the spear's last row in the crop: the target goes on past it (to the base,
     # or to the crop's edge where the cut is larger than the crop margin)
     assert all(b <= m for b, m in cut) and sum(b < m - 1 for b, m in cut) >= 10
+
+
+def test_context_drop_leaves_neighbours_out_of_the_fifth_channel_in_training_only(tmp_path):
+    """`train segmenter --context-drop P`: each other box of the frame is left out of the context
+    channel with probability P, as the detector's boxes miss neighbours at run time; the target and
+    the prompt box stay the same, and with P = 0 every neighbour is in the channel as before."""
+    import random
+    from types import SimpleNamespace
+
+    import cv2
+
+    from ys3am_edge.train.segmenter import _instances
+
+    img = np.zeros((200, 200, 3), np.uint8)
+    img[40:160, 90:100] = 200
+    img[40:160, 102:112] = 180
+    path = tmp_path / "pair.png"
+    cv2.imwrite(str(path), img)
+
+    def spear(x0, x1):
+        return SimpleNamespace(box=np.array([x0, 40, x1, 160]) / 200.0,
+                               polygon=np.array([[x0, 40], [x1, 40], [x1, 160], [x0, 160]], float) / 200.0)
+
+    sample = SimpleNamespace(image=path, instances=[spear(90, 100), spear(102, 112)])
+
+    def first_crops(drop):
+        out = []
+        for seed in range(40):
+            x, y = next(_instances([sample], random.Random(seed), 0.0, {}, 32, True, 0.15, 0.0, drop))
+            out.append((bool(x[4].any()), x[3].copy(), y.copy()))
+        return out
+
+    kept = first_crops(0.0)
+    assert all(has for has, _, _ in kept)  # the neighbour is always in the channel
+    half = first_crops(0.5)
+    n_with = sum(has for has, _, _ in half)
+    assert 8 <= n_with <= 32  # left out about half the time
+    assert all(np.array_equal(b, kb) and np.array_equal(t, kt) for (_, b, t), (_, kb, kt) in zip(half, kept))
+    assert not any(has for has, _, _ in first_crops(1.0))

@@ -355,6 +355,9 @@ def build_parser() -> argparse.ArgumentParser:
     ts.add_argument("--base-cut", type=_float_in(0.0, 0.5), default=0.0,
                     help="also raise each box's bottom edge by up to this fraction of its height, so the mask "
                     "learns to follow the spear past a box that stops above the base (the detector's boxes do)")
+    ts.add_argument("--context-drop", type=_float_in(0.0, 1.0), default=0.0,
+                    help="with --context, leave each other box out of the fifth channel with this probability, "
+                    "as the detector misses neighbours: the mask learns to stop at a spear with no box")
     ts.add_argument("--color-jitter", type=_float_in(0.0, 0.5), default=0.0,
                     help="RGB gain and brightness jitter of each crop, +- this fraction")
     ts.add_argument("--init", dest="seg_init", type=Path, help="start from this checkpoint's weights (fine-tune)")
@@ -601,7 +604,8 @@ def _cmd_train(args) -> int:
         scfg = SegConfig(epochs=args.epochs, batch=args.batch, seed=args.seed, max_steps=args.max_steps,
                          crop=args.crop, channels=args.channels, context=args.context, lr=args.seg_lr,
                          init=str(args.seg_init or ""), arch=args.seg_arch, color_jitter=args.color_jitter,
-                         jitter=args.box_jitter, margin=args.crop_margin, base_cut=args.base_cut)
+                         jitter=args.box_jitter, margin=args.crop_margin, base_cut=args.base_cut,
+                         context_drop=args.context_drop)
         print(json.dumps(train_segmenter(args.data, args.out, scfg, resume=not args.no_resume)))
         return 0
     cfg = TrainConfig(size=args.size, epochs=args.epochs, batch=args.batch, seed=args.seed, max_steps=args.max_steps,

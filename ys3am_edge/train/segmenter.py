@@ -133,13 +133,19 @@ class SegConfig:
     # detector's boxes often stop above the base (docs/perception-field.md §34), and the mask should
     # follow the spear down to the crop's edge instead of ending with the box
     base_cut: float = 0.0
+    # each other box left out of the fifth channel with this probability: at run time the channel holds
+    # the detector's boxes, and it misses neighbours (a third to a half of the harvester's spears), while
+    # a labelled sim frame lists every one; a mask that leans on the channel to stop at a neighbour then
+    # runs into it (docs/harvest.md, eighteenth session: the wrong-spear and immature cuts are such masks)
+    context_drop: float = 0.0
 
 
 def _instances(samples, rng: random.Random, jitter: float, cache: dict, crop: int = CROP, context: bool = False,
-               margin: float = MARGIN, base_cut: float = 0.0):
+               margin: float = MARGIN, base_cut: float = 0.0, context_drop: float = 0.0):
     """(crop input, crop mask) pairs for every instance of the samples, boxes jittered (the bottom edge
     raised by up to `base_cut` of the height besides); with `context` the other labelled boxes of
-    the image, jittered too, fill the fifth channel. The target is the whole polygon in the crop."""
+    the image, jittered too, fill the fifth channel, each left out with probability `context_drop`.
+    The target is the whole polygon in the crop."""
     for s in samples:
         if not s.instances:
             continue
@@ -162,6 +168,8 @@ def _instances(samples, rng: random.Random, jitter: float, cache: dict, crop: in
                 j[3] -= rng.uniform(0.0, base_cut)
             box = np.array([[x0 + j[0] * bw, y0 + j[1] * bh, x1 + j[2] * bw, y1 + j[3] * bh]])
             others = np.delete(allboxes, k, axis=0)
+            if context_drop > 0 and len(others):
+                others = others[[rng.random() >= context_drop for _ in range(len(others))]]
             if len(others):
                 ow = np.maximum(others[:, 2:] - others[:, :2], 1.0)
                 others = others + np.array([rng.uniform(-jitter, jitter) for _ in range(4)]) * np.tile(ow, 2)
@@ -187,7 +195,7 @@ def _batches(samples, cfg: SegConfig, rng, augment: bool):
         rng.shuffle(order)
     xs, ys = [], []
     for x, y in _instances(order, rng, cfg.jitter if augment else 0.05, {}, cfg.crop, cfg.context, cfg.margin,
-                           cfg.base_cut if augment else 0.0):
+                           cfg.base_cut if augment else 0.0, cfg.context_drop if augment else 0.0):
         if augment and rng.random() < 0.5:
             x, y = x[:, :, ::-1].copy(), y[:, :, ::-1].copy()
         if augment and cfg.color_jitter:
