@@ -106,6 +106,14 @@ def test_progress_prints_deciles_when_not_a_terminal():
     assert 10 <= len(lines) <= 12 and lines[-1].startswith("rendering 20/20 frames")
 
 
+def test_progress_past_an_estimated_total_never_shows_a_negative_eta():
+    s = io.StringIO()
+    p = Progress(5, "training", "steps", stream=s)
+    for _ in range(8):
+        p.update()
+    assert "ETA -" not in s.getvalue() and s.getvalue().splitlines()[-1].endswith("ETA 0s")
+
+
 def test_each_augmentation_changes_the_image_and_is_recorded():
     rng = np.random.default_rng(0)
     img = (rng.random((60, 80, 3)) * 200 + 20).astype(np.uint8)

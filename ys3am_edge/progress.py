@@ -25,7 +25,7 @@ class Progress:
         self.done += n
         elapsed = time.monotonic() - self.start
         rate = self.done / elapsed if elapsed > 0 else 0.0
-        eta = (self.total - self.done) / rate if rate > 0 else 0.0
+        eta = max(self.total - self.done, 0) / rate if rate > 0 else 0.0  # an estimated total can be passed
         frac = self.done / self.total
         text = f"{self.label} {self.done}/{self.total} {self.unit}  {rate:.1f}/s  ETA {eta:.0f}s"
         if self.tty:

@@ -242,7 +242,13 @@ def train_segmenter(data: str, out: Path, cfg: SegConfig, resume: bool = True) -
         start, step = ck["epoch"] + 1, ck["step"]
         rng.setstate(ck["rng"])
     n_inst = sum(len(s.instances) for s in train)
-    progress = Progress(max(cfg.epochs - start, 1) * max(n_inst // cfg.batch, 1), "training segmenter", "steps")
+    # batches per epoch: every full one and the last partial one (a crop too small to cut is skipped, so
+    # at most this many)
+    per_epoch = max(-(-n_inst // cfg.batch), 1)
+    total = max(cfg.epochs - start, 1) * per_epoch
+    if cfg.max_steps:
+        total = max(min(total, cfg.max_steps - step), 1)
+    progress = Progress(total, "training segmenter", "steps")
     with open(out / "train.log", "a") as log:
         for epoch in range(start, cfg.epochs):
             model.train()
