@@ -321,3 +321,16 @@ def test_context_drop_leaves_neighbours_out_of_the_fifth_channel_in_training_onl
     assert 8 <= n_with <= 32  # left out about half the time
     assert all(np.array_equal(b, kb) and np.array_equal(t, kt) for (_, b, t), (_, kb, kt) in zip(half, kept))
     assert not any(has for has, _, _ in first_crops(1.0))
+    # the validation crops keep every neighbour, whatever the drop
+    from ys3am_edge.train.segmenter import SegConfig, _batches
+
+    x, _ = next(_batches([sample], SegConfig(crop=32, context=True, context_drop=1.0, batch=2), random.Random(0),
+                         False))
+    assert bool(x[:, 4].flatten(1).any(1).all())
+
+
+def test_context_drop_without_context_is_refused_before_anything_is_written(tmp_path, capsys):
+    assert main(["train", "segmenter", "--data", str(tmp_path / "none"), "--epochs", "1", "--out",
+                 str(tmp_path / "r"), "--context-drop", "0.5"]) == 2
+    assert "--context-drop 0.5 needs --context" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()

@@ -217,6 +217,8 @@ def train_segmenter(data: str, out: Path, cfg: SegConfig, resume: bool = True) -
         raise UserError(f"train segmenter: --crop {cfg.crop} must be a multiple of 4")
     if cfg.arch == "lite0" and cfg.crop % 8:  # the encoder halves it three times
         raise UserError(f"train segmenter: --arch lite0 needs --crop a multiple of 8 (got {cfg.crop})")
+    if cfg.context_drop > 0 and not cfg.context:  # it thins the fifth channel, which only --context adds
+        raise UserError(f"train segmenter: --context-drop {cfg.context_drop:g} needs --context")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
