@@ -249,23 +249,31 @@ def test_segmenter_refuses_a_crop_the_unet_cannot_halve_twice(tmp_path, capsys):
     assert not (tmp_path / "r").exists()  # refused before anything is written
 
 
-def test_base_cut_raises_the_training_box_bottom_but_the_target_keeps_the_whole_spear(tmp_path):
-    """`train segmenter --base-cut`: the prompt box stops above the base, as the detector's boxes
-    often do, and the target mask still reaches the base inside the crop."""
-    import random
+def _bar_sample(tmp_path, name, bars):
+    """A 200 x 200 image with vertical spears (x0, x1, grey), rows 40-160, and its labelled sample."""
     from types import SimpleNamespace
 
     import cv2
 
+    img = np.zeros((200, 200, 3), np.uint8)
+    insts = []
+    for x0, x1, grey in bars:
+        img[40:160, x0:x1] = grey
+        insts.append(SimpleNamespace(box=np.array([x0, 40, x1, 160]) / 200.0,
+                                     polygon=np.array([[x0, 40], [x1, 40], [x1, 160], [x0, 160]], float) / 200.0))
+    path = tmp_path / name
+    cv2.imwrite(str(path), img)
+    return SimpleNamespace(image=path, instances=insts)
+
+
+def test_base_cut_raises_the_training_box_bottom_but_the_target_keeps_the_whole_spear(tmp_path):
+    """`train segmenter --base-cut`: the prompt box stops above the base, as the detector's boxes
+    often do, and the target mask still reaches the base inside the crop."""
+    import random
+
     from ys3am_edge.train.segmenter import _instances
 
-    img = np.zeros((200, 200, 3), np.uint8)
-    img[40:160, 95:105] = 200
-    path = tmp_path / "spear.png"
-    cv2.imwrite(str(path), img)
-    inst = SimpleNamespace(box=np.array([95, 40, 105, 160]) / 200.0,
-                           polygon=np.array([[95, 40], [105, 40], [105, 160], [95, 160]], float) / 200.0)
-    sample = SimpleNamespace(image=path, instances=[inst])
+    sample = _bar_sample(tmp_path, "spear.png", [(95, 105, 200)])
 
     def bottoms(base_cut):
         rows = []
@@ -289,23 +297,10 @@ def test_context_drop_leaves_neighbours_out_of_the_fifth_channel_in_training_onl
     channel with probability P, as the detector's boxes miss neighbours at run time; the target and
     the prompt box stay the same, and with P = 0 every neighbour is in the channel as before."""
     import random
-    from types import SimpleNamespace
-
-    import cv2
 
     from ys3am_edge.train.segmenter import _instances
 
-    img = np.zeros((200, 200, 3), np.uint8)
-    img[40:160, 90:100] = 200
-    img[40:160, 102:112] = 180
-    path = tmp_path / "pair.png"
-    cv2.imwrite(str(path), img)
-
-    def spear(x0, x1):
-        return SimpleNamespace(box=np.array([x0, 40, x1, 160]) / 200.0,
-                               polygon=np.array([[x0, 40], [x1, 40], [x1, 160], [x0, 160]], float) / 200.0)
-
-    sample = SimpleNamespace(image=path, instances=[spear(90, 100), spear(102, 112)])
+    sample = _bar_sample(tmp_path, "pair.png", [(90, 100, 200), (102, 112, 180)])
 
     def first_crops(drop):
         out = []
@@ -334,3 +329,50 @@ def test_context_drop_without_context_is_refused_before_anything_is_written(tmp_
                  str(tmp_path / "r"), "--context-drop", "0.5"]) == 2
     assert "--context-drop 0.5 needs --context" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()
+
+
+def test_prompt_crops_train_a_short_box_toward_its_whole_spear_and_a_stalk_box_toward_nothing(tmp_path):
+    """`train segmenter --prompts`: besides the label boxes, crops around the detector's boxes: one
+    matched to a label is trained towards that spear's whole polygon (below the box too), one on no
+    spear towards an empty mask, one on an unlabelled spear not at all; the fifth channel holds the
+    detector's other boxes; validation reports both."""
+    import random
+
+    import torch
+
+    from ys3am_edge.train.prompts import image_key
+    from ys3am_edge.train.segmenter import SegConfig, _instances, build_segmenter, validate
+
+    sample = _bar_sample(tmp_path, "one.png", [(90, 100, 200)])
+    path = sample.image
+    recs = [{"box": [90 / 200, 40 / 200, 100 / 200, 120 / 200], "score": 0.9, "match": 0, "spear_share": 0.9},
+            {"box": [101 / 200, 30 / 200, 111 / 200, 150 / 200], "score": 0.8, "match": -1, "spear_share": 0.0},
+            {"box": [20 / 200, 20 / 200, 30 / 200, 150 / 200], "score": 0.7, "match": -1, "spear_share": None}]
+    prompts = {image_key(path): recs}
+    crops = list(_instances([sample], random.Random(0), 0.0, {}, 32, True, 0.15, prompts=prompts))
+    assert len(crops) == 3  # the label's crop, then the two trainable detector boxes
+    (_, label_t), (short_x, short_t), (stalk_x, stalk_t) = crops
+    # the short box's prompt ends two thirds down, its target runs to the crop's bottom (the spear's base)
+    rows = np.flatnonzero(short_x[3].any(1))
+    assert np.flatnonzero(short_t[0].any(1)).max() == 31 > rows.max() + 1
+    assert short_x[4].any()  # the other detector boxes near it are in the context channel
+    assert not stalk_t.any() and stalk_x[3].any()
+    assert list(_instances([sample], random.Random(0), 0.0, {}, 32, True, 0.15, prompts=prompts,
+                           label_crops=False)).__len__() == 2
+    model = build_segmenter("unet", 4, 5)
+    with torch.no_grad():
+        for prm in model.parameters():
+            prm.zero_()
+    report = validate(model, [sample], SegConfig(crop=32, context=True, arch="unet", channels=4), prompts)
+    assert report["val_prompt_crops"] == 2 and report["val_no_spear_boxes"] == 1
+    assert 0.0 <= report["prompt_miou"] <= 1.0 and report["no_spear_emptied"] in (0.0, 1.0)
+
+
+def test_prompts_for_other_data_are_refused(tmp_path, capsys):
+    sim = tmp_path / "sim"
+    assert main(["sim", "render", "--count", "1", "--seed", "3", "--out", str(sim), "--workers", "1"]) == 0
+    p = tmp_path / "p.json"
+    p.write_text(json.dumps({"images": {str(tmp_path / "elsewhere.png"): []}}))
+    assert main(["train", "segmenter", "--data", str(sim / "yolo"), "--epochs", "1", "--out", str(tmp_path / "r"),
+                 "--prompts", str(p)]) == 2
+    assert "none of its images is in --data" in capsys.readouterr().err

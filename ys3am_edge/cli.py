@@ -333,6 +333,15 @@ def build_parser() -> argparse.ArgumentParser:
     tf.add_argument("--calib-images", type=_int_in(1, 10000), default=64, help="how many of them")
     tf.add_argument("--out", type=Path, required=True, help="the checkpoint (.pt) to write")
 
+    tp = tsub.add_parser("prompts", help="the configured detector's boxes over --data, each with its target, for "
+                         "`train segmenter --prompts` (no torch needed)")
+    tp.add_argument("--data", required=True, help="DIR[,DIR...]: the training data, as given to `train segmenter`")
+    tp.add_argument("--out", type=Path, required=True, help="JSON file to write")
+    tp.add_argument("--config", type=Path, help="TOML config: [models] picks the detector, its confidence and view "
+                    "(default: the shipped models, as the runtime runs them)")
+    tp.add_argument("--match-iou", type=_float_in(0.05, 0.95), default=0.5,
+                    help="a box on a label at this IoU is trained towards that spear's polygon (default 0.5)")
+
     ts = tsub.add_parser("segmenter", help="the box-prompted segmenter")
     ts.add_argument("--data", required=True, help="DIR[,DIR...]: YOLO-seg folders or COCO JSON")
     ts.add_argument("--epochs", type=_int_in(1, 10000), required=True)
@@ -358,6 +367,11 @@ def build_parser() -> argparse.ArgumentParser:
     ts.add_argument("--context-drop", type=_float_in(0.0, 1.0), default=0.0,
                     help="with --context, leave each other box out of the fifth channel with this probability, "
                     "as the detector misses neighbours: the mask learns to stop at a spear with no box")
+    ts.add_argument("--prompts", dest="seg_prompts", type=Path, help="the detector's boxes (JSON from `train "
+                    "prompts`): crops around them too, the target the matched spear or nothing for a box on no "
+                    "spear, so the masks fit the boxes the runtime gives")
+    ts.add_argument("--prompt-jitter", type=_float_in(0.0, 0.5), default=0.03,
+                    help="each detector box's edges moved by up to this fraction of its side (default 0.03)")
     ts.add_argument("--color-jitter", type=_float_in(0.0, 0.5), default=0.0,
                     help="RGB gain and brightness jitter of each crop, +- this fraction")
     ts.add_argument("--init", dest="seg_init", type=Path, help="start from this checkpoint's weights (fine-tune)")
@@ -581,6 +595,11 @@ def _cmd_train(args) -> int:
         print(json.dumps(ignore_regions(args.data, args.teacher, args.out, args.conf, args.iou,
                                         pseudo_conf=args.pseudo_conf)))
         return 0
+    if args.train_command == "prompts":
+        from ys3am_edge.train.prompts import detector_prompts
+
+        print(json.dumps(detector_prompts(args.data, args.out, load_config(args.config), args.match_iou)))
+        return 0
     if args.train_command == "negatives":
         from ys3am_edge.train.negatives import collect_negatives
 
@@ -605,7 +624,8 @@ def _cmd_train(args) -> int:
                          crop=args.crop, channels=args.channels, context=args.context, lr=args.seg_lr,
                          init=str(args.seg_init or ""), arch=args.seg_arch, color_jitter=args.color_jitter,
                          jitter=args.box_jitter, margin=args.crop_margin, base_cut=args.base_cut,
-                         context_drop=args.context_drop)
+                         context_drop=args.context_drop, prompts=str(args.seg_prompts or ""),
+                         prompt_jitter=args.prompt_jitter)
         print(json.dumps(train_segmenter(args.data, args.out, scfg, resume=not args.no_resume)))
         return 0
     cfg = TrainConfig(size=args.size, epochs=args.epochs, batch=args.batch, seed=args.seed, max_steps=args.max_steps,

@@ -138,16 +138,67 @@ class SegConfig:
     # a labelled sim frame lists every one; a mask that leans on the channel to stop at a neighbour then
     # runs into it (docs/harvest.md, eighteenth session: the wrong-spear and immature cuts are such masks)
     context_drop: float = 0.0
+    # the detector's own boxes over the training images (`train prompts` JSON): crops around them too,
+    # the target the matched label's polygon or nothing for a box on no spear (train/prompts.py)
+    prompts: str = ""
+    prompt_jitter: float = 0.03  # each detector box's edges moved by up to this fraction of its side
+
+
+def _crop_target(mask: np.ndarray | None, win, crop: int) -> np.ndarray:
+    """The target over a crop window, resized to the crop: (1, crop, crop) float32 0/1; all zero for
+    a box on no spear (`mask` None)."""
+    if mask is None:
+        return np.zeros((1, crop, crop), np.float32)
+    wx0, wy0, wx1, wy1 = win
+    m = cv2.resize(mask[wy0:wy1, wx0:wx1].astype(np.float32), (crop, crop), interpolation=cv2.INTER_LINEAR)
+    return (m > 0.5).astype(np.float32)[None]
+
+
+def _drop(boxes: np.ndarray, p: float, rng: random.Random) -> np.ndarray:
+    return boxes[[rng.random() >= p for _ in range(len(boxes))]] if p > 0 and len(boxes) else boxes
+
+
+def _prompt_instances(img, s, recs, rng: random.Random, jitter: float, crop: int, context: bool, margin: float,
+                      context_drop: float):
+    """Crops around the detector's boxes of the image (`train prompts` records): the target is the
+    matched label's whole polygon, or nothing for a box on no spear; the fifth channel holds the
+    detector's other boxes, as at run time."""
+    from ys3am_edge.train.prompts import trainable
+
+    h, w = img.shape[:2]
+    boxes = np.array([r["box"] for r in recs], float).reshape(-1, 4) * [w, h, w, h]
+    for k, r in enumerate(recs):
+        if not trainable(r) or r["match"] >= len(s.instances):
+            continue
+        mask = None
+        if r["match"] >= 0:
+            mask = np.zeros((h, w), np.uint8)
+            cv2.fillPoly(mask, [np.round(s.instances[r["match"]].polygon * [w, h]).astype(np.int32)], 1)
+        b = boxes[k]
+        bw, bh = max(b[2] - b[0], 1.0), max(b[3] - b[1], 1.0)
+        box = (b + np.array([rng.uniform(-jitter, jitter) for _ in range(4)]) * [bw, bh, bw, bh])[None]
+        others = _drop(np.delete(boxes, k, axis=0), context_drop, rng)
+        x, win = crop_boxes(img, box, crop, margin=margin, context=context, others=others)
+        wx0, wy0, wx1, wy1 = win[0]
+        if wx1 - wx0 < 2 or wy1 - wy0 < 2:
+            continue
+        yield x[0], _crop_target(mask, win[0], crop)
 
 
 def _instances(samples, rng: random.Random, jitter: float, cache: dict, crop: int = CROP, context: bool = False,
-               margin: float = MARGIN, base_cut: float = 0.0, context_drop: float = 0.0):
+               margin: float = MARGIN, base_cut: float = 0.0, context_drop: float = 0.0,
+               prompts: dict | None = None, prompt_jitter: float = 0.0, label_crops: bool = True):
     """(crop input, crop mask) pairs for every instance of the samples, boxes jittered (the bottom edge
     raised by up to `base_cut` of the height besides); with `context` the other labelled boxes of
     the image, jittered too, fill the fifth channel, each left out with probability `context_drop`.
-    The target is the whole polygon in the crop."""
+    The target is the whole polygon in the crop. With `prompts` (`train prompts` records by image
+    key), each image's detector boxes follow its labels' (`_prompt_instances`); without `label_crops`,
+    only those."""
+    from ys3am_edge.train.prompts import image_key
+
     for s in samples:
-        if not s.instances:
+        recs = prompts.get(image_key(s.image)) if prompts else None
+        if not s.instances and not recs:
             continue
         img = cache.get(s.image)
         if img is None:
@@ -157,7 +208,7 @@ def _instances(samples, rng: random.Random, jitter: float, cache: dict, crop: in
             img = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
         h, w = img.shape[:2]
         allboxes = np.array([i.box for i in s.instances], float).reshape(-1, 4) * [w, h, w, h]
-        for k, inst in enumerate(s.instances):
+        for k, inst in enumerate(s.instances if label_crops else ()):
             poly = np.round(inst.polygon * [w, h]).astype(np.int32)
             mask = np.zeros((h, w), np.uint8)
             cv2.fillPoly(mask, [poly], 1)
@@ -167,9 +218,7 @@ def _instances(samples, rng: random.Random, jitter: float, cache: dict, crop: in
             if base_cut > 0:
                 j[3] -= rng.uniform(0.0, base_cut)
             box = np.array([[x0 + j[0] * bw, y0 + j[1] * bh, x1 + j[2] * bw, y1 + j[3] * bh]])
-            others = np.delete(allboxes, k, axis=0)
-            if context_drop > 0 and len(others):
-                others = others[[rng.random() >= context_drop for _ in range(len(others))]]
+            others = _drop(np.delete(allboxes, k, axis=0), context_drop, rng)
             if len(others):
                 ow = np.maximum(others[:, 2:] - others[:, :2], 1.0)
                 others = others + np.array([rng.uniform(-jitter, jitter) for _ in range(4)]) * np.tile(ow, 2)
@@ -177,8 +226,9 @@ def _instances(samples, rng: random.Random, jitter: float, cache: dict, crop: in
             wx0, wy0, wx1, wy1 = win[0]
             if wx1 - wx0 < 2 or wy1 - wy0 < 2:
                 continue
-            m = cv2.resize(mask[wy0:wy1, wx0:wx1].astype(np.float32), (crop, crop), interpolation=cv2.INTER_LINEAR)
-            yield x[0], (m > 0.5).astype(np.float32)[None]
+            yield x[0], _crop_target(mask, win[0], crop)
+        if recs:
+            yield from _prompt_instances(img, s, recs, rng, prompt_jitter, crop, context, margin, context_drop)
 
 
 def _loss(logits, target):
@@ -189,13 +239,14 @@ def _loss(logits, target):
     return bce + dice.mean()
 
 
-def _batches(samples, cfg: SegConfig, rng, augment: bool):
+def _batches(samples, cfg: SegConfig, rng, augment: bool, prompts: dict | None = None, label_crops: bool = True):
     order = list(samples)
     if augment:
         rng.shuffle(order)
     xs, ys = [], []
     for x, y in _instances(order, rng, cfg.jitter if augment else 0.05, {}, cfg.crop, cfg.context, cfg.margin,
-                           cfg.base_cut if augment else 0.0, cfg.context_drop if augment else 0.0):
+                           cfg.base_cut if augment else 0.0, cfg.context_drop if augment else 0.0,
+                           prompts, cfg.prompt_jitter if augment else 0.0, label_crops):
         if augment and rng.random() < 0.5:
             x, y = x[:, :, ::-1].copy(), y[:, :, ::-1].copy()
         if augment and cfg.color_jitter:
@@ -243,7 +294,16 @@ def train_segmenter(data: str, out: Path, cfg: SegConfig, resume: bool = True) -
         opt.load_state_dict(ck["opt"])
         start, step = ck["epoch"] + 1, ck["step"]
         rng.setstate(ck["rng"])
+    prompts = None
+    if cfg.prompts:
+        from ys3am_edge.train.prompts import image_key, read_prompts, trainable
+
+        prompts = read_prompts(cfg.prompts)
+        if not any(image_key(s.image) in prompts for s in ds.samples):
+            raise UserError(f"--prompts {cfg.prompts}: none of its images is in --data (made for other data?)")
     n_inst = sum(len(s.instances) for s in train)
+    if prompts:
+        n_inst += sum(trainable(r) for s in train for r in prompts.get(image_key(s.image), ()))
     # batches per epoch: every full one and the last partial one (a crop too small to cut is skipped, so
     # at most this many)
     per_epoch = max(-(-n_inst // cfg.batch), 1)
@@ -257,7 +317,7 @@ def train_segmenter(data: str, out: Path, cfg: SegConfig, resume: bool = True) -
             t0, losses = time.time(), []
             for g in opt.param_groups:
                 g["lr"] = cfg.lr * 0.5 * (1 + np.cos(np.pi * epoch / cfg.epochs))
-            for x, y in _batches(train, cfg, rng, True):
+            for x, y in _batches(train, cfg, rng, True, prompts):
                 loss = _loss(model(x), y)
                 opt.zero_grad()
                 loss.backward()
@@ -275,21 +335,38 @@ def train_segmenter(data: str, out: Path, cfg: SegConfig, resume: bool = True) -
             if cfg.max_steps and step >= cfg.max_steps:
                 break
     torch.save({"model": model.state_dict(), "config": asdict(cfg)}, out / "best.pt")
-    report = validate(model, val, cfg)
+    report = validate(model, val, cfg, prompts)
     (out / "report.json").write_text(json.dumps(report, indent=2))
     return report
 
 
 @torch.no_grad()
-def validate(model, samples, cfg: SegConfig) -> dict:
+def validate(model, samples, cfg: SegConfig, prompts: dict | None = None) -> dict:
+    """Mask IoU on crops around the validation images' label boxes; with `prompts`, also on the
+    detector's boxes that match a label (`prompt_miou`) and the share of its boxes on no spear whose
+    mask comes out empty (under 2 % of the crop: `no_spear_emptied`)."""
     model.eval()
-    ious = []
-    for x, y in _batches(samples, cfg, random.Random(0), False):
-        p = (torch.sigmoid(model(x)) > 0.5).float()
-        inter = (p * y).sum((1, 2, 3))
-        union = ((p + y) > 0).float().sum((1, 2, 3)).clamp(min=1)
-        ious += (inter / union).tolist()
-    return {"val_instances": len(ious), "crop_miou": float(np.mean(ious)) if ious else float("nan")}
+
+    def run(prompted: dict | None):
+        ious, emptied = [], []
+        for x, y in _batches(samples, cfg, random.Random(0), False, prompted, label_crops=prompted is None):
+            p = (torch.sigmoid(model(x)) > 0.5).float()
+            inter = (p * y).sum((1, 2, 3))
+            union = ((p + y) > 0).float().sum((1, 2, 3)).clamp(min=1)
+            empty = y.sum((1, 2, 3)) == 0
+            ious += (inter / union)[~empty].tolist()
+            emptied += (p.mean((1, 2, 3))[empty] < 0.02).tolist()
+        return ious, emptied
+
+    ious, _ = run(None)
+    report = {"val_instances": len(ious), "crop_miou": float(np.mean(ious)) if ious else float("nan")}
+    if prompts:
+        prompted, emptied = run(prompts)
+        report.update({"val_prompt_crops": len(prompted) + len(emptied),
+                       "prompt_miou": float(np.mean(prompted)) if prompted else float("nan"),
+                       "val_no_spear_boxes": len(emptied),
+                       "no_spear_emptied": float(np.mean(emptied)) if emptied else float("nan")})
+    return report
 
 
 def export_segmenter(checkpoint: Path, out: Path, int8_friendly: bool = False) -> Path:
