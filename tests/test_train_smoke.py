@@ -359,6 +359,17 @@ def test_prompt_crops_train_a_short_box_toward_its_whole_spear_and_a_stalk_box_t
     assert not stalk_t.any() and stalk_x[3].any()
     assert list(_instances([sample], random.Random(0), 0.0, {}, 32, True, 0.15, prompts=prompts,
                            label_crops=False)).__len__() == 2
+    # a stalk section cut from the truth is trained as a box on no spear, but never shown as context
+    stalk = {"box": [84 / 200, 30 / 200, 88 / 200, 150 / 200], "score": None, "match": -1, "spear_share": 0.0,
+             "source": "stalk"}
+    with_stalk = list(_instances([sample], random.Random(0), 0.0, {}, 32, True, 0.15, label_crops=False,
+                                 prompts={image_key(path): recs + [stalk]}))
+    assert len(with_stalk) == 3 and not with_stalk[2][1].any()
+    assert np.array_equal(with_stalk[0][0][4], short_x[4])
+    as_detector = dict(stalk, source="detector")
+    shown = list(_instances([sample], random.Random(0), 0.0, {}, 32, True, 0.15, label_crops=False,
+                            prompts={image_key(path): recs + [as_detector]}))
+    assert not np.array_equal(shown[0][0][4], short_x[4])  # the same box from the detector is context
     model = build_segmenter("unet", 4, 5)
     with torch.no_grad():
         for prm in model.parameters():

@@ -341,6 +341,10 @@ def build_parser() -> argparse.ArgumentParser:
                     "(default: the shipped models, as the runtime runs them)")
     tp.add_argument("--match-iou", type=_float_in(0.05, 0.95), default=0.5,
                     help="a box on a label at this IoU is trained towards that spear's polygon (default 0.5)")
+    tp.add_argument("--stalk-sections", type=_int_in(0, 20), default=0,
+                    help="also this many spear-sized boxes per mother stalk of each simulated frame, cut from the "
+                    "truth, trained as boxes on no spear (the detector boxes few on its own training frames)")
+    tp.add_argument("--seed", type=_int_in(0, 2**31 - 1), default=0, help="for the stalk sections")
 
     ts = tsub.add_parser("segmenter", help="the box-prompted segmenter")
     ts.add_argument("--data", required=True, help="DIR[,DIR...]: YOLO-seg folders or COCO JSON")
@@ -598,7 +602,8 @@ def _cmd_train(args) -> int:
     if args.train_command == "prompts":
         from ys3am_edge.train.prompts import detector_prompts
 
-        print(json.dumps(detector_prompts(args.data, args.out, load_config(args.config), args.match_iou)))
+        print(json.dumps(detector_prompts(args.data, args.out, load_config(args.config), args.match_iou,
+                                          args.stalk_sections, args.seed)))
         return 0
     if args.train_command == "negatives":
         from ys3am_edge.train.negatives import collect_negatives

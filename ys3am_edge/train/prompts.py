@@ -17,6 +17,12 @@ what it should become:
   answer "no spear here" and the harvest gates reject it (`mask_too_small`).
 
 A box that is neither (a photo's unlabelled spear, a partly hidden spear) is written but not trained.
+
+A detector trained to skip mother stalks boxes few of them on its own training frames, so with
+`stalk_sections` each simulated frame also gets up to that many boxes per visible stalk, cut from the
+truth (`frames/NNNNNN.negatives.png`): a band of rows as tall as a spear's box, boxed around the stalk's
+pixels in it (`source` "stalk"; the detector's own are "detector"). They are trained as boxes on no
+spear, and never appear in another crop's context channel (at run time it holds detector boxes only).
 No torch here: the detector runs on ONNX Runtime.
 """
 
@@ -34,6 +40,9 @@ from ys3am_edge.eval.detect import iou_matrix
 from ys3am_edge.progress import Progress
 
 NEGATIVE_SHARE = 0.05  # a box with less of its area on spears than this lies on none
+STALK_BOX_PX = (40, 160)  # heights of the stalk sections, as the detector's spear boxes at 640 x 480
+STALK_MAX_WIDTH_PX = 40  # a wider band holds fronds, not the stem a detector takes for a spear
+STALK_MIN_PIXELS = 60  # stalk pixels in a section at least
 
 
 def image_key(path: Path | str) -> str:
@@ -51,10 +60,39 @@ def sim_spear_labels(image: Path) -> np.ndarray | None:
     return lab if lab is not None and lab.ndim == 2 else None
 
 
-def box_records(boxes: np.ndarray, scores: np.ndarray, label_boxes: np.ndarray, hw: tuple[int, int],
+def sim_negative_labels(image: Path) -> np.ndarray | None:
+    """A simulated frame's mother-stalk labels (uint16, k = truth negatives[k-1]) beside a YOLO image,
+    as `sim_spear_labels`; None for anything else."""
+    p = image.parent.parent.parent / "frames" / f"{image.stem}.negatives.png"
+    lab = cv2.imread(str(p), cv2.IMREAD_UNCHANGED) if p.is_file() else None
+    return lab if lab is not None and lab.ndim == 2 else None
+
+
+def stalk_sections(negatives: np.ndarray, rng: np.random.Generator, per_stalk: int) -> np.ndarray:
+    """Up to `per_stalk` boxes (N, 4) xyxy pixels per stalk: a band of rows (height drawn from
+    STALK_BOX_PX) boxed around the stalk's pixels in it, kept when at most STALK_MAX_WIDTH_PX wide
+    and holding STALK_MIN_PIXELS of the stalk."""
+    out = []
+    for k in np.unique(negatives[negatives > 0]):
+        ys, xs = np.nonzero(negatives == k)
+        if len(ys) < STALK_MIN_PIXELS:
+            continue
+        for _ in range(per_stalk):
+            hgt = rng.uniform(*STALK_BOX_PX)
+            bottom = rng.uniform(ys.min() + min(hgt, ys.max() - ys.min()), ys.max() + 1)
+            band = (ys >= bottom - hgt) & (ys < bottom)
+            if band.sum() < STALK_MIN_PIXELS:
+                continue
+            box = [xs[band].min(), ys[band].min(), xs[band].max() + 1, ys[band].max() + 1]
+            if box[2] - box[0] <= STALK_MAX_WIDTH_PX and box[3] - box[1] >= STALK_BOX_PX[0] / 2:
+                out.append(box)
+    return np.array(out, float).reshape(-1, 4)
+
+
+def box_records(boxes: np.ndarray, scores: np.ndarray | None, label_boxes: np.ndarray, hw: tuple[int, int],
                 spear_labels: np.ndarray | None, match_iou: float = 0.5) -> list[dict]:
-    """One record per detector box (pixels, xyxy): normalised box, score, matched label index or -1,
-    share of its pixels on spears (None without an instance image)."""
+    """One record per detector box (pixels, xyxy): normalised box, score (None without `scores`),
+    matched label index or -1, share of its pixels on spears (None without an instance image)."""
     h, w = hw
     boxes = np.asarray(boxes, float).reshape(-1, 4)
     label_boxes = np.asarray(label_boxes, float).reshape(-1, 4)
@@ -68,8 +106,9 @@ def box_records(boxes: np.ndarray, scores: np.ndarray, label_boxes: np.ndarray, 
             x0, y0 = int(np.clip(np.floor(b[0]), 0, w - 1)), int(np.clip(np.floor(b[1]), 0, h - 1))
             x1, y1 = int(np.clip(np.ceil(b[2]), x0 + 1, w)), int(np.clip(np.ceil(b[3]), y0 + 1, h))
             share = round(float((spear_labels[y0:y1, x0:x1] > 0).mean()), 4)
-        out.append({"box": np.round(b / [w, h, w, h], 5).tolist(), "score": round(float(scores[i]), 4),
-                    "match": match, "spear_share": share})
+        score = None if scores is None else round(float(scores[i]), 4)
+        out.append({"box": np.round(b / [w, h, w, h], 5).tolist(), "score": score, "match": match,
+                    "spear_share": share, "source": "detector"})
     return out
 
 
@@ -78,10 +117,11 @@ def trainable(rec: dict) -> bool:
     return rec["match"] >= 0 or (rec["spear_share"] is not None and rec["spear_share"] < NEGATIVE_SHARE)
 
 
-def detector_prompts(data: str, out: Path, cfg, match_iou: float = 0.5) -> dict:
+def detector_prompts(data: str, out: Path, cfg, match_iou: float = 0.5, stalk_sections_per_stalk: int = 0,
+                     seed: int = 0) -> dict:
     """Write {"detector", "conf", "view_width", "match_iou", "images": {absolute image path: [record]}}
-    to `out` (records as `box_records`), the detector as `[models]` of `cfg` configures it; return the
-    summary."""
+    to `out` (records as `box_records`, then the stalk sections), the detector as `[models]` of `cfg`
+    configures it; return the summary."""
     from ys3am_edge.runtime.perception import Perception
 
     ds = read_any(data)
@@ -90,7 +130,8 @@ def detector_prompts(data: str, out: Path, cfg, match_iou: float = 0.5) -> dict:
     perception = Perception.from_config(cfg.models)
     det = perception.detector
     images: dict[str, list] = {}
-    counts = {"boxes": 0, "matched": 0, "on_no_spear": 0, "not_trained": 0}
+    counts = {"boxes": 0, "matched": 0, "on_no_spear": 0, "not_trained": 0, "stalk_sections": 0}
+    rng = np.random.default_rng(seed)
     unreadable = []
     progress = Progress(len(ds.samples), "detector prompts", "images")
     for s in ds.samples:
@@ -107,11 +148,20 @@ def detector_prompts(data: str, out: Path, cfg, match_iou: float = 0.5) -> dict:
         boxes = np.array([d.box_xyxy for d in found], float).reshape(-1, 4)
         scores = np.array([d.score for d in found], float)
         gt = np.array([i.box for i in s.instances], float).reshape(-1, 4) * [w, h, w, h]
-        recs = box_records(boxes, scores, gt, (h, w), sim_spear_labels(Path(s.image)), match_iou)
+        spears = sim_spear_labels(Path(s.image))
+        recs = box_records(boxes, scores, gt, (h, w), spears, match_iou)
+        stalks = sim_negative_labels(Path(s.image)) if stalk_sections_per_stalk and spears is not None else None
+        if stalks is not None:
+            extra = [r for r in box_records(stalk_sections(stalks, rng, stalk_sections_per_stalk), None, gt,
+                                            (h, w), spears, match_iou) if r["match"] < 0 and trainable(r)]
+            for r in extra:
+                r["source"] = "stalk"
+            counts["stalk_sections"] += len(extra)
+            recs += extra
         images[key] = recs
-        counts["boxes"] += len(recs)
+        counts["boxes"] += len(boxes)
         counts["matched"] += sum(r["match"] >= 0 for r in recs)
-        counts["on_no_spear"] += sum(r["match"] < 0 and trainable(r) for r in recs)
+        counts["on_no_spear"] += sum(r["match"] < 0 and trainable(r) and r["source"] == "detector" for r in recs)
         counts["not_trained"] += sum(not trainable(r) for r in recs)
     summary = {"detector": str(det.session.path),
                "conf": det.conf, "view_width": det.view_width, "match_iou": match_iou,

@@ -162,11 +162,12 @@ def _prompt_instances(img, s, recs, rng: random.Random, jitter: float, crop: int
                       context_drop: float):
     """Crops around the detector's boxes of the image (`train prompts` records): the target is the
     matched label's whole polygon, or nothing for a box on no spear; the fifth channel holds the
-    detector's other boxes, as at run time."""
+    detector's other boxes, as at run time (not the stalk sections cut from the truth)."""
     from ys3am_edge.train.prompts import trainable
 
     h, w = img.shape[:2]
     boxes = np.array([r["box"] for r in recs], float).reshape(-1, 4) * [w, h, w, h]
+    seen = np.array([r.get("source", "detector") == "detector" for r in recs], bool)  # the run-time context
     for k, r in enumerate(recs):
         if not trainable(r) or r["match"] >= len(s.instances):
             continue
@@ -177,7 +178,7 @@ def _prompt_instances(img, s, recs, rng: random.Random, jitter: float, crop: int
         b = boxes[k]
         bw, bh = max(b[2] - b[0], 1.0), max(b[3] - b[1], 1.0)
         box = (b + np.array([rng.uniform(-jitter, jitter) for _ in range(4)]) * [bw, bh, bw, bh])[None]
-        others = _drop(np.delete(boxes, k, axis=0), context_drop, rng)
+        others = _drop(boxes[seen & (np.arange(len(recs)) != k)], context_drop, rng)
         x, win = crop_boxes(img, box, crop, margin=margin, context=context, others=others)
         wx0, wy0, wx1, wy1 = win[0]
         if wx1 - wx0 < 2 or wy1 - wy0 < 2:
