@@ -100,3 +100,36 @@ def test_an_int8_export_rebuilds_too_and_a_mismatched_one_is_refused(exported):
     wrong = dict(card["training"]["config"], width=1.0)  # another neck width: the convolutions do not fit
     with pytest.raises(UserError, match="has weights"):
         checkpoint_from_model(path, d / "bad.pt", images, config=wrong)
+
+
+def test_a_lite0_segmenter_rebuilds_from_its_export_and_computes_the_same(tmp_path, capsys):
+    """`train from-model` on an exported segmenter (its stem folded, BatchNorms folded): the rebuilt
+    checkpoint loads as `train segmenter --init` takes it and computes the export's masks."""
+    from ys3am_edge.cli import main
+    from ys3am_edge.train.segmenter import SegConfig, build_segmenter, export_segmenter
+
+    torch.manual_seed(0)
+    cfg = asdict(SegConfig(arch="lite0", crop=32, channels=8, context=True))
+    model = build_segmenter("lite0", 8, 5, pretrained=False)
+    trained_looking_batchnorms(model)
+    ck = tmp_path / "seg.pt"
+    torch.save({"model": model.state_dict(), "config": cfg}, ck)
+    onnx_path = export_segmenter(ck, tmp_path / "seg-fp32.onnx")
+    write_card(onnx_path, precision="fp32", input_size=32, crop_margin=0.15, training_config=cfg)
+    sim = tmp_path / "sim"
+    assert main(["sim", "render", "--count", "2", "--seed", "5", "--out", str(sim), "--workers", "1"]) == 0
+    out = tmp_path / "rebuilt.pt"
+    assert main(["train", "from-model", "--model", str(onnx_path), "--calib", str(sim / "yolo"), "--out",
+                 str(out), "--calib-images", "2"]) == 0
+    assert "rebuilt by train from-model" in json.loads(capsys.readouterr().out.strip().splitlines()[-1])["init"]
+    rebuilt = build_segmenter("lite0", 8, 5, pretrained=False)
+    rebuilt.load_state_dict(torch.load(out, weights_only=False)["model"])
+    x = torch.rand(3, 5, 32, 32)
+    with torch.no_grad():
+        want = torch.sigmoid(model.eval()(x))
+        got = torch.sigmoid(rebuilt.eval()(x))
+    assert torch.allclose(got, want, atol=1e-4), float((got - want).abs().max())
+    # a card that does not fit the graph is refused
+    write_card(onnx_path, precision="fp32", input_size=32, training_config=dict(cfg, channels=16))
+    assert main(["train", "from-model", "--model", str(onnx_path), "--calib", str(sim / "yolo"), "--out",
+                 str(tmp_path / "bad.pt")]) == 2

@@ -326,11 +326,15 @@ def build_parser() -> argparse.ArgumentParser:
                     help="unexplained detections scored at least this become pseudo labels (trained as "
                     "spears) instead of ignore regions; default: none")
 
-    tf = tsub.add_parser("from-model", help="a training checkpoint rebuilt from an exported detector (fp32 or "
-                         "int8 ONNX with its card), for `train detector --init` when the original checkpoint is gone")
-    tf.add_argument("--model", type=Path, required=True, help="detector .onnx (its card carries training.config)")
-    tf.add_argument("--calib", required=True, help="DIR[,DIR...]: images for the BatchNorm statistics")
-    tf.add_argument("--calib-images", type=_int_in(1, 10000), default=64, help="how many of them")
+    tf = tsub.add_parser("from-model", help="a training checkpoint rebuilt from an exported detector or lite0 "
+                         "segmenter (fp32 or int8 ONNX with its card), for `train detector --init` or `train "
+                         "segmenter --init` when the original checkpoint is gone")
+    tf.add_argument("--model", type=Path, required=True, help="detector or segmenter .onnx (its card carries the "
+                    "training config)")
+    tf.add_argument("--calib", required=True, help="DIR[,DIR...]: images for the BatchNorm statistics (for a "
+                    "segmenter labelled ones: crops around their spears)")
+    tf.add_argument("--calib-images", type=_int_in(1, 10000), default=64,
+                    help="how many of them (a segmenter: four times as many crops)")
     tf.add_argument("--out", type=Path, required=True, help="the checkpoint (.pt) to write")
 
     tp = tsub.add_parser("prompts", help="the configured detector's boxes over --data, each with its target, for "
@@ -617,8 +621,14 @@ def _cmd_train(args) -> int:
         raise UserError(f"train: needs the `train` extra ({err}); pip install torch==2.13.0") from None
     if args.train_command == "from-model":
         from ys3am_edge.train.export import calibration_images
-        from ys3am_edge.train.from_onnx import checkpoint_from_model
+        from ys3am_edge.train.from_onnx import checkpoint_from_model, model_channels, segmenter_checkpoint_from_model
 
+        if not args.model.is_file():
+            raise UserError(f"--model {args.model}: no such file")
+        if model_channels(args.model) != 3:  # a box-prompted segmenter: crops around labelled spears calibrate it
+            cfg = segmenter_checkpoint_from_model(args.model, args.out, args.calib, args.calib_images * 4)
+            print(json.dumps({"checkpoint": str(args.out), "arch": cfg.get("arch"), "init": cfg["init"]}))
+            return 0
         imgs = calibration_images(args.calib, args.calib_images)
         cfg = checkpoint_from_model(args.model, args.out, imgs)
         print(json.dumps({"checkpoint": str(args.out), "calib_images": len(imgs), "arch": cfg.get("arch"),
