@@ -62,15 +62,20 @@ def test_a_file_that_is_not_prompts_is_refused(tmp_path):
 
 
 def test_stalk_sections_are_spear_sized_boxes_on_the_stalks_stem_never_on_its_fronds():
-    from ys3am_edge.train.prompts import STALK_BOX_PX, STALK_MAX_WIDTH_PX, stalk_sections
+    from ys3am_edge.train.prompts import STALK_BOX_PX, stalk_sections
 
     neg = np.zeros((480, 640), np.uint16)
-    neg[100:470, 300:306] = 1  # a stem, 6 px wide
-    neg[20:100, 200:420] = 1  # its fronds above, wide
+    neg[200:470, 300:306] = 1  # a stem, 6 px wide
+    neg[20:200, 200:420] = 1  # its fronds above, wide
+    for y in range(150, 450):  # a leaning stem: a wide box, a stem's width of pixels per row
+        neg[y, 400 + (y - 150) // 2: 406 + (y - 150) // 2] = 3
     neg[400:405, 50:52] = 2  # a speck: too few pixels to box
-    boxes = stalk_sections(neg, np.random.default_rng(0), 20)
-    assert len(boxes) >= 10
-    assert (boxes[:, 2] - boxes[:, 0] <= STALK_MAX_WIDTH_PX).all()  # the fronds' rows are never boxed
-    assert (boxes[:, 0] >= 300).all() and (boxes[:, 2] <= 306).all()
+    boxes = stalk_sections(neg, np.random.default_rng(0), 30)
+    upright = boxes[boxes[:, 0] < 390]
+    leaning = boxes[boxes[:, 0] >= 390]
+    assert len(upright) >= 5 and len(leaning) >= 5
+    assert (upright[:, 1] >= 120).all()  # the fronds' rows are never boxed whole
+    assert (upright[:, 0] >= 300).all() and (upright[:, 2] <= 306).all()
+    assert (leaning[:, 2] - leaning[:, 0] > 20).any()  # the leaning stem is boxed as it leans
     assert (boxes[:, 3] - boxes[:, 1] <= STALK_BOX_PX[1]).all()
     assert len(stalk_sections(neg, np.random.default_rng(0), 0)) == 0

@@ -40,8 +40,11 @@ from ys3am_edge.eval.detect import iou_matrix
 from ys3am_edge.progress import Progress
 
 NEGATIVE_SHARE = 0.05  # a box with less of its area on spears than this lies on none
-STALK_BOX_PX = (40, 160)  # heights of the stalk sections, as the detector's spear boxes at 640 x 480
-STALK_MAX_WIDTH_PX = 40  # a wider band holds fronds, not the stem a detector takes for a spear
+STALK_BOX_PX = (60, 240)  # heights of the stalk sections: the detector's spear boxes on the harvester's
+# 640 x 480 frames are 75-225 px (p10-p90)
+# a band with more stalk pixels in a row holds fronds, not the stem a detector takes for a spear (a
+# leaning stem's box is wide, but holds a stem's width of pixels per row: the detector boxes those)
+STALK_MAX_ROW_PX = 30
 STALK_MIN_PIXELS = 60  # stalk pixels in a section at least
 
 
@@ -70,8 +73,8 @@ def sim_negative_labels(image: Path) -> np.ndarray | None:
 
 def stalk_sections(negatives: np.ndarray, rng: np.random.Generator, per_stalk: int) -> np.ndarray:
     """Up to `per_stalk` boxes (N, 4) xyxy pixels per stalk: a band of rows (height drawn from
-    STALK_BOX_PX) boxed around the stalk's pixels in it, kept when at most STALK_MAX_WIDTH_PX wide
-    and holding STALK_MIN_PIXELS of the stalk."""
+    STALK_BOX_PX) boxed around the stalk's pixels in it, kept when it holds STALK_MIN_PIXELS of the
+    stalk and at most STALK_MAX_ROW_PX in any row."""
     out = []
     for k in np.unique(negatives[negatives > 0]):
         ys, xs = np.nonzero(negatives == k)
@@ -84,7 +87,8 @@ def stalk_sections(negatives: np.ndarray, rng: np.random.Generator, per_stalk: i
             if band.sum() < STALK_MIN_PIXELS:
                 continue
             box = [xs[band].min(), ys[band].min(), xs[band].max() + 1, ys[band].max() + 1]
-            if box[2] - box[0] <= STALK_MAX_WIDTH_PX and box[3] - box[1] >= STALK_BOX_PX[0] / 2:
+            rows = box[3] - box[1]
+            if rows >= STALK_BOX_PX[0] / 2 and np.bincount(ys[band] - box[1]).max() <= STALK_MAX_ROW_PX:
                 out.append(box)
     return np.array(out, float).reshape(-1, 4)
 
