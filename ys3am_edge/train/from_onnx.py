@@ -229,10 +229,10 @@ def segmenter_checkpoint_from_model(onnx_path: Path, out: Path, calib_data: str,
     from ys3am_edge.train.segmenter import SegConfig, _instances
 
     card = load_card(onnx_path, require=True) or {}
-    known = asdict(SegConfig())
-    cfg = {k: v for k, v in {**known, **(card.get("training_config") or {})}.items() if k in known}
     if not card.get("training_config"):
         raise UserError(f"{onnx_path}: its card has no training_config; the architecture is unknown")
+    known = asdict(SegConfig())
+    cfg = {k: v for k, v in {**known, **card["training_config"]}.items() if k in known}
     cfg["margin"] = float(card.get("crop_margin", cfg["margin"]))
     crops = [x[None] for (x, _), _ in zip(_instances(read_any(calib_data).samples, random.Random(0), 0.05, {},
                                                      cfg["crop"], cfg["context"], cfg["margin"]), range(n_crops))]

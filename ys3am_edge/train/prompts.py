@@ -53,22 +53,24 @@ def image_key(path: Path | str) -> str:
     return str(Path(path).resolve())
 
 
-def sim_spear_labels(image: Path) -> np.ndarray | None:
-    """A simulated frame's instance image (uint16, 0 background) for a YOLO image
-    `<set>/yolo/images/NNNNNN.png`: `<set>/frames/NNNNNN.labels.png`; None for anything else."""
-    p = image.parent.parent.parent / "frames" / f"{image.stem}.labels.png"
-    if not p.is_file():
-        return None
-    lab = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+def _sim_frame_png(image: Path, kind: str) -> np.ndarray | None:
+    """A simulated frame's uint16 label image of `kind` ("labels": spears, "negatives": mother
+    stalks) for a YOLO image `<set>/yolo/images/NNNNNN.png`: `<set>/frames/NNNNNN.<kind>.png`; None
+    for anything else (a photo)."""
+    p = image.parent.parent.parent / "frames" / f"{image.stem}.{kind}.png"
+    lab = cv2.imread(str(p), cv2.IMREAD_UNCHANGED) if p.is_file() else None
     return lab if lab is not None and lab.ndim == 2 else None
+
+
+def sim_spear_labels(image: Path) -> np.ndarray | None:
+    """A simulated frame's spear instance image (0 background, k = spear k; it also holds spears too
+    hidden to be labelled), or None."""
+    return _sim_frame_png(image, "labels")
 
 
 def sim_negative_labels(image: Path) -> np.ndarray | None:
-    """A simulated frame's mother-stalk labels (uint16, k = truth negatives[k-1]) beside a YOLO image,
-    as `sim_spear_labels`; None for anything else."""
-    p = image.parent.parent.parent / "frames" / f"{image.stem}.negatives.png"
-    lab = cv2.imread(str(p), cv2.IMREAD_UNCHANGED) if p.is_file() else None
-    return lab if lab is not None and lab.ndim == 2 else None
+    """A simulated frame's mother-stalk labels (k = truth negatives[k-1]), or None."""
+    return _sim_frame_png(image, "negatives")
 
 
 def stalk_sections(negatives: np.ndarray, rng: np.random.Generator, per_stalk: int) -> np.ndarray:

@@ -354,7 +354,9 @@ def validate(model, samples, cfg: SegConfig, prompts: dict | None = None) -> dic
             p = (torch.sigmoid(model(x)) > 0.5).float()
             inter = (p * y).sum((1, 2, 3))
             union = ((p + y) > 0).float().sum((1, 2, 3)).clamp(min=1)
-            empty = y.sum((1, 2, 3)) == 0
+            # a label crop counts whatever its target; of the detector's boxes, those on no spear are
+            # scored by whether their mask came out empty
+            empty = y.sum((1, 2, 3)) == 0 if prompted is not None else torch.zeros(len(y), dtype=torch.bool)
             ious += (inter / union)[~empty].tolist()
             emptied += (p.mean((1, 2, 3))[empty] < 0.02).tolist()
         return ious, emptied
