@@ -133,3 +133,12 @@ def test_a_lite0_segmenter_rebuilds_from_its_export_and_computes_the_same(tmp_pa
     write_card(onnx_path, precision="fp32", input_size=32, training_config=dict(cfg, channels=16))
     assert main(["train", "from-model", "--model", str(onnx_path), "--calib", str(sim / "yolo"), "--out",
                  str(tmp_path / "bad.pt")]) == 2
+
+
+def test_a_missing_model_is_refused_with_its_name(tmp_path, capsys):
+    from ys3am_edge.cli import main
+
+    assert main(["train", "from-model", "--model", str(tmp_path / "gone.onnx"), "--calib", str(tmp_path),
+                 "--out", str(tmp_path / "r.pt")]) == 2
+    assert "gone.onnx: no such file" in capsys.readouterr().err
+    assert not (tmp_path / "r.pt").exists()
