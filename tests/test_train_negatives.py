@@ -96,7 +96,7 @@ def test_loader_carries_negatives_through_flip_zoom_and_mosaic(tmp_path):
     key = str(samples[0].image)
     labels = TeacherLabels(negatives={key: [[0.5, 0.1, 0.52, 0.9]]})
     cfg = TrainConfig(size=64, mosaic=0.0)
-    x, b, g, n, _ = _load(samples, 0, cfg, random.Random(0), False, labels)
+    x, b, g, n, *_ = _load(samples, 0, cfg, random.Random(0), False, labels)
     assert len(b) == 0 and len(g) == 0 and len(n) == 1
     # letterboxed: 200 px -> 64, the stalk at x 100-104 -> ~32-33, rows 10-90 -> 16+3.2 .. 16+28.8
     assert n[0] == pytest.approx([32, 19.2, 33.28, 44.8], abs=0.1)
@@ -105,7 +105,7 @@ def test_loader_carries_negatives_through_flip_zoom_and_mosaic(tmp_path):
     assert col[int(n[0][1]) + 1:int(n[0][3]) - 1].max(axis=1).min() > 0.9  # in every row
     for seed in range(20):  # augmented (flip, zoom) and mosaic views keep the box on the stalk
         cfg = TrainConfig(size=64, mosaic=0.5)
-        x, b, g, n, _ = _load(samples, 0, cfg, random.Random(seed), True, labels)
+        x, b, g, n, *_ = _load(samples, 0, cfg, random.Random(seed), True, labels)
         for x0, y0, x1, y1 in n:
             xi0, xi1 = int(np.floor(x0)), int(np.ceil(x1))
             yi0, yi1 = int(np.ceil(y0)), int(np.floor(y1))

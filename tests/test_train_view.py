@@ -43,7 +43,7 @@ def test_view_samples_are_crops_at_the_views_scale(tmp_path):
     for view in heights:
         cfg = TrainConfig(size=64, mosaic=0.0, view_width=view, view_prob=1.0)
         for seed in range(40):
-            x, _, _, n, _ = _load(samples, 0, cfg, random.Random(seed), True, labels)
+            x, _, _, n, *_ = _load(samples, 0, cfg, random.Random(seed), True, labels)
             assert x.shape == (3, 64, 64)
             for x0, y0, x1, y1 in n:
                 if 0.5 < y0 and y1 < 63.5:  # the whole stalk in the crop
@@ -58,10 +58,10 @@ def test_view_samples_are_crops_at_the_views_scale(tmp_path):
     # a share of 0 never draws the view's scale; validation (no augmentation) never does either
     cfg = TrainConfig(size=64, mosaic=0.0, view_width=96, view_prob=0.0)
     for seed in range(10):
-        _, _, _, n, _ = _load(samples, 0, cfg, random.Random(seed), True, labels)
+        _, _, _, n, *_ = _load(samples, 0, cfg, random.Random(seed), True, labels)
         assert all(y1 - y0 <= 25.6 * 1.4 + 0.5 for _, y0, _, y1 in n)
     cfg = TrainConfig(size=64, mosaic=0.0, view_width=96, view_prob=1.0)
-    _, _, _, n, _ = _load(samples, 0, cfg, random.Random(0), False, labels)
+    _, _, _, n, *_ = _load(samples, 0, cfg, random.Random(0), False, labels)
     assert n[0][3] - n[0][1] == pytest.approx(25.6, abs=0.1)
 
 
@@ -77,7 +77,7 @@ def test_a_view_as_wide_as_the_input_draws_the_single_pass_scale_mildly_zoomed(t
         cfg = TrainConfig(size=64, mosaic=0.0, view_width=view, view_prob=1.0)
         heights = []
         for seed in range(60):
-            _, _, _, n, _ = _load(samples, 0, cfg, random.Random(seed), True, labels)
+            _, _, _, n, *_ = _load(samples, 0, cfg, random.Random(seed), True, labels)
             heights += [y1 - y0 for _, y0, _, y1 in n if 0.5 < y0 and y1 < 63.5]
         assert heights
         assert 25.6 * lo - 0.5 <= min(heights) and max(heights) <= 25.6 * hi + 0.5

@@ -299,6 +299,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "its own scale (default 0: the single pass, zoomed 0.6-1.4)")
     td.add_argument("--view-prob", type=_float_in(0.0, 1.0), default=0.5,
                     help="share of the non-mosaic samples at the --view-width scale (default 0.5)")
+    td.add_argument("--mask-assign", action="store_true",
+                    help="a label's positive cells are only those its polygon touches (the box rule's others get "
+                    "no loss): in a cluster a cell on one spear is not trained to report its neighbour")
     td.add_argument("--ignore", type=Path, help="a teacher's labels (JSON from `train ignore-regions`): no "
                     "loss in its ignore regions, its pseudo labels trained as spears")
     td.add_argument("--negatives", type=Path, help="explicit negatives (JSON from `train negatives`): the "
@@ -647,7 +650,8 @@ def _cmd_train(args) -> int:
                       lr=args.lr, init=str(args.init) if args.init else "", act=args.act, arch=args.arch,
                       freeze_blocks=args.freeze_blocks, mosaic=args.mosaic, ignore=str(args.ignore or ""),
                       negatives=str(args.negatives or ""), negative_weight=args.negative_weight,
-                      stalk_class=args.stalk_class, view_width=args.view_width, view_prob=args.view_prob)
+                      stalk_class=args.stalk_class, view_width=args.view_width, view_prob=args.view_prob,
+                      mask_assign=args.mask_assign)
     if args.size % 32:
         raise UserError(f"train: --size {args.size} must be a multiple of 32")
     if 0 < args.view_width < args.size:

@@ -55,18 +55,21 @@ class TrainConfig:
     negatives: str = ""  # JSON from `train negatives`: the simulator's mother stalks, background weighted more
     negative_weight: float = 4.0  # the background loss on a negative's cells, times (with --negatives)
     stalk_class: bool = False  # a second head class, mother_stalk, trained on the negatives (with --negatives)
+    mask_assign: bool = False  # a label's positive cells are those its polygon touches (see build_targets)
 
 
-def _hsv_flip(rgb: np.ndarray, boxes: np.ndarray, rng: random.Random) -> tuple[np.ndarray, np.ndarray]:
+def _hsv_flip(rgb: np.ndarray, boxes: np.ndarray, rng: random.Random, idmap: np.ndarray | None = None):
+    """Random horizontal flip (of the boxes and the label map too) and HSV jitter."""
     h, w = rgb.shape[:2]
     if rng.random() < 0.5:
         rgb = rgb[:, ::-1].copy()
         boxes = boxes.copy()
         boxes[:, [0, 2]] = w - boxes[:, [2, 0]]
+        idmap = None if idmap is None else idmap[:, ::-1].copy()
     hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV).astype(np.float32)
     hsv[..., 0] = (hsv[..., 0] + rng.uniform(-6, 6)) % 180
     hsv[..., 1:] *= [rng.uniform(0.6, 1.4), rng.uniform(0.5, 1.5)]
-    return cv2.cvtColor(np.clip(hsv, 0, 255).astype(np.uint8), cv2.COLOR_HSV2RGB), boxes
+    return cv2.cvtColor(np.clip(hsv, 0, 255).astype(np.uint8), cv2.COLOR_HSV2RGB), boxes, idmap
 
 
 def _read(sample: Sample):
@@ -74,11 +77,36 @@ def _read(sample: Sample):
     return None if img is None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
+MAX_MAP_LABELS = 255  # labels per image in a label map (a mosaic adds 256 per quadrant to stay apart)
+
+
+def label_map(sample: Sample, h: int, w: int) -> np.ndarray:
+    """uint16 (h, w): label k's polygon filled with k + 1 (0: no label), in list order; the first
+    MAX_MAP_LABELS labels only."""
+    m = np.zeros((h, w), np.uint16)
+    for k, inst in enumerate(sample.instances[:MAX_MAP_LABELS]):
+        pts = np.round(np.asarray(inst.polygon) * [w, h]).astype(np.int32)
+        cv2.fillPoly(m, [pts], k + 1)
+    return m
+
+
+def _letterbox_map(idmap: np.ndarray, size: int) -> np.ndarray:
+    """A label map letterboxed exactly as `letterbox` places the image (nearest, 0 outside)."""
+    h, w = idmap.shape
+    s = min(size / w, size / h)
+    nw, nh = int(round(w * s)), int(round(h * s))
+    out = np.zeros((size, size), np.uint16)
+    px, py = (size - nw) // 2, (size - nh) // 2
+    out[py:py + nh, px:px + nw] = cv2.resize(idmap, (nw, nh), interpolation=cv2.INTER_NEAREST)
+    return out
+
+
 def _one(sample: Sample, size: int, rng: random.Random, augment: bool, ignore: TeacherLabels,
-         view_width: int = 0):
+         view_width: int = 0, with_map: bool = False):
     """One letterboxed uint8 image (size x size x 3), its boxes (labels, then the teacher's pseudo
     labels), ignore boxes, negative boxes and, for an image with no negatives (a real photo: nobody
-    marked its stalks), the whole image as a box where a stalk is unknown, in its pixels.
+    marked its stalks), the whole image as a box where a stalk is unknown, in its pixels; then, with
+    `with_map`, the labels' polygons as a `label_map` in the same pixels (else None).
     With `view_width`, the canvas is as large as the runtime's tiled view scales the image
     (`Tiles.plan`: its width to `view_width`), so that a crop of it is what one tile sees."""
     rgb = _read(sample)
@@ -95,50 +123,58 @@ def _one(sample: Sample, size: int, rng: random.Random, augment: bool, ignore: T
     unknown = np.zeros((0, 4), np.float32) if key in ignore.negatives else np.array([[0, 0, w, h]], np.float32)
     ends = np.cumsum([len(boxes), len(ign), len(neg)])
     allb = np.concatenate([boxes, ign, neg, unknown])
+    idmap = label_map(sample, h, w) if with_map else None
     if augment:
-        rgb, allb = _hsv_flip(rgb, allb, rng)
+        rgb, allb, idmap = _hsv_flip(rgb, allb, rng, idmap)
     x, lb = letterbox(rgb, size)
     img = (x[0].transpose(1, 2, 0) * 255).round().astype(np.uint8)
     allb = allb * lb.scale + [lb.pad_x, lb.pad_y, lb.pad_x, lb.pad_y]
-    return (img, *np.split(allb, ends))
+    return (img, *np.split(allb, ends), None if idmap is None else _letterbox_map(idmap, size))
 
 
 def _load(samples: list[Sample], j: int, cfg: TrainConfig, rng: random.Random, augment: bool,
           ignore: TeacherLabels):
     """The training view of sample j: zoomed, sometimes a mosaic of it and three random others.
     Returns (CHW float32 in [0, 1], boxes (K,4), ignore boxes (M,4), negative boxes (L,4), boxes
-    where a stalk is unknown (U,4)) in input pixels, or None."""
+    where a stalk is unknown (U,4)) in input pixels, and with `cfg.mask_assign` the label map
+    (size x size uint16, see `label_map`; mosaic quadrant q's labels offset by 256 q), else None; or
+    None for an unreadable image."""
     size = cfg.size
+    with_map = cfg.mask_assign
     if augment and cfg.mosaic > 0 and rng.random() < cfg.mosaic and size % 2 == 0:
         half = size // 2
         canvas = np.full((size, size, 3), 114, np.uint8)
+        idcanvas = np.zeros((size, size), np.uint16) if with_map else None
         boxes, ign, neg, unk = [], [], [], []
         picks = [j] + [rng.randrange(len(samples)) for _ in range(3)]
-        for k, (oy, ox) in zip(picks, ((0, 0), (0, half), (half, 0), (half, half))):
-            got = _one(samples[k], half, rng, True, ignore)
+        for q, (k, (oy, ox)) in enumerate(zip(picks, ((0, 0), (0, half), (half, 0), (half, half)))):
+            got = _one(samples[k], half, rng, True, ignore, with_map=with_map)
             if got is None:
                 continue
-            img, (b, g, ng, u), cut = _zoom(got[0], got[1:], rng, 0.8, 1.2)
+            img, (b, g, ng, u), cut, idm = _zoom(got[0], got[1:5], rng, 0.8, 1.2, idmap=got[5])
             canvas[oy:oy + half, ox:ox + half] = img
+            if idcanvas is not None:
+                idcanvas[oy:oy + half, ox:ox + half] = np.where(idm > 0, idm + 256 * q, 0)
             off = np.array([ox, oy, ox, oy], np.float32)
             boxes.append(b + off)
             ign += [g + off, cut + off]
             neg.append(ng + off)
             unk.append(u + off)
-        return (canvas.transpose(2, 0, 1).astype(np.float32) / 255.0, _cat(boxes), _cat(ign), _cat(neg), _cat(unk))
+        return (canvas.transpose(2, 0, 1).astype(np.float32) / 255.0, _cat(boxes), _cat(ign), _cat(neg), _cat(unk),
+                idcanvas)
     # a view as wide as the input (a single-pass model trained for its own scale) still draws the
     # view's samples: the frame at the runtime's one scale, only mildly zoomed
     view = augment and cfg.view_width >= size and rng.random() < cfg.view_prob
-    got = _one(samples[j], size, rng, augment, ignore, cfg.view_width if view else 0)
+    got = _one(samples[j], size, rng, augment, ignore, cfg.view_width if view else 0, with_map=with_map)
     if got is None:
         return None
-    img, b, g, ng, u = got
+    img, b, g, ng, u, idm = got
     if augment:
         # at the tiled view's scale only a mild zoom: the tile sees the frame at one scale
         lo, hi = (0.85, 1.15) if view else cfg.scale
-        img, (b, g, ng, u), cut = _zoom(img, (b, g, ng, u), rng, lo, hi, out=size)
+        img, (b, g, ng, u), cut, idm = _zoom(img, (b, g, ng, u), rng, lo, hi, out=size, idmap=idm)
         g = np.concatenate([g, cut])
-    return img.transpose(2, 0, 1).astype(np.float32) / 255.0, b, g, ng, u
+    return img.transpose(2, 0, 1).astype(np.float32) / 255.0, b, g, ng, u, idm
 
 
 def _cat(parts: list[np.ndarray]) -> np.ndarray:
@@ -150,13 +186,13 @@ def view_canvas(h: int, w: int, view_width: int) -> int:
     return int(round(view_width * max(h, w) / w))
 
 
-def _zoom(img, groups, rng, lo, hi, out: int | None = None):
+def _zoom(img, groups, rng, lo, hi, out: int | None = None, idmap: np.ndarray | None = None):
     """Random scale about a random point into an `out`-pixel square (default: the image's size; a
     smaller one is a random crop), grey 114 outside. `groups` holds the labelled boxes and
     then region boxes (ignore, negatives); returns the image, each group clipped to it (a region
     kept while 5 % of it is in view, a label while 60 %), and the labelled boxes mostly cut off,
     which become ignore boxes: a spear with only a sliver in view is neither a positive nor a
-    negative."""
+    negative; and the label map moved the same way (nearest, 0 outside; None without one)."""
     size = out or img.shape[0]
     s = rng.uniform(lo, hi)
     d = size - img.shape[0] * s  # the shift range that keeps the view on the image
@@ -164,6 +200,8 @@ def _zoom(img, groups, rng, lo, hi, out: int | None = None):
     ty = rng.uniform(min(0.0, d), max(0.0, d))
     m = np.array([[s, 0, tx], [0, s, ty]], np.float32)
     view = cv2.warpAffine(img, m, (size, size), flags=cv2.INTER_LINEAR, borderValue=(114, 114, 114))
+    if idmap is not None:
+        idmap = cv2.warpAffine(idmap, m, (size, size), flags=cv2.INTER_NEAREST, borderValue=0)
     kept_groups, cut = [], np.zeros((0, 4), np.float32)
     for i, g in enumerate(groups):
         b = g.reshape(-1, 4) * s + [tx, ty, tx, ty]
@@ -176,13 +214,13 @@ def _zoom(img, groups, rng, lo, hi, out: int | None = None):
             cut = c[~ok & (kept > 0.05)]
         else:
             kept_groups.append(c[kept > 0.05])
-    return view, tuple(kept_groups), cut
+    return view, tuple(kept_groups), cut, idmap
 
 
 def build_targets(boxes: list[np.ndarray], size: int, stride: int = YS3AMLite.STRIDE,
                   ignore: list[np.ndarray] | None = None, negatives: list[np.ndarray] | None = None,
                   negative_weight: float = 1.0, stalk_class: bool = False,
-                  stalk_unknown: list[np.ndarray] | None = None):
+                  stalk_unknown: list[np.ndarray] | None = None, idmaps: list | None = None):
     """Per image: cls target (C, H*W) in {0,1}, the GT box (H*W,4) of each positive cell, and the
     classification weight (C, H*W). C is 1 (spear), or 2 with `stalk_class` (spear, mother stalk).
 
@@ -192,7 +230,14 @@ def build_targets(boxes: list[np.ndarray], size: int, stride: int = YS3AMLite.ST
     teacher), else 1. Stalk channel: the negative boxes are its positives, assigned like spears;
     weight 0 where a stalk is unknown (`stalk_unknown`: real photos), else 1. A cell is positive when
     its centre lies inside a box and near its centre (1.5 strides, or 40 % of the box's extent if
-    larger); overlapping boxes go to the smaller one; a cell positive for both regresses the spear."""
+    larger); overlapping boxes go to the smaller one; a cell positive for both regresses the spear.
+
+    With `idmaps` (per image a `label_map` in input pixels, or None): a label found in the map is
+    positive only on the cells its pixels touch (within the rule above), a cell touched by several
+    going to the one with most pixels in it; the cells the box rule alone made positive get no loss
+    (they lie on soil or on a neighbouring spear: in a cluster the box rule trains a cell on one
+    spear to report another). A label with no pixels in the map (a teacher's pseudo label) keeps
+    the box rule."""
     g = size // stride
     c = (np.arange(g) + 0.5) * stride
     gx, gy = np.meshgrid(c, c)
@@ -214,14 +259,58 @@ def build_targets(boxes: list[np.ndarray], size: int, stride: int = YS3AMLite.ST
         for i, ng in enumerate(negatives or []):
             _assign(cls_t[i, 1], box_t[i], ng, gx, gy, stride)
     for i, b in enumerate(boxes):
-        _assign(cls_t[i, 0], box_t[i], b, gx, gy, stride)
+        m = idmaps[i] if idmaps is not None else None
+        if m is None or len(b) == 0:
+            _assign(cls_t[i, 0], box_t[i], b, gx, gy, stride)
+            continue
+        by_box = np.zeros(g * g, np.float32)
+        _assign(by_box, np.zeros_like(box_t[i]), b, gx, gy, stride)
+        _assign(cls_t[i, 0], box_t[i], b, gx, gy, stride, pixels=cell_pixels(m, b, stride))
+        weight[i, 0, (by_box > 0) & (cls_t[i, 0] == 0)] = 0.0
     weight[cls_t > 0] = 1.0
     return torch.from_numpy(cls_t), torch.from_numpy(box_t), torch.from_numpy(weight)
 
 
+def cell_pixels(idmap: np.ndarray, b: np.ndarray, stride: int) -> np.ndarray | None:
+    """(cells, K): how many of box k's label pixels fall in each stride cell of a square label
+    map; box k's label is the map value whose pixel bounding box overlaps box k most (IoU >= 0.5),
+    and a box with none (no polygon in the map) has a column of -1. None when no box has one."""
+    g = idmap.shape[0] // stride
+    ys, xs = np.nonzero(idmap[:g * stride, :g * stride])
+    if len(ys) == 0:
+        return None
+    vals = idmap[ys, xs].astype(np.int64)
+    ids, inv = np.unique(vals, return_inverse=True)
+    lo_x = np.full(len(ids), np.inf)
+    lo_y = np.full(len(ids), np.inf)
+    hi_x = np.full(len(ids), -np.inf)
+    hi_y = np.full(len(ids), -np.inf)
+    np.minimum.at(lo_x, inv, xs)
+    np.minimum.at(lo_y, inv, ys)
+    np.maximum.at(hi_x, inv, xs + 1)
+    np.maximum.at(hi_y, inv, ys + 1)
+    from ys3am_edge.eval.detect import iou_matrix
+    iou = iou_matrix(np.asarray(b, float), np.stack([lo_x, lo_y, hi_x, hi_y], axis=1))
+    label_of = np.full(len(ids), -1)
+    for k in np.argsort(-iou.max(axis=1)):  # greedy, surest first: one label per box
+        v = int(np.argmax(np.where(label_of < 0, iou[k], -1.0)))
+        if iou[k, v] >= 0.5 and label_of[v] < 0:
+            label_of[v] = k
+    if (label_of < 0).all():
+        return None
+    counts = np.zeros((g * g, len(b)), np.float32)
+    own = label_of[inv]
+    sel = own >= 0
+    np.add.at(counts, ((ys[sel] // stride) * g + xs[sel] // stride, own[sel]), 1.0)
+    counts[:, np.setdiff1d(np.arange(len(b)), label_of[label_of >= 0])] = -1.0
+    return counts
+
+
 def _assign(cls_t: np.ndarray, box_t: np.ndarray, b: np.ndarray, gx: np.ndarray, gy: np.ndarray,
-            stride: int) -> None:
-    """Mark the positive cells of boxes `b` in `cls_t` (H*W,) and write their boxes into `box_t`."""
+            stride: int, pixels: np.ndarray | None = None) -> None:
+    """Mark the positive cells of boxes `b` in `cls_t` (H*W,) and write their boxes into `box_t`.
+    `pixels` (cells, K), from `cell_pixels`: a box with a label in the map takes only cells with
+    its pixels (a column of -1: the box rule) and wins a shared cell by its pixel count."""
     if len(b) == 0:
         return
     cx, cy = (b[:, 0] + b[:, 2]) / 2, (b[:, 1] + b[:, 3]) / 2
@@ -229,13 +318,31 @@ def _assign(cls_t: np.ndarray, box_t: np.ndarray, b: np.ndarray, gx: np.ndarray,
     inside = (gx[:, None] > b[:, 0]) & (gx[:, None] < b[:, 2]) & (gy[:, None] > b[:, 1]) & (gy[:, None] < b[:, 3])
     near = (np.abs(gx[:, None] - cx) < np.maximum(1.5 * stride, 0.4 * w)) & \
         (np.abs(gy[:, None] - cy) < np.maximum(1.5 * stride, 0.4 * h))
-    # Very thin boxes may hold no cell centre: take the nearest cell to their centre instead.
     ok = inside & near
+    if pixels is not None:
+        ok &= (pixels != 0)
+        # a label none of whose near cells it touches: its cells with most of its pixels
+        for j in np.nonzero(~ok.any(axis=0) & (pixels.max(axis=0) > 0))[0]:
+            ok[pixels[:, j] == pixels[:, j].max(), j] = True
+    # Very thin boxes may hold no cell centre: take the nearest cell to their centre instead.
     for j in np.nonzero(~ok.any(axis=0))[0]:
         ok[np.argmin((gx - cx[j]) ** 2 + (gy - cy[j]) ** 2), j] = True
-    area = np.where(ok, (w * h)[None, :], np.inf)
+    area = (w * h)[None, :]
+    if pixels is not None:  # most pixels first, then the smaller box (areas are below 1e6 px)
+        area = area - 1e6 * np.maximum(pixels, 0)
+    area = np.where(ok, area, np.inf)
     best = np.argmin(area, axis=1)
     pos = np.isfinite(area[np.arange(len(gx)), best])
+    if pixels is not None:
+        # a label that lost every cell to its neighbours takes back its surest one from a label that
+        # keeps others (a thin spear across a thick one must still be learnt)
+        owned = np.bincount(best[pos], minlength=len(b))
+        for j in np.nonzero(owned == 0)[0]:
+            free = ok[:, j] & (owned[best] > 1)
+            if free.any():
+                c = int(np.argmax(np.where(free, np.maximum(pixels[:, j], 0), -1.0)))
+                owned[best[c]] -= 1
+                best[c], owned[j] = j, 1
     cls_t[pos] = 1.0
     box_t[pos] = b[best[pos]]
 
@@ -386,10 +493,11 @@ def train_detector(data: str, out: Path, cfg: TrainConfig, resume: bool = True) 
         for m in frozen:
             m.eval()  # frozen layers keep their ImageNet batch statistics
         t0, losses = time.time(), []
-        for x, boxes, ign, neg, unk in prefetch(_batches(train, cfg, rng, augment=True, ignore=ignore)):
+        for x, boxes, ign, neg, unk, idm in prefetch(_batches(train, cfg, rng, augment=True, ignore=ignore)):
             cls_t, box_t, weight = build_targets(boxes, cfg.size, ignore=ign, negatives=neg,
                                                  negative_weight=cfg.negative_weight,
-                                                 stalk_class=cfg.stalk_class, stalk_unknown=unk)
+                                                 stalk_class=cfg.stalk_class, stalk_unknown=unk,
+                                                 idmaps=idm if cfg.mask_assign else None)
             logits, ltrb = model(x.contiguous(memory_format=torch.channels_last))
             loss, lc, lb = detector_loss(logits, ltrb, cls_t, box_t, weight)
             opt.zero_grad()
