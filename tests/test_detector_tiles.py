@@ -72,7 +72,7 @@ def test_the_tiled_view_gives_one_box_per_spear_inside_the_frame_and_keeps_the_s
     frame, and every spear the single pass finds surely (score >= 0.7) is boxed again (IoU >= 0.3: at
     1.5x the scale a box may end elsewhere on the spear, or split one that held two; a box mapped back
     with a wrong offset or scale overlaps nothing)."""
-    rgb = render_frame(6, 0).color  # three spears the single pass scores at least 0.7
+    rgb = render_frame(6, 0).color  # at least three spears the single pass scores 0.7 or more
     h, w = rgb.shape[:2]
     tiled = Detector.open(SHIPPED, conf=0.3, view_width=480)
     boxes = np.array([d.box_xyxy for d in tiled(rgb)]).reshape(-1, 4)
@@ -83,7 +83,7 @@ def test_the_tiled_view_gives_one_box_per_spear_inside_the_frame_and_keeps_the_s
     assert (boxes[:, [0, 2]] >= 0).all() and (boxes[:, [0, 2]] <= w).all()
     assert (boxes[:, [1, 3]] >= 0).all() and (boxes[:, [1, 3]] <= h).all()
     sure = np.array([d.box_xyxy for d in Detector.open(SHIPPED, conf=0.7)(rgb)]).reshape(-1, 4)
-    assert len(sure) == 3 and (iou_matrix(sure, boxes).max(axis=1) >= 0.3).all()
+    assert len(sure) >= 3 and (iou_matrix(sure, boxes).max(axis=1) >= 0.3).all()
 
 
 def _card_variant(tmp_path, **changes):

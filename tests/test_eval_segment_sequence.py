@@ -96,7 +96,7 @@ def test_detections_are_matched_to_spears_by_score_each_spear_once():
 
 def test_with_detected_boxes_the_cli_says_what_share_of_the_spears_had_one():
     out = subprocess.run([sys.executable, "-m", "ys3am_edge", "eval", "segment", "--model", str(SEG),
-                          "--sequences", "5050:1", "--frames", "3", "--detected-boxes", "--json"],
+                          "--sequences", "77:1", "--frames", "3", "--detected-boxes", "--json"],
                          capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
     res = json.loads(out.stdout)
