@@ -21,7 +21,7 @@ import torch.nn.functional as F
 
 from ys3am_edge.data import Dataset, Sample, read_any, split_by_blocks
 from ys3am_edge.errors import UserError
-from ys3am_edge.perception.postprocess import decode, letterbox
+from ys3am_edge.perception.postprocess import Letterbox, decode, letterbox
 from ys3am_edge.progress import Progress
 from ys3am_edge.train.checkpoint import resume_state, save_atomic
 from ys3am_edge.train.model import ExportHead, YS3AMLite, build_detector, load_head_weights
@@ -90,13 +90,13 @@ def label_map(sample: Sample, h: int, w: int) -> np.ndarray:
     return m
 
 
-def _letterbox_map(idmap: np.ndarray, size: int) -> np.ndarray:
-    """A label map letterboxed exactly as `letterbox` places the image (nearest, 0 outside)."""
+def _letterbox_map(idmap: np.ndarray, lb: Letterbox) -> np.ndarray:
+    """A label map placed where `letterbox` put the image (`lb`: its scale and padding; nearest, 0
+    outside) on the square training canvas."""
     h, w = idmap.shape
-    s = min(size / w, size / h)
-    nw, nh = int(round(w * s)), int(round(h * s))
-    out = np.zeros((size, size), np.uint16)
-    px, py = (size - nw) // 2, (size - nh) // 2
+    nw, nh = int(round(w * lb.scale)), int(round(h * lb.scale))
+    px, py = int(lb.pad_x), int(lb.pad_y)
+    out = np.zeros((lb.size, lb.size), np.uint16)
     out[py:py + nh, px:px + nw] = cv2.resize(idmap, (nw, nh), interpolation=cv2.INTER_NEAREST)
     return out
 
@@ -129,7 +129,7 @@ def _one(sample: Sample, size: int, rng: random.Random, augment: bool, ignore: T
     x, lb = letterbox(rgb, size)
     img = (x[0].transpose(1, 2, 0) * 255).round().astype(np.uint8)
     allb = allb * lb.scale + [lb.pad_x, lb.pad_y, lb.pad_x, lb.pad_y]
-    return (img, *np.split(allb, ends), None if idmap is None else _letterbox_map(idmap, size))
+    return (img, *np.split(allb, ends), None if idmap is None else _letterbox_map(idmap, lb))
 
 
 def _load(samples: list[Sample], j: int, cfg: TrainConfig, rng: random.Random, augment: bool,
@@ -496,8 +496,7 @@ def train_detector(data: str, out: Path, cfg: TrainConfig, resume: bool = True) 
         for x, boxes, ign, neg, unk, idm in prefetch(_batches(train, cfg, rng, augment=True, ignore=ignore)):
             cls_t, box_t, weight = build_targets(boxes, cfg.size, ignore=ign, negatives=neg,
                                                  negative_weight=cfg.negative_weight,
-                                                 stalk_class=cfg.stalk_class, stalk_unknown=unk,
-                                                 idmaps=idm if cfg.mask_assign else None)
+                                                 stalk_class=cfg.stalk_class, stalk_unknown=unk, idmaps=idm)
             logits, ltrb = model(x.contiguous(memory_format=torch.channels_last))
             loss, lc, lb = detector_loss(logits, ltrb, cls_t, box_t, weight)
             opt.zero_grad()
